@@ -1,0 +1,12 @@
+# Two entry points, each doing its own set-up (scripts/setup.sh is idempotent).
+.PHONY: setup demo test lint
+
+setup:
+	bash scripts/setup.sh
+
+demo: setup
+	.venv/bin/hetero-il demo
+
+test: setup
+	.venv/bin/ruff check .
+	.venv/bin/python -m pytest -q tests

@@ -1,0 +1,144 @@
+"""`hetero-il`: the offline jobs from the command line (no ROS needed).
+
+Exit codes: 0 success, 1 the job ran but its input cannot be scored (e.g. a homogeneous fleet),
+2 bad arguments or unreadable input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
+
+
+def _add_stage1_args(p: argparse.ArgumentParser) -> None:
+    from hetero_il_ros.core.em import E_STEPS, Stage1Config
+
+    d = Stage1Config()
+    g = p.add_argument_group("Stage 1 (defaults: the paper's Table 13)")
+    g.add_argument("--e-step", choices=E_STEPS, default=d.e_step, help="expertise update rule (default %(default)s)")
+    g.add_argument("--restarts", type=int, default=d.restarts, help="random EM restarts (default %(default)s)")
+    g.add_argument("--epochs", type=int, default=d.epochs, help="M-step epochs per restart (default %(default)s)")
+    g.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate of f (default %(default)s)")
+    g.add_argument("--batch-size", type=int, default=d.batch_size, help="minibatch size (default %(default)s)")
+    g.add_argument("--queries", type=int, default=d.n_queries, help="alignment queries asked (default %(default)s)")
+    g.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
+    g.add_argument("--device", default=d.device, help="torch device: cpu, or cuda where present (default %(default)s)")
+
+
+def _stage1_config(args: argparse.Namespace):
+    from hetero_il_ros.core.em import Stage1Config
+
+    return Stage1Config(
+        e_step=args.e_step, restarts=args.restarts, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
+        n_queries=args.queries, seed=args.seed, device=args.device,
+    )
+
+
+def _progress_bar(config):
+    from tqdm import tqdm
+
+    bar = tqdm(total=config.restarts * config.epochs, desc="Stage 1 EM", unit="epoch", file=sys.stderr, mininterval=0.5)
+
+    def update(ev) -> None:
+        bar.update(1)
+        bar.set_postfix(restart=f"{ev.restart + 1}/{ev.restarts}", loss=f"{ev.loss:.4f}", var=f"{ev.dispersion:.2e}")
+        if ev.restart + 1 == ev.restarts and ev.epoch == ev.epochs:
+            bar.close()
+
+    return update
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    """Stage 1 on a fleet: expertise per demonstrator, scores per sample, the model."""
+    import torch
+
+    from hetero_il_ros.core.alignment import GroundTruthOracle
+    from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
+    from hetero_il_ros.core.em import fit_stage1
+    from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+    from hetero_il_ros.tables import expertise_table
+
+    torch.set_num_threads(args.threads)
+    try:
+        config = _stage1_config(args)
+        dataset, truth = _load_fleet(args)
+    except (FleetError, FileNotFoundError, ValueError) as err:
+        print(f"hetero-il score: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"fleet: {len(dataset)} demonstrators, {dataset.num_samples} samples, "
+          f"state dim {dataset.state_dim}, action dim {dataset.action_dim}", file=sys.stderr)
+    for demo_id, n in dataset.dropped.items():
+        if n:
+            print(f"warning: demonstrator {demo_id!r}: dropped {n} samples with NaN/inf", file=sys.stderr)
+    oracle = GroundTruthOracle(dataset, truth) if (truth is not None and args.oracle) else None
+    try:
+        result = fit_stage1(dataset, config, query=oracle, progress=_progress_bar(config),
+                            cache_dir=Path(args.out) / "restarts" if args.out else None)
+    except NotIdentifiableError as err:
+        print(f"hetero-il score: {err}", file=sys.stderr)
+        return EXIT_UNSCORABLE
+    true_alpha = truth.realised_alphas(dataset) if truth is not None else None
+    print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha))
+    accepted = sum(r.accepted for r in result.restarts)
+    print(f"restarts accepted {accepted}/{len(result.restarts)}, selected {result.selected}, "
+          f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s")
+    if args.out:
+        out = Path(args.out)
+        result.model.save(out / "model", result.metadata())
+        arrays = {f"scores/{i}": s for i, s in zip(result.ids, result.scores)}
+        atomic_savez(out / "scores.npz", arrays)
+        atomic_write_text(out / "expertise.json", json.dumps(result.expertise(), indent=2))
+        print(f"wrote {out}/model, scores.npz, expertise.json", file=sys.stderr)
+    return EXIT_OK
+
+
+def _load_fleet(args: argparse.Namespace):
+    from hetero_il_ros.core.synthetic import synthetic_fleet
+
+    if args.synthetic:
+        alphas = {"general": np.linspace(0.1, 0.9, 6), "low": np.linspace(0.05, 0.15, 6)}[args.synthetic]
+        dataset, truth, _ = synthetic_fleet(alphas, samples=args.samples, separation=6.0, seed=args.seed)
+        return dataset, truth
+    raise ValueError("give --synthetic general|low (bag fleets: see --fleet)")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The embedded default: Stage 1 on a 6-demonstrator fleet with known expertise, answered by an oracle."""
+    return cmd_score(build_parser().parse_args(["score", "--synthetic", "general", "--lr", "1e-3", "--restarts", "3"]))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hetero-il", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("score", help="Stage 1: estimate expertise and score every sample",
+                       description=cmd_score.__doc__)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--synthetic", choices=("general", "low"),
+                     help="a synthetic 6-demonstrator fleet with known expertise (Table 6 levels)")
+    p.add_argument("--samples", type=int, default=2000, help="samples per synthetic demonstrator")
+    p.add_argument("--oracle", action=argparse.BooleanOptionalAction, default=True,
+                   help="answer the alignment queries from ground truth when the fleet has it")
+    p.add_argument("--out", help="folder for the model, scores and expertise (written atomically)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    _add_stage1_args(p)
+    p.set_defaults(func=cmd_score)
+    p = sub.add_parser("demo", help="run Stage 1 on the embedded default fleet and print the expertise table",
+                       description=cmd_demo.__doc__)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

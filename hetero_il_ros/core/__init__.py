@@ -1,0 +1,1 @@
+"""The science, free of ROS: numpy and torch only, so it can be tested and benchmarked alone."""

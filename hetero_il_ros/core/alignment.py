@@ -1,0 +1,100 @@
+"""The optimality alignment criterion: a few expert answers decide whether f is upside down.
+
+With a' = 0.5 the surrogate likelihood is symmetric under (a, f) -> (1 - a, 1 - f), so no amount
+of data tells the two apart; only someone who knows what "good" looks like can. Whoever answers —
+a person at a terminal, a ROS service, a simulated oracle — implements `QueryCallback`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
+
+
+@dataclass(frozen=True)
+class AlignmentQuery:
+    """One sample for the expert: is `predicted_optimal` the right label for this (state, action)?"""
+
+    demonstrator_id: str
+    index: int  # row within the demonstrator's accepted samples
+    state: np.ndarray
+    action: np.ndarray
+    score: float
+    predicted_optimal: bool
+
+
+# Returns, per query, whether the predicted label is correct; None when nobody answered.
+QueryCallback = Callable[[Sequence[AlignmentQuery]], Sequence[bool] | None]
+
+
+@dataclass(frozen=True)
+class AlignmentOutcome:
+    status: str  # verified | flipped | no_answer | not_requested
+    queries: tuple[AlignmentQuery, ...] = ()
+    label_correct: tuple[bool, ...] = ()
+
+    @property
+    def flipped(self) -> bool:
+        return self.status == "flipped"
+
+
+def select_queries(
+    dataset: FleetDataset, scores: Sequence[np.ndarray], n: int, rng: np.random.Generator
+) -> list[AlignmentQuery]:
+    """n confident samples from across the fleet, about half predicted optimal and half not.
+
+    Confident ones (the most extreme quarter of each demonstrator's scores on each side of 0.5)
+    are where an inversion is unambiguous to an expert; asking about both labels keeps a biased
+    answerer from passing for an aligned one.
+    """
+    pools: dict[bool, list[tuple[int, int]]] = {True: [], False: []}
+    for d, s in enumerate(scores):
+        for optimal in (True, False):
+            rows = np.flatnonzero((s > 0.5) == optimal)
+            conf = np.abs(s[rows] - 0.5)
+            pools[optimal] += [(d, int(r)) for r in rows[np.argsort(-conf)[: max(1, len(rows) // 4)]]]
+    want = {True: (n + 1) // 2, False: n // 2}
+    for optimal in (True, False):  # one side short: take the rest from the other
+        want[not optimal] += max(0, want[optimal] - len(pools[optimal]))
+    chosen: list[tuple[int, int]] = []
+    for optimal in (True, False):
+        take = min(want[optimal], len(pools[optimal]))
+        chosen += [pools[optimal][i] for i in rng.choice(len(pools[optimal]), size=take, replace=False)]
+    demos = dataset.demonstrations
+    return [
+        AlignmentQuery(
+            demonstrator_id=demos[d].demonstrator_id,
+            index=r,
+            state=demos[d].states[r].copy(),
+            action=demos[d].actions[r].copy(),
+            score=float(scores[d][r]),
+            predicted_optimal=bool(scores[d][r] > 0.5),
+        )
+        for d, r in chosen
+    ]
+
+
+def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) -> AlignmentOutcome:
+    """Flip on a strict majority of 'wrong' answers; a tie or silence leaves f as it is."""
+    if answers is None:
+        return AlignmentOutcome("no_answer", tuple(queries))
+    answers = tuple(bool(a) for a in answers)
+    if len(answers) != len(queries):
+        raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
+    wrong = sum(not a for a in answers)
+    status = "flipped" if wrong > len(answers) - wrong else "verified"
+    return AlignmentOutcome(status, tuple(queries), answers)
+
+
+class GroundTruthOracle:
+    """Answers alignment queries from a simulated fleet's labels, as a careful expert would."""
+
+    def __init__(self, dataset: FleetDataset, truth: GroundTruth):
+        self._labels = dict(zip(dataset.ids, truth.aligned(dataset)))
+
+    def __call__(self, queries: Sequence[AlignmentQuery]) -> list[bool]:
+        return [bool(self._labels[q.demonstrator_id][q.index]) == q.predicted_optimal for q in queries]

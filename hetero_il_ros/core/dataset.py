@@ -1,0 +1,143 @@
+"""The fleet: per-demonstrator (state, action) arrays, validated once on the way in.
+
+Ground-truth optimality labels never live here. They sit in `GroundTruth`, which only the
+evaluation code and simulated oracles see, so nothing in the scoring path can read them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hetero_il_ros.core.errors import FleetError
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One demonstrator's accepted samples; `source_index` maps each row to its index on input."""
+
+    demonstrator_id: str
+    states: np.ndarray
+    actions: np.ndarray
+    source_index: np.ndarray
+    dropped_nonfinite: int = 0
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+
+@dataclass(frozen=True)
+class FleetDataset:
+    """A validated fleet of at least two demonstrators with one state and one action dimension."""
+
+    demonstrations: tuple[Demonstration, ...]
+    state_dim: int
+    action_dim: int
+
+    @classmethod
+    def from_arrays(
+        cls,
+        arrays: Mapping[str, tuple[np.ndarray, np.ndarray]],
+        min_demonstrators: int = 2,
+    ) -> FleetDataset:
+        """Validate `{demonstrator_id: (states, actions)}`; rows with NaN/inf are dropped and counted."""
+        if len(arrays) < min_demonstrators:
+            raise FleetError(
+                f"a fleet needs at least {min_demonstrators} demonstrators to compare, got {len(arrays)}"
+                f" ({', '.join(map(str, arrays)) or 'none'}): expertise is only identifiable between operators"
+            )
+        dims: tuple[int, int] | None = None
+        first = ""
+        demos = []
+        for demo_id, (states, actions) in arrays.items():
+            states = np.asarray(states, dtype=np.float32)
+            actions = np.asarray(actions, dtype=np.float32)
+            if states.ndim != 2 or actions.ndim != 2:
+                raise FleetError(
+                    f"demonstrator {demo_id!r}: states and actions must be 2-D (samples x dims), "
+                    f"got shapes {states.shape} and {actions.shape}"
+                )
+            if states.shape[0] != actions.shape[0]:
+                raise FleetError(
+                    f"demonstrator {demo_id!r}: {states.shape[0]} states but {actions.shape[0]} actions"
+                )
+            if states.shape[0] == 0:
+                raise FleetError(f"demonstrator {demo_id!r} has no samples: remove it or check its recording")
+            if dims is None:
+                dims, first = (states.shape[1], actions.shape[1]), demo_id
+            elif (states.shape[1], actions.shape[1]) != dims:
+                raise FleetError(
+                    f"demonstrator {demo_id!r} has state/action dims {states.shape[1]}/{actions.shape[1]}, "
+                    f"but {first!r} has {dims[0]}/{dims[1]}: all demonstrators must record the same robot"
+                )
+            finite = np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1)
+            if not finite.any():
+                raise FleetError(f"demonstrator {demo_id!r}: all {len(finite)} samples contain NaN or inf")
+            index = np.flatnonzero(finite)
+            demos.append(
+                Demonstration(
+                    demonstrator_id=str(demo_id),
+                    states=np.ascontiguousarray(states[index]),
+                    actions=np.ascontiguousarray(actions[index]),
+                    source_index=index,
+                    dropped_nonfinite=int(len(finite) - len(index)),
+                )
+            )
+        assert dims is not None
+        return cls(tuple(demos), dims[0], dims[1])
+
+    def __iter__(self) -> Iterator[Demonstration]:
+        return iter(self.demonstrations)
+
+    def __len__(self) -> int:
+        return len(self.demonstrations)
+
+    @property
+    def ids(self) -> list[str]:
+        return [d.demonstrator_id for d in self.demonstrations]
+
+    @property
+    def sizes(self) -> np.ndarray:
+        return np.array([len(d) for d in self.demonstrations], dtype=np.int64)
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.sizes.sum())
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        return {d.demonstrator_id: d.dropped_nonfinite for d in self.demonstrations}
+
+    def index_of(self, demonstrator_id: str) -> int:
+        try:
+            return self.ids.index(demonstrator_id)
+        except ValueError:
+            raise KeyError(f"unknown demonstrator {demonstrator_id!r}; the fleet has {self.ids}") from None
+
+    def features(self) -> tuple[np.ndarray, np.ndarray]:
+        """All samples as one (N, state_dim + action_dim) float32 matrix and demonstrator indices (N,)."""
+        x = np.concatenate([np.concatenate([d.states, d.actions], axis=1) for d in self.demonstrations])
+        z = np.repeat(np.arange(len(self), dtype=np.int64), self.sizes)
+        return x, z
+
+    def offsets(self) -> np.ndarray:
+        """Row offset of each demonstrator in `features()` (length m + 1)."""
+        return np.concatenate([[0], np.cumsum(self.sizes)])
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """Per-sample optimality labels of a simulated fleet, indexed like the raw input arrays."""
+
+    labels: Mapping[str, np.ndarray]
+    alphas: Mapping[str, float] = field(default_factory=dict)
+
+    def aligned(self, dataset: FleetDataset) -> list[np.ndarray]:
+        """Labels of the samples the dataset kept, in dataset order."""
+        return [np.asarray(self.labels[d.demonstrator_id], bool)[d.source_index] for d in dataset]
+
+    def realised_alphas(self, dataset: FleetDataset) -> np.ndarray:
+        """The fraction of optimal samples each demonstrator actually recorded."""
+        return np.array([lab.mean() for lab in self.aligned(dataset)])

@@ -1,0 +1,380 @@
+"""Stage 1 (Algorithm 1): EM over a surrogate demonstrator classifier, with random restarts,
+the expertise dispersion criterion and the optimality alignment criterion.
+
+M-step: train f through the transition layer T to predict which demonstrator produced (s, a).
+E-step (every `e_step_every` epochs): re-estimate each demonstrator's expertise from f.
+Three E-steps are offered:
+  hard      — the paper's: alpha_i = fraction of D_i with f > 0.5;
+  soft      — alpha_i = mean of f over D_i;
+  posterior — the Bayes-consistent one: f is calibrated to the prior a', so convert it to each
+              demonstrator's own prior, r = a_i o / (a_i o + 1 - a_i) with o = f/(1-f)·(1-a')/a',
+              and solve alpha_i = mean(r) for alpha_i (a fixed point; true alpha is one).
+Which is the default is decided by measurement (bench/stage1), not by taste.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, QueryCallback, decide, select_queries
+from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.transition import surrogate_loss
+
+E_STEPS = ("hard", "soft", "posterior")
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """Defaults are the paper's Table 13 unless a measurement in BENCHMARKS.md says otherwise."""
+
+    hidden: tuple[int, ...] = (256, 256)  # MLP widths of f
+    lr: float = 1e-4  # Adam learning rate
+    batch_size: int = 1000
+    epochs: int = 50  # M-step epochs per restart
+    e_step_every: int = 5  # epochs between E-steps
+    restarts: int = 5  # R random initialisations
+    alpha_init: tuple[float, float] = (0.1, 0.9)  # alpha ~ U(low, high) at each restart
+    alpha_prime: float = 0.5  # a' of Eq. 5: expected expertise where f is deployed
+    dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
+    e_step: str = "hard"  # hard | soft | posterior
+    n_queries: int = 5  # alignment queries asked of the expert
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.e_step not in E_STEPS:
+            raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
+        if self.restarts < 1 or self.epochs < 1 or self.e_step_every < 1 or self.batch_size < 1:
+            raise ValueError("restarts, epochs, e_step_every and batch_size must all be >= 1")
+        if not 0.0 < self.alpha_prime < 1.0:
+            raise ValueError(f"alpha_prime must lie in (0, 1), got {self.alpha_prime}")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device {self.device!r} requested but this machine has no CUDA device; use 'cpu'")
+
+    def fingerprint_fields(self) -> dict:
+        """What determines a restart's outcome (not how many restarts, where, or the queries)."""
+        d = asdict(self)
+        for k in ("restarts", "device", "n_queries"):
+            d.pop(k)
+        return d
+
+
+@dataclass(frozen=True)
+class Stage1Progress:
+    restart: int  # 0-based
+    restarts: int
+    epoch: int  # 1-based, within the restart
+    epochs: int
+    loss: float
+    alpha: np.ndarray
+    dispersion: float
+    eta_s: float
+
+
+@dataclass
+class RestartResult:
+    restart: int
+    seed: int
+    alpha_init: np.ndarray
+    alpha: np.ndarray
+    loss_curve: list[float]
+    alpha_trajectory: list[list[float]]
+    dispersion: float
+    accepted: bool
+    reason: str
+    seconds: float
+    state_dict: dict[str, torch.Tensor] = field(repr=False)
+
+    def summary(self) -> dict:
+        """Diagnostics as plain JSON-able values (no weights)."""
+        return {
+            "restart": self.restart,
+            "seed": self.seed,
+            "alpha_init": self.alpha_init.tolist(),
+            "alpha": self.alpha.tolist(),
+            "loss_curve": self.loss_curve,
+            "alpha_trajectory": self.alpha_trajectory,
+            "dispersion": self.dispersion,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "seconds": self.seconds,
+        }
+
+
+@dataclass
+class Stage1Result:
+    ids: list[str]
+    alpha: np.ndarray  # aligned with ids, after the alignment criterion
+    model: ScoringModel
+    scores: list[np.ndarray]  # f on each demonstrator's accepted samples
+    restarts: list[RestartResult]
+    selected: int
+    alignment: AlignmentOutcome
+    config: Stage1Config
+    timing: dict[str, float]
+    dropped: dict[str, int]
+
+    def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
+        """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
+        n = self.config.n_queries if n is None else n
+        return select_queries(dataset, self.scores, n, np.random.default_rng(self.config.seed))
+
+    def apply_alignment(self, outcome: AlignmentOutcome) -> None:
+        """Record the expert's verdict; on a majority inversion flip alpha, f and every score."""
+        if outcome.flipped:
+            self.model.flip()
+            self.alpha = 1.0 - self.alpha
+            self.scores = [1.0 - s for s in self.scores]
+        self.alignment = outcome
+
+    def expertise(self) -> dict[str, float]:
+        return dict(zip(self.ids, map(float, self.alpha)))
+
+    def metadata(self) -> dict:
+        """What a saved model needs beside its weights to be interpreted and trusted."""
+        return {
+            "demonstrators": self.ids,
+            "alpha": self.alpha.tolist(),
+            "alpha_prime": self.config.alpha_prime,
+            "e_step": self.config.e_step,
+            "selected_restart": self.selected,
+            "alignment": self.alignment.status,
+            "config": asdict(self.config),
+            "restarts": [r.summary() for r in self.restarts],
+            "timing": self.timing,
+            "dropped_nonfinite": self.dropped,
+        }
+
+
+def e_step(scores: list[np.ndarray], alpha: np.ndarray, mode: str, alpha_prime: float = 0.5) -> np.ndarray:
+    """New expertise estimates from f's scores on each demonstrator's samples."""
+    if mode == "hard":
+        return np.array([float((s > 0.5).mean()) for s in scores])
+    if mode == "soft":
+        return np.array([float(s.mean()) for s in scores])
+    new = np.empty(len(scores))
+    for i, s in enumerate(scores):
+        x = np.clip(s.astype(np.float64), 1e-6, 1 - 1e-6)
+        odds = x / (1 - x) * (1 - alpha_prime) / alpha_prime
+        a = float(np.clip(alpha[i], 1e-3, 1 - 1e-3))
+        for _ in range(500):
+            a_next = float(np.mean(a * odds / (a * odds + 1 - a)))
+            if abs(a_next - a) < 1e-9:
+                break
+            a = a_next
+        new[i] = a_next
+    return new
+
+
+def m_step_epoch(
+    model: ScoringModel,
+    opt: torch.optim.Optimizer,
+    x: torch.Tensor,
+    z: torch.Tensor,
+    alpha: torch.Tensor,
+    mu: torch.Tensor,
+    config: Stage1Config,
+    gen: torch.Generator,
+) -> float:
+    """One pass of minibatch descent on the surrogate risk (Eq. 6); returns its mean.
+
+    Samples stay where they are (host memory, or a memmap) and only one minibatch at a time
+    moves to the device, so the fleet's size is bounded by host memory, not the device's.
+    """
+    model.train()
+    perm = torch.randperm(len(x), generator=gen)
+    total = 0.0
+    for start in range(0, len(perm), config.batch_size):
+        idx = perm[start : start + config.batch_size]
+        loss = surrogate_loss(model(x[idx].to(config.device)), z[idx].to(config.device), alpha, mu, config.alpha_prime)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += loss.item() * len(idx)
+    model.eval()
+    return total / len(perm)
+
+
+def train_scoring_model(dataset: FleetDataset, alpha: np.ndarray, config: Stage1Config = Stage1Config()) -> ScoringModel:
+    """Algorithm 3: f from the surrogate risk with expertise known and fixed (no E-step)."""
+    x, z = dataset.features()
+    torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    model = _new_model(dataset, x, config)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+    mu = _priors(dataset, config)
+    for _ in range(config.epochs):
+        m_step_epoch(model, opt, torch.from_numpy(x), torch.from_numpy(z), alpha_t, mu, config, gen)
+    return model
+
+
+def _new_model(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
+    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden)
+    x64 = x.astype(np.float64)
+    model.set_normalisation(x64.mean(axis=0), x64.std(axis=0))
+    return model.to(config.device)
+
+
+def _priors(dataset: FleetDataset, config: Stage1Config) -> torch.Tensor:
+    """mu_i = |D_i| / |D|."""
+    return torch.as_tensor(dataset.sizes / dataset.num_samples, dtype=torch.float32, device=config.device)
+
+
+def fit_stage1(
+    dataset: FleetDataset,
+    config: Stage1Config = Stage1Config(),
+    query: QueryCallback | None = None,
+    progress: Callable[[Stage1Progress], None] | None = None,
+    cache_dir: str | Path | None = None,
+) -> Stage1Result:
+    """Run R restarts of Algorithm 1, keep the dispersed ones, pick one, align it with the expert.
+
+    `cache_dir`, when given, keeps every finished restart so a rerun with the same fleet and
+    settings loads it instead of training it again.
+    """
+    started = time.monotonic()
+    x, z = dataset.features()
+    mu = _priors(dataset, config)
+    cache = _RestartCache(cache_dir, _fingerprint(x, z, config)) if cache_dir is not None else None
+
+    results: list[RestartResult] = []
+    for r in range(config.restarts):
+        cached = cache.load(r) if cache else None
+        if cached is not None:
+            results.append(cached)
+            continue
+        def on_epoch(epoch: int, loss: float, alpha: np.ndarray, r: int = r) -> None:
+            if progress is not None:
+                done = r + epoch / config.epochs
+                eta = (time.monotonic() - started) / done * (config.restarts - done)
+                progress(Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta))
+
+        result = _run_restart(r, dataset, x, mu, config, on_epoch)
+        if cache:
+            cache.store(result)
+        results.append(result)
+    train_s = time.monotonic() - started
+
+    accepted = [res for res in results if res.accepted]
+    if not accepted:
+        variances = ", ".join(f"restart {res.restart}: {res.dispersion:.2e}" for res in results)
+        raise NotIdentifiableError(
+            f"all {len(results)} EM restarts collapsed to near-identical expertise (Var(alpha) <= "
+            f"{config.dispersion_eps:g}; {variances}). The fleet looks homogeneous: with every operator "
+            "equally skilled, expertise is not identifiable. Add demonstrators of visibly different skill, "
+            "or lower dispersion_eps if small differences are expected."
+        )
+    best = min(accepted, key=lambda res: res.loss_curve[-1])  # the best fit among the dispersed
+    model = _new_model(dataset, x, config)
+    model.load_state_dict(best.state_dict)
+    model.eval()
+    alpha = best.alpha.copy()
+    scores = _split(model.score(x), dataset)
+
+    result = Stage1Result(
+        dataset.ids, alpha, model, scores, results, best.restart, AlignmentOutcome("not_requested"),
+        config, {"train_s": train_s, "restart_s": [res.seconds for res in results]}, dataset.dropped,
+    )
+    if query is not None and config.n_queries > 0:
+        t_align = time.monotonic()
+        queries = result.alignment_queries(dataset, config.n_queries)
+        result.apply_alignment(decide(queries, query(queries)))
+        result.timing["alignment_s"] = time.monotonic() - t_align
+    result.timing["total_s"] = time.monotonic() - started
+    return result
+
+
+def _run_restart(
+    r: int,
+    dataset: FleetDataset,
+    x: np.ndarray,
+    mu: torch.Tensor,
+    config: Stage1Config,
+    on_epoch: Callable[[int, float, np.ndarray], None],
+) -> RestartResult:
+    """One run of Algorithm 1 from a random expertise initialisation."""
+    t0 = time.monotonic()
+    seed = config.seed * 1000 + r
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    x_t, z_t = torch.from_numpy(x), torch.from_numpy(np.repeat(np.arange(len(dataset)), dataset.sizes))
+    model = _new_model(dataset, x, config)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    alpha = rng.uniform(*config.alpha_init, size=len(dataset))
+    alpha_init = alpha.copy()
+    alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+    losses: list[float] = []
+    trajectory: list[list[float]] = [alpha.tolist()]
+    for epoch in range(1, config.epochs + 1):
+        losses.append(m_step_epoch(model, opt, x_t, z_t, alpha_t, mu, config, gen))
+        if epoch % config.e_step_every == 0:
+            alpha = e_step(_split(model.score(x), dataset), alpha, config.e_step, config.alpha_prime)
+            alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+            trajectory.append(alpha.tolist())
+        on_epoch(epoch, losses[-1], alpha.copy())
+    dispersion = float(np.var(alpha))
+    accepted = dispersion > config.dispersion_eps
+    relation = ">" if accepted else "<="
+    reason = f"{'' if accepted else 'collapsed: '}Var(alpha) = {dispersion:.3g} {relation} eps = {config.dispersion_eps:g}"
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    return RestartResult(
+        r, seed, alpha_init, alpha, losses, trajectory, dispersion, accepted, reason, time.monotonic() - t0, state
+    )
+
+
+def _split(scores: np.ndarray, dataset: FleetDataset) -> list[np.ndarray]:
+    offsets = dataset.offsets()
+    return [scores[offsets[i] : offsets[i + 1]] for i in range(len(dataset))]
+
+
+def _fingerprint(x: np.ndarray, z: np.ndarray, config: Stage1Config) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(x).tobytes())
+    h.update(np.ascontiguousarray(z).tobytes())
+    h.update(json.dumps(config.fingerprint_fields(), sort_keys=True).encode())
+    h.update(torch.__version__.encode())
+    return h.hexdigest()
+
+
+class _RestartCache:
+    """Finished restarts on disk, valid only for the exact fleet and settings that made them."""
+
+    def __init__(self, directory: str | Path, fingerprint: str):
+        self.dir = Path(directory)
+        self.fingerprint = fingerprint
+
+    def _paths(self, r: int) -> tuple[Path, Path]:
+        return self.dir / f"restart_{r}.safetensors", self.dir / f"restart_{r}.json"
+
+    def load(self, r: int) -> RestartResult | None:
+        weights, meta_path = self._paths(r)
+        if not (weights.is_file() and meta_path.is_file()):
+            return None
+        meta = json.loads(meta_path.read_text())
+        if meta.get("fingerprint") != self.fingerprint:
+            return None
+        s = meta["summary"]
+        return RestartResult(
+            s["restart"], s["seed"], np.array(s["alpha_init"]), np.array(s["alpha"]), s["loss_curve"],
+            s["alpha_trajectory"], s["dispersion"], s["accepted"], s["reason"], s["seconds"],
+            load_file(str(weights)),
+        )
+
+    def store(self, result: RestartResult) -> None:
+        weights, meta_path = self._paths(result.restart)
+        atomic_write(weights, lambda tmp: save_file(result.state_dict, tmp))
+        atomic_write_text(meta_path, json.dumps({"fingerprint": self.fingerprint, "summary": result.summary()}))

@@ -1,0 +1,11 @@
+# Expertise estimate of the whole fleet, the result of one scorer run.
+std_msgs/Header header                    # stamp = time the estimate was published
+string run_id                             # identifier of the scorer run
+DemonstratorExpertise[] demonstrators     # one entry per demonstrator
+string e_step                             # EM E-step used: hard | soft
+uint32 restarts_total                     # EM restarts run
+uint32 restarts_accepted                  # restarts that passed the acceptance checks
+uint32 selected_restart                   # index of the restart whose model was kept
+float64 dispersion                        # Var of alpha across demonstrators (unitless)
+string alignment                          # verified | flipped | timeout | not_requested
+string model_dir                          # directory where the selected model was saved

@@ -1,0 +1,27 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>hetero_il_msgs</name>
+  <version>0.1.0</version>
+  <description>
+    Messages and services of hetero_il_ros: the per-step recording schema written into bags,
+    ground-truth optimality labels, per-sample scores, the live ingest-to-scorer transport,
+    fleet expertise estimates, scorer and trainer progress, and the expert alignment queries.
+  </description>
+  <maintainer email="dev@hetero-il-ros.local">hetero_il_ros developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <buildtool_depend>ament_cmake</buildtool_depend>
+  <buildtool_depend>rosidl_default_generators</buildtool_depend>
+
+  <depend>std_msgs</depend>
+  <depend>builtin_interfaces</depend>
+
+  <exec_depend>rosidl_default_runtime</exec_depend>
+
+  <member_of_group>rosidl_interface_packages</member_of_group>
+
+  <export>
+    <build_type>ament_cmake</build_type>
+  </export>
+</package>

@@ -1,0 +1,124 @@
+"""Stage 1 on synthetic fleets whose optimal and suboptimal densities are known in closed form."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from hetero_il_ros.core.alignment import GroundTruthOracle, decide
+from hetero_il_ros.core.em import e_step, fit_stage1, train_scoring_model
+from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.synthetic import synthetic_fleet
+
+GENERAL = np.linspace(0.1, 0.9, 6)
+LOW = np.linspace(0.05, 0.15, 6)
+# Bounds measured on these exact fleets and seeds (see the issue notes), with margin.
+MAX_F_ERROR = 0.05
+MAX_GENERAL_ERROR = 0.02
+MAX_LOW_ERROR = 0.15
+
+
+def test_known_alpha_recovers_the_true_posterior(fast_config):
+    """Algorithm 3: with alpha given, f converges to P(optimal | s, a) under the prior a' = 0.5."""
+    ds, truth, policies = synthetic_fleet(GENERAL, samples=2000, separation=3.0, seed=3)
+    model = train_scoring_model(ds, GENERAL, fast_config)
+    x, _ = ds.features()
+    f = model.score(x)
+    posterior = policies.posterior(x[:, : ds.state_dim].astype(float), x[:, ds.state_dim :].astype(float))
+    assert np.abs(f - posterior).mean() < MAX_F_ERROR
+    # and it separates optimal from suboptimal samples as well as the true posterior does
+    labels = np.concatenate(truth.aligned(ds))
+    assert ((f > 0.5) == labels).mean() > ((posterior > 0.5) == labels).mean() - 0.02
+
+
+def test_em_recovers_general_expertise(fast_config):
+    ds, truth, _ = synthetic_fleet(GENERAL, samples=1000, separation=6.0, seed=1)
+    res = fit_stage1(ds, fast_config, query=GroundTruthOracle(ds, truth))
+    assert np.abs(res.alpha - GENERAL).mean() < MAX_GENERAL_ERROR
+    assert all(r.accepted for r in res.restarts)
+
+
+def test_em_recovers_low_expertise(fast_config):
+    ds, truth, _ = synthetic_fleet(LOW, samples=5000, separation=6.0, seed=1)
+    res = fit_stage1(ds, dataclasses.replace(fast_config, batch_size=1000, epochs=50), query=GroundTruthOracle(ds, truth))
+    assert np.abs(res.alpha - LOW).mean() < MAX_LOW_ERROR
+    assert np.all(np.diff(res.alpha) > 0), f"expertise order lost: {res.alpha}"
+
+
+def test_inverted_solution_is_flipped_by_the_oracle(fast_config):
+    ds, truth, _ = synthetic_fleet(GENERAL, samples=1000, separation=6.0, seed=1)
+    res = fit_stage1(ds, fast_config)  # no expert: orientation is whatever EM landed on
+    assert res.alignment.status == "not_requested"
+    oracle = GroundTruthOracle(ds, truth)
+    if np.abs(res.alpha - GENERAL).mean() < np.abs(1 - res.alpha - GENERAL).mean():
+        res.apply_alignment(dataclasses.replace(decide([], []), status="flipped"))  # invert it on purpose
+    inverted_alpha, inverted_scores = res.alpha.copy(), [s.copy() for s in res.scores]
+    queries = res.alignment_queries(ds, 5)
+    answers = oracle(queries)
+    assert sum(answers) <= 2, "an inverted solution should look wrong to the expert"
+    res.apply_alignment(decide(queries, answers))
+    assert res.alignment.status == "flipped"
+    np.testing.assert_allclose(res.alpha, 1 - inverted_alpha)
+    np.testing.assert_allclose(res.scores[0], 1 - inverted_scores[0], atol=1e-6)
+    np.testing.assert_allclose(res.model.score(ds.features()[0][:50]), res.scores[0][:50], atol=1e-6)
+    assert np.abs(res.alpha - GENERAL).mean() < MAX_GENERAL_ERROR
+    # a second look now finds it aligned
+    again = res.alignment_queries(ds, 5)
+    assert decide(again, oracle(again)).status == "verified"
+
+
+def test_homogeneous_fleet_is_refused_with_the_variances(fast_config):
+    ds, _, _ = synthetic_fleet([0.5] * 4, samples=500, separation=6.0, seed=2)
+    with pytest.raises(NotIdentifiableError, match=r"homogeneous.*not identifiable") as err:
+        fit_stage1(ds, dataclasses.replace(fast_config, epochs=10))
+    assert "restart 0:" in str(err.value) and "restart 1:" in str(err.value)
+
+
+def test_same_seed_same_result(fast_config):
+    ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
+    cfg = dataclasses.replace(fast_config, epochs=10)
+    a, b = fit_stage1(ds, cfg), fit_stage1(ds, cfg)
+    np.testing.assert_array_equal(a.alpha, b.alpha)
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+    c = fit_stage1(ds, dataclasses.replace(cfg, seed=1))
+    assert not np.array_equal(a.restarts[0].alpha_init, c.restarts[0].alpha_init)
+
+
+def test_cached_restarts_are_reused_not_retrained(fast_config, tmp_path):
+    ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
+    cfg = dataclasses.replace(fast_config, epochs=10)
+    events = []
+    first = fit_stage1(ds, cfg, progress=events.append, cache_dir=tmp_path)
+    assert len(events) == cfg.restarts * cfg.epochs and events[-1].eta_s == pytest.approx(0, abs=1e-6)
+    events.clear()
+    second = fit_stage1(ds, cfg, progress=events.append, cache_dir=tmp_path)
+    assert events == []
+    np.testing.assert_array_equal(first.alpha, second.alpha)
+    # other settings do not pick up those restarts
+    third = fit_stage1(ds, dataclasses.replace(cfg, lr=5e-4), progress=events.append, cache_dir=tmp_path)
+    assert len(events) == cfg.restarts * cfg.epochs and not np.array_equal(third.alpha, first.alpha)
+
+
+def test_e_steps_on_crafted_scores():
+    scores = [np.array([0.9, 0.8, 0.2, 0.1]), np.array([0.6, 0.4, 0.4, 0.4])]
+    np.testing.assert_allclose(e_step(scores, np.array([0.5, 0.5]), "hard"), [0.5, 0.25])
+    np.testing.assert_allclose(e_step(scores, np.array([0.5, 0.5]), "soft"), [0.5, 0.45])
+    # posterior: scores already are posteriors under prior 0.5, so alpha = 0.5 is a fixed point of
+    # the first demonstrator's symmetric scores
+    np.testing.assert_allclose(e_step(scores[:1], np.array([0.3]), "posterior"), [0.5], atol=1e-6)
+
+
+def test_saved_model_scores_identically(fast_config, tmp_path):
+    ds, _, _ = synthetic_fleet(GENERAL[:3], samples=300, separation=6.0, seed=5)
+    res = fit_stage1(ds, dataclasses.replace(fast_config, epochs=5, restarts=1))
+    res.model.save(tmp_path / "m", res.metadata())
+    loaded, meta = ScoringModel.load(tmp_path / "m")
+    x, _ = ds.features()
+    np.testing.assert_array_equal(loaded.score(x), res.model.score(x))
+    assert meta["alpha"] == res.alpha.tolist() and meta["demonstrators"] == ds.ids
+    with pytest.raises(FileNotFoundError, match="model.json is missing"):
+        ScoringModel.load(tmp_path / "nowhere")
+
