@@ -11,8 +11,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
 
 
@@ -35,8 +33,14 @@ def _stage1_config(args: argparse.Namespace):
     from hetero_il_ros.core.em import Stage1Config
 
     return Stage1Config(
-        e_step=args.e_step, restarts=args.restarts, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
-        n_queries=args.queries, seed=args.seed, device=args.device,
+        e_step=args.e_step,
+        restarts=args.restarts,
+        epochs=args.epochs,
+        lr=args.lr,
+        batch_size=args.batch_size,
+        n_queries=args.queries,
+        seed=args.seed,
+        device=args.device,
     )
 
 
@@ -58,6 +62,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     """Stage 1 on a fleet: expertise per demonstrator, scores per sample, the model."""
     import torch
 
+    from hetero_il_ros.bag_io.reader import BagReadError
     from hetero_il_ros.core.alignment import GroundTruthOracle
     from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
     from hetero_il_ros.core.em import fit_stage1
@@ -68,30 +73,40 @@ def cmd_score(args: argparse.Namespace) -> int:
     try:
         config = _stage1_config(args)
         dataset, truth = _load_fleet(args)
-    except (FleetError, FileNotFoundError, ValueError) as err:
+    except (FleetError, FileNotFoundError, ValueError, BagReadError) as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_USAGE
-    print(f"fleet: {len(dataset)} demonstrators, {dataset.num_samples} samples, "
-          f"state dim {dataset.state_dim}, action dim {dataset.action_dim}", file=sys.stderr)
+    print(
+        f"fleet: {len(dataset)} demonstrators, {dataset.num_samples} samples, "
+        f"state dim {dataset.state_dim}, action dim {dataset.action_dim}",
+        file=sys.stderr,
+    )
     for demo_id, n in dataset.dropped.items():
         if n:
             print(f"warning: demonstrator {demo_id!r}: dropped {n} samples with NaN/inf", file=sys.stderr)
     oracle = GroundTruthOracle(dataset, truth) if (truth is not None and args.oracle) else None
     try:
-        result = fit_stage1(dataset, config, query=oracle, progress=_progress_bar(config),
-                            cache_dir=Path(args.out) / "restarts" if args.out else None)
+        result = fit_stage1(
+            dataset,
+            config,
+            query=oracle,
+            progress=_progress_bar(config),
+            cache_dir=Path(args.out) / "restarts" if args.out else None,
+        )
     except NotIdentifiableError as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_UNSCORABLE
     true_alpha = truth.realised_alphas(dataset) if truth is not None else None
     print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha))
     accepted = sum(r.accepted for r in result.restarts)
-    print(f"restarts accepted {accepted}/{len(result.restarts)}, selected {result.selected}, "
-          f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s")
+    print(
+        f"restarts accepted {accepted}/{len(result.restarts)}, selected {result.selected}, "
+        f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
+    )
     if args.out:
         out = Path(args.out)
         result.model.save(out / "model", result.metadata())
-        arrays = {f"scores/{i}": s for i, s in zip(result.ids, result.scores)}
+        arrays = {f"scores/{i}": s for i, s in zip(result.ids, result.scores, strict=False)}
         atomic_savez(out / "scores.npz", arrays)
         atomic_write_text(out / "expertise.json", json.dumps(result.expertise(), indent=2))
         print(f"wrote {out}/model, scores.npz, expertise.json", file=sys.stderr)
@@ -99,13 +114,29 @@ def cmd_score(args: argparse.Namespace) -> int:
 
 
 def _load_fleet(args: argparse.Namespace):
+    """The fleet and, when it has one and --oracle asks for it, its ground truth."""
+    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+    from hetero_il_ros.bag_io.reader import BagReadError
+    from hetero_il_ros.core.fleet_sim import table6_alphas
     from hetero_il_ros.core.synthetic import synthetic_fleet
 
     if args.synthetic:
-        alphas = {"general": np.linspace(0.1, 0.9, 6), "low": np.linspace(0.05, 0.15, 6)}[args.synthetic]
+        alphas = table6_alphas(6, args.synthetic)
         dataset, truth, _ = synthetic_fleet(alphas, samples=args.samples, separation=6.0, seed=args.seed)
         return dataset, truth
-    raise ValueError("give --synthetic general|low (bag fleets: see --fleet)")
+    dataset, recordings, failures = load_fleet(args.fleet)
+    for demo_id, reason in failures.items():
+        print(f"warning: demonstrator {demo_id!r} skipped: {reason}", file=sys.stderr)
+    for rec in recordings.values():
+        for problem in rec.problems:
+            print(f"warning: {rec.path}: {problem}", file=sys.stderr)
+    truth = None
+    if args.oracle:
+        try:
+            truth = load_ground_truth(args.fleet, recordings)
+        except BagReadError:
+            truth = None  # a real fleet: no labels, no oracle
+    return dataset, truth
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -114,23 +145,36 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hetero-il", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="hetero-il", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("score", help="Stage 1: estimate expertise and score every sample",
-                       description=cmd_score.__doc__)
+    p = sub.add_parser(
+        "score", help="Stage 1: estimate expertise and score every sample", description=cmd_score.__doc__
+    )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--synthetic", choices=("general", "low"),
-                     help="a synthetic 6-demonstrator fleet with known expertise (Table 6 levels)")
+    src.add_argument("--fleet", help="folder with one bag per demonstrator, or a fleet.yaml manifest")
+    src.add_argument(
+        "--synthetic",
+        choices=("general", "low"),
+        help="a synthetic 6-demonstrator fleet with known expertise (Table 6 levels)",
+    )
     p.add_argument("--samples", type=int, default=2000, help="samples per synthetic demonstrator")
-    p.add_argument("--oracle", action=argparse.BooleanOptionalAction, default=True,
-                   help="answer the alignment queries from ground truth when the fleet has it")
+    p.add_argument(
+        "--oracle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="answer the alignment queries from ground truth when the fleet has it",
+    )
     p.add_argument("--out", help="folder for the model, scores and expertise (written atomically)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     _add_stage1_args(p)
     p.set_defaults(func=cmd_score)
-    p = sub.add_parser("demo", help="run Stage 1 on the embedded default fleet and print the expertise table",
-                       description=cmd_demo.__doc__)
+    p = sub.add_parser(
+        "demo",
+        help="run Stage 1 on the embedded default fleet and print the expertise table",
+        description=cmd_demo.__doc__,
+    )
     p.set_defaults(func=cmd_demo)
     return parser
 

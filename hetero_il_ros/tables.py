@@ -22,6 +22,6 @@ def expertise_table(
             row += f" {truth[i]:>10.4f} {abs(alpha[i] - truth[i]):>8.4f}"
         rows.append(row)
     if truth is not None:
-        err = sum(abs(a - t) for a, t in zip(alpha, truth)) / len(ids)
+        err = sum(abs(a - t) for a, t in zip(alpha, truth, strict=False)) / len(ids)
         rows.append(f"{'mean abs error':<35} {err:>20.4f}")
     return "\n".join(rows)

@@ -17,7 +17,8 @@ LOW = np.linspace(0.05, 0.15, 6)
 # Bounds measured on these exact fleets and seeds (see the issue notes), with margin.
 MAX_F_ERROR = 0.05
 MAX_GENERAL_ERROR = 0.02
-MAX_LOW_ERROR = 0.15
+MAX_LOW_ERROR_HARD = 0.2  # the paper's E-step is biased upwards here (the paper: 0.03-0.13)
+MAX_LOW_ERROR_HYBRID = 0.1
 
 
 def test_known_alpha_recovers_the_true_posterior(fast_config):
@@ -40,10 +41,14 @@ def test_em_recovers_general_expertise(fast_config):
     assert all(r.accepted for r in res.restarts)
 
 
-def test_em_recovers_low_expertise(fast_config):
+@pytest.mark.parametrize(("e_step", "bound"), [("hard", MAX_LOW_ERROR_HARD), ("hybrid", MAX_LOW_ERROR_HYBRID)])
+def test_em_recovers_low_expertise(fast_config, e_step, bound):
     ds, truth, _ = synthetic_fleet(LOW, samples=5000, separation=6.0, seed=1)
-    res = fit_stage1(ds, dataclasses.replace(fast_config, batch_size=1000, epochs=50), query=GroundTruthOracle(ds, truth))
-    assert np.abs(res.alpha - LOW).mean() < MAX_LOW_ERROR
+    # this fleet sits at the detection limit of the held-out test (t of 0-2 measured), which is
+    # not what this test is about: it checks the estimates once a restart is taken
+    cfg = dataclasses.replace(fast_config, batch_size=1000, epochs=50, e_step=e_step, min_heldout_t=0.0)
+    res = fit_stage1(ds, cfg, query=GroundTruthOracle(ds, truth))
+    assert np.abs(res.alpha - LOW).mean() < bound
     assert np.all(np.diff(res.alpha) > 0), f"expertise order lost: {res.alpha}"
 
 
@@ -70,15 +75,18 @@ def test_inverted_solution_is_flipped_by_the_oracle(fast_config):
 
 
 def test_homogeneous_fleet_is_refused_with_the_variances(fast_config):
-    ds, _, _ = synthetic_fleet([0.5] * 4, samples=500, separation=6.0, seed=2)
+    # the paper's dispersion test alone accepts these restarts (spread left over from the random
+    # init); the held-out test refuses them
+    ds, _, _ = synthetic_fleet([0.5] * 4, samples=1000, separation=6.0, seed=2)
     with pytest.raises(NotIdentifiableError, match=r"homogeneous.*not identifiable") as err:
-        fit_stage1(ds, dataclasses.replace(fast_config, epochs=10))
+        fit_stage1(ds, fast_config)
     assert "restart 0:" in str(err.value) and "restart 1:" in str(err.value)
+    assert "held-out gain" in str(err.value)
 
 
 def test_same_seed_same_result(fast_config):
     ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
-    cfg = dataclasses.replace(fast_config, epochs=10)
+    cfg = dataclasses.replace(fast_config, epochs=10, holdout=0.0)  # too small a fleet for the held-out test
     a, b = fit_stage1(ds, cfg), fit_stage1(ds, cfg)
     np.testing.assert_array_equal(a.alpha, b.alpha)
     for k, v in a.model.state_dict().items():
@@ -89,7 +97,7 @@ def test_same_seed_same_result(fast_config):
 
 def test_cached_restarts_are_reused_not_retrained(fast_config, tmp_path):
     ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
-    cfg = dataclasses.replace(fast_config, epochs=10)
+    cfg = dataclasses.replace(fast_config, epochs=10, holdout=0.0)
     events = []
     first = fit_stage1(ds, cfg, progress=events.append, cache_dir=tmp_path)
     assert len(events) == cfg.restarts * cfg.epochs and events[-1].eta_s == pytest.approx(0, abs=1e-6)
@@ -113,7 +121,7 @@ def test_e_steps_on_crafted_scores():
 
 def test_saved_model_scores_identically(fast_config, tmp_path):
     ds, _, _ = synthetic_fleet(GENERAL[:3], samples=300, separation=6.0, seed=5)
-    res = fit_stage1(ds, dataclasses.replace(fast_config, epochs=5, restarts=1))
+    res = fit_stage1(ds, dataclasses.replace(fast_config, epochs=5, restarts=1, holdout=0.0))
     res.model.save(tmp_path / "m", res.metadata())
     loaded, meta = ScoringModel.load(tmp_path / "m")
     x, _ = ds.features()
@@ -121,4 +129,3 @@ def test_saved_model_scores_identically(fast_config, tmp_path):
     assert meta["alpha"] == res.alpha.tolist() and meta["demonstrators"] == ds.ids
     with pytest.raises(FileNotFoundError, match="model.json is missing"):
         ScoringModel.load(tmp_path / "nowhere")
-

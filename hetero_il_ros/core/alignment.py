@@ -94,7 +94,7 @@ class GroundTruthOracle:
     """Answers alignment queries from a simulated fleet's labels, as a careful expert would."""
 
     def __init__(self, dataset: FleetDataset, truth: GroundTruth):
-        self._labels = dict(zip(dataset.ids, truth.aligned(dataset)))
+        self._labels = dict(zip(dataset.ids, truth.aligned(dataset), strict=False))
 
     def __call__(self, queries: Sequence[AlignmentQuery]) -> list[bool]:
         return [bool(self._labels[q.demonstrator_id][q.index]) == q.predicted_optimal for q in queries]

@@ -60,9 +60,7 @@ class FleetDataset:
                     f"got shapes {states.shape} and {actions.shape}"
                 )
             if states.shape[0] != actions.shape[0]:
-                raise FleetError(
-                    f"demonstrator {demo_id!r}: {states.shape[0]} states but {actions.shape[0]} actions"
-                )
+                raise FleetError(f"demonstrator {demo_id!r}: {states.shape[0]} states but {actions.shape[0]} actions")
             if states.shape[0] == 0:
                 raise FleetError(f"demonstrator {demo_id!r} has no samples: remove it or check its recording")
             if dims is None:

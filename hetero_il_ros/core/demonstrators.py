@@ -147,7 +147,10 @@ def train_demonstrator(
                 policy.save(out_dir / f"step_{self.num_timesteps:07d}.safetensors")
                 log.append(meta)
                 atomic_write_text(out_dir / "log.json", json.dumps(log, indent=2))
-                print(f"[{env_id}] step {self.num_timesteps}: return {returns.mean():.1f} ± {returns.std():.1f}", flush=True)
+                print(
+                    f"[{env_id}] step {self.num_timesteps}: return {returns.mean():.1f} ± {returns.std():.1f}",
+                    flush=True,
+                )
             return True
 
     model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0)

@@ -8,7 +8,15 @@ Three E-steps are offered:
   soft      — alpha_i = mean of f over D_i;
   posterior — the Bayes-consistent one: f is calibrated to the prior a', so convert it to each
               demonstrator's own prior, r = a_i o / (a_i o + 1 - a_i) with o = f/(1-f)·(1-a')/a',
-              and solve alpha_i = mean(r) for alpha_i (a fixed point; true alpha is one).
+              and solve alpha_i = mean(r) for alpha_i (a fixed point; true alpha is one);
+  hybrid    — hard until the last `posterior_steps` E-steps, then posterior: hard finds the basin
+              (posterior alone drifts outwards from a random start), posterior removes hard's bias.
+
+Beyond the paper's dispersion criterion, each restart must show on held-out samples that f
+predicts the demonstrator better than the priors mu do (a t-test on the per-sample log-likelihood
+gain). A homogeneous fleet fails it however the random init spreads alpha: the paper's variance
+test alone accepts spurious dispersion left over from the initialisation. Restarts are ranked by
+that held-out gain, not by training loss.
 Which is the default is decided by measurement (bench/stage1), not by taste.
 """
 
@@ -30,9 +38,9 @@ from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.scoring_model import ScoringModel
-from hetero_il_ros.core.transition import surrogate_loss
+from hetero_il_ros.core.transition import log_transition, surrogate_loss
 
-E_STEPS = ("hard", "soft", "posterior")
+E_STEPS = ("hard", "soft", "posterior", "hybrid")
 
 
 @dataclass(frozen=True)
@@ -48,7 +56,10 @@ class Stage1Config:
     alpha_init: tuple[float, float] = (0.1, 0.9)  # alpha ~ U(low, high) at each restart
     alpha_prime: float = 0.5  # a' of Eq. 5: expected expertise where f is deployed
     dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
-    e_step: str = "hard"  # hard | soft | posterior
+    e_step: str = "hard"  # hard | soft | posterior | hybrid (hard, then posterior for the last E-steps)
+    posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule
+    holdout: float = 0.1  # fraction of each demonstrator held out to test that f predicts anything
+    min_heldout_t: float = 2.0  # a restart must beat the priors on held-out data by this many std errors
     n_queries: int = 5  # alignment queries asked of the expert
     seed: int = 0
     device: str = "cpu"
@@ -58,6 +69,8 @@ class Stage1Config:
             raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
         if self.restarts < 1 or self.epochs < 1 or self.e_step_every < 1 or self.batch_size < 1:
             raise ValueError("restarts, epochs, e_step_every and batch_size must all be >= 1")
+        if not 0.0 <= self.holdout < 0.5:
+            raise ValueError(f"holdout must lie in [0, 0.5), got {self.holdout}")
         if not 0.0 < self.alpha_prime < 1.0:
             raise ValueError(f"alpha_prime must lie in (0, 1), got {self.alpha_prime}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -95,6 +108,8 @@ class RestartResult:
     accepted: bool
     reason: str
     seconds: float
+    heldout_gain: float  # nats per held-out sample gained over predicting by the priors (nan: no holdout)
+    heldout_t: float  # that gain in standard errors
     state_dict: dict[str, torch.Tensor] = field(repr=False)
 
     def summary(self) -> dict:
@@ -110,6 +125,8 @@ class RestartResult:
             "accepted": self.accepted,
             "reason": self.reason,
             "seconds": self.seconds,
+            "heldout_gain": self.heldout_gain,
+            "heldout_t": self.heldout_t,
         }
 
 
@@ -140,7 +157,7 @@ class Stage1Result:
         self.alignment = outcome
 
     def expertise(self) -> dict[str, float]:
-        return dict(zip(self.ids, map(float, self.alpha)))
+        return dict(zip(self.ids, map(float, self.alpha), strict=False))
 
     def metadata(self) -> dict:
         """What a saved model needs beside its weights to be interpreted and trusted."""
@@ -207,7 +224,9 @@ def m_step_epoch(
     return total / len(perm)
 
 
-def train_scoring_model(dataset: FleetDataset, alpha: np.ndarray, config: Stage1Config = Stage1Config()) -> ScoringModel:
+def train_scoring_model(
+    dataset: FleetDataset, alpha: np.ndarray, config: Stage1Config = Stage1Config()
+) -> ScoringModel:
     """Algorithm 3: f from the surrogate risk with expertise known and fixed (no E-step)."""
     x, z = dataset.features()
     torch.manual_seed(config.seed)
@@ -248,6 +267,7 @@ def fit_stage1(
     started = time.monotonic()
     x, z = dataset.features()
     mu = _priors(dataset, config)
+    heldout = _holdout_mask(dataset, config)
     cache = _RestartCache(cache_dir, _fingerprint(x, z, config)) if cache_dir is not None else None
 
     results: list[RestartResult] = []
@@ -256,13 +276,16 @@ def fit_stage1(
         if cached is not None:
             results.append(cached)
             continue
+
         def on_epoch(epoch: int, loss: float, alpha: np.ndarray, r: int = r) -> None:
             if progress is not None:
                 done = r + epoch / config.epochs
                 eta = (time.monotonic() - started) / done * (config.restarts - done)
-                progress(Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta))
+                progress(
+                    Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta)
+                )
 
-        result = _run_restart(r, dataset, x, mu, config, on_epoch)
+        result = _run_restart(r, dataset, x, heldout, mu, config, on_epoch)
         if cache:
             cache.store(result)
         results.append(result)
@@ -270,14 +293,15 @@ def fit_stage1(
 
     accepted = [res for res in results if res.accepted]
     if not accepted:
-        variances = ", ".join(f"restart {res.restart}: {res.dispersion:.2e}" for res in results)
+        details = "; ".join(f"restart {res.restart}: {res.reason}" for res in results)
         raise NotIdentifiableError(
-            f"all {len(results)} EM restarts collapsed to near-identical expertise (Var(alpha) <= "
-            f"{config.dispersion_eps:g}; {variances}). The fleet looks homogeneous: with every operator "
-            "equally skilled, expertise is not identifiable. Add demonstrators of visibly different skill, "
-            "or lower dispersion_eps if small differences are expected."
+            f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
+            f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
+            "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
+            "dispersion_eps / min_heldout_t if small differences are expected."
         )
-    best = min(accepted, key=lambda res: res.loss_curve[-1])  # the best fit among the dispersed
+    # the best fit among the accepted: on held-out data when there is some, else on the training data
+    best = max(accepted, key=lambda res: -res.loss_curve[-1] if np.isnan(res.heldout_gain) else res.heldout_gain)
     model = _new_model(dataset, x, config)
     model.load_state_dict(best.state_dict)
     model.eval()
@@ -285,8 +309,16 @@ def fit_stage1(
     scores = _split(model.score(x), dataset)
 
     result = Stage1Result(
-        dataset.ids, alpha, model, scores, results, best.restart, AlignmentOutcome("not_requested"),
-        config, {"train_s": train_s, "restart_s": [res.seconds for res in results]}, dataset.dropped,
+        dataset.ids,
+        alpha,
+        model,
+        scores,
+        results,
+        best.restart,
+        AlignmentOutcome("not_requested"),
+        config,
+        {"train_s": train_s, "restart_s": [res.seconds for res in results]},
+        dataset.dropped,
     )
     if query is not None and config.n_queries > 0:
         t_align = time.monotonic()
@@ -301,6 +333,7 @@ def _run_restart(
     r: int,
     dataset: FleetDataset,
     x: np.ndarray,
+    heldout: np.ndarray,
     mu: torch.Tensor,
     config: Stage1Config,
     on_epoch: Callable[[int, float, np.ndarray], None],
@@ -311,7 +344,8 @@ def _run_restart(
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    x_t, z_t = torch.from_numpy(x), torch.from_numpy(np.repeat(np.arange(len(dataset)), dataset.sizes))
+    z = np.repeat(np.arange(len(dataset)), dataset.sizes)
+    x_t, z_t = torch.from_numpy(x[~heldout]), torch.from_numpy(z[~heldout])
     model = _new_model(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     alpha = rng.uniform(*config.alpha_init, size=len(dataset))
@@ -319,21 +353,76 @@ def _run_restart(
     alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
     losses: list[float] = []
     trajectory: list[list[float]] = [alpha.tolist()]
+    n_e_steps = config.epochs // config.e_step_every
     for epoch in range(1, config.epochs + 1):
         losses.append(m_step_epoch(model, opt, x_t, z_t, alpha_t, mu, config, gen))
         if epoch % config.e_step_every == 0:
-            alpha = e_step(_split(model.score(x), dataset), alpha, config.e_step, config.alpha_prime)
+            mode = config.e_step
+            if mode == "hybrid":
+                mode = "posterior" if epoch // config.e_step_every > n_e_steps - config.posterior_steps else "hard"
+            alpha = e_step(_split(model.score(x), dataset), alpha, mode, config.alpha_prime)
             alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
             trajectory.append(alpha.tolist())
         on_epoch(epoch, losses[-1], alpha.copy())
+    gain, t_stat = _heldout_gain(model, x[heldout], z[heldout], alpha_t, mu, config)
     dispersion = float(np.var(alpha))
-    accepted = dispersion > config.dispersion_eps
-    relation = ">" if accepted else "<="
-    reason = f"{'' if accepted else 'collapsed: '}Var(alpha) = {dispersion:.3g} {relation} eps = {config.dispersion_eps:g}"
+    checks = [
+        (dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"),
+    ]
+    if heldout.any():
+        checks.append(
+            (
+                t_stat > config.min_heldout_t,
+                f"held-out gain {gain:.2e} nats/sample, t = {t_stat:.1f} vs {config.min_heldout_t:g}",
+            )
+        )
+    accepted = all(ok for ok, _ in checks)
+    reason = "; ".join(("ok: " if ok else "FAILED: ") + text for ok, text in checks)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     return RestartResult(
-        r, seed, alpha_init, alpha, losses, trajectory, dispersion, accepted, reason, time.monotonic() - t0, state
+        r,
+        seed,
+        alpha_init,
+        alpha,
+        losses,
+        trajectory,
+        dispersion,
+        accepted,
+        reason,
+        time.monotonic() - t0,
+        gain,
+        t_stat,
+        state,
     )
+
+
+@torch.no_grad()
+def _heldout_gain(
+    model: ScoringModel, x: np.ndarray, z: np.ndarray, alpha: torch.Tensor, mu: torch.Tensor, config: Stage1Config
+) -> tuple[float, float]:
+    """Mean log-likelihood gain of T(f) over the priors on held-out samples, and its t statistic."""
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    gains = []
+    for start in range(0, len(x), 65_536):
+        xb = torch.as_tensor(x[start : start + 65_536], device=config.device)
+        zb = torch.as_tensor(z[start : start + 65_536], device=config.device)
+        logp = log_transition(model(xb), alpha, mu, config.alpha_prime).gather(1, zb.unsqueeze(1)).squeeze(1)
+        gains.append((logp - torch.log(mu[zb])).cpu().numpy())
+    g = np.concatenate(gains).astype(np.float64)
+    return float(g.mean()), float(g.mean() / (g.std(ddof=1) / np.sqrt(len(g)) + 1e-12))
+
+
+def _holdout_mask(dataset: FleetDataset, config: Stage1Config) -> np.ndarray:
+    """The same held-out rows for every restart: a seeded fraction of each demonstrator."""
+    rng = np.random.default_rng(config.seed + 7919)
+    mask = np.zeros(dataset.num_samples, bool)
+    if config.holdout <= 0:
+        return mask
+    for start, n in zip(dataset.offsets()[:-1], dataset.sizes, strict=True):
+        k = min(n - 1, max(1, int(config.holdout * n)))
+        mask[start + rng.choice(n, size=k, replace=False)] = True
+    return mask
 
 
 def _split(scores: np.ndarray, dataset: FleetDataset) -> list[np.ndarray]:
@@ -368,11 +457,8 @@ class _RestartCache:
         if meta.get("fingerprint") != self.fingerprint:
             return None
         s = meta["summary"]
-        return RestartResult(
-            s["restart"], s["seed"], np.array(s["alpha_init"]), np.array(s["alpha"]), s["loss_curve"],
-            s["alpha_trajectory"], s["dispersion"], s["accepted"], s["reason"], s["seconds"],
-            load_file(str(weights)),
-        )
+        arrays = {"alpha_init": np.array(s["alpha_init"]), "alpha": np.array(s["alpha"])}
+        return RestartResult(**{**s, **arrays}, state_dict=load_file(str(weights)))
 
     def store(self, result: RestartResult) -> None:
         weights, meta_path = self._paths(result.restart)

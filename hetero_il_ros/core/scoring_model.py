@@ -6,6 +6,7 @@ model scores raw (s, a) exactly as it did in training. Saved as safetensors + JS
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,7 +27,7 @@ class ScoringModel(nn.Module):
         self.state_dim, self.action_dim, self.hidden = state_dim, action_dim, tuple(hidden)
         dims = [state_dim + action_dim, *self.hidden]
         layers: list[nn.Module] = []
-        for d_in, d_out in zip(dims[:-1], dims[1:]):
+        for d_in, d_out in itertools.pairwise(dims):
             layers += [nn.Linear(d_in, d_out), nn.ReLU()]
         layers.append(nn.Linear(dims[-1], 1))
         self.net = nn.Sequential(*layers)
@@ -87,4 +88,3 @@ class ScoringModel(nn.Module):
         model = cls(meta["state_dim"], meta["action_dim"], meta["hidden"])
         model.load_state_dict(load_file(str(weights_path)))
         return model.to(device).eval(), meta
-

@@ -50,7 +50,7 @@ def synthetic_fleet(
     arrays, labels = {}, {}
     for i, alpha in enumerate(alphas):
         optimal = np.zeros(samples, bool)
-        optimal[: int(round(alpha * samples))] = True
+        optimal[: round(alpha * samples)] = True
         rng.shuffle(optimal)
         states = rng.normal(size=(samples, state_dim))
         mean_action = np.where(optimal[:, None], states @ gain_opt.T, states @ gain_sub.T + offset_sub)

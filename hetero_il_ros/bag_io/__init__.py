@@ -1,0 +1,1 @@
+"""Reading and writing demonstration recordings (rosbag2: MCAP or sqlite3). No rclpy import."""

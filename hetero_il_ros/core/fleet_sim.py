@@ -1,0 +1,160 @@
+"""Simulated fleets of demonstrators in MuJoCo, built as the paper's Sec. 4.1 builds them.
+
+Each demonstrator i contributes exactly round(alpha_i · n) (state, action) pairs from rollouts of
+π* and the rest from rollouts of its suboptimal policy, whole episodes at a time (the last one cut
+to the count), then its episodes are shuffled together. Pairs come from *separate* rollouts, not
+from switching policy inside one rollout, because that is what the method assumes (Eq. 3: the
+optimal component has π*'s own state distribution, shared by every demonstrator); switching per
+step would give each demonstrator its own state distribution. `mode="per_step"` offers the
+switching variant for robustness studies.
+
+Real operators are not all bad in the same way, so each demonstrator may have its own suboptimal
+policy: an early checkpoint, or π* with a persistent action bias or a reaction lag.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+class Policy(Protocol):
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray: ...
+
+
+@dataclass
+class BiasedPolicy:
+    """π with a constant offset on every action (a miscalibrated operator), clipped to the limits."""
+
+    base: Policy
+    bias: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        return np.clip(self.base.act(obs, rng) + self.bias, self.low, self.high)
+
+
+class LaggedPolicy:
+    """π acting on the observation from `lag` steps ago (a slow operator); reset every episode."""
+
+    def __init__(self, base: Policy, lag: int):
+        self.base, self.lag = base, lag
+        self._history: deque[np.ndarray] = deque(maxlen=lag + 1)
+
+    def reset(self) -> None:
+        self._history.clear()
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        self._history.append(np.asarray(obs))
+        return self.base.act(self._history[0], rng)
+
+
+@dataclass
+class Trajectories:
+    """Samples of one demonstrator in recording order, with ground truth kept beside them."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    episodes: np.ndarray
+    steps: np.ndarray
+    optimal: np.ndarray  # ground truth: produced by π*
+    returns: list[float]  # true return of every complete episode collected
+
+
+def rollouts(env, policy: Policy, n: int, rng: np.random.Generator, stochastic: bool, seed: int) -> list[dict]:
+    """Whole episodes of `policy` until n steps are collected (the last one cut to fit)."""
+    episodes, total, k = [], 0, 0
+    while total < n:
+        if hasattr(policy, "reset"):
+            policy.reset()
+        obs, _ = env.reset(seed=seed + k)
+        states, actions, ret, done = [], [], 0.0, False
+        while not done and total + len(states) < n:
+            action = policy.act(obs, rng if stochastic else None)
+            states.append(obs)
+            actions.append(action)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            ret += float(reward)
+            done = terminated or truncated
+        episodes.append({"states": np.array(states), "actions": np.array(actions), "return": ret, "complete": done})
+        total += len(states)
+        k += 1
+    return episodes
+
+
+def mixture_demonstrator(
+    env,
+    optimal: Policy,
+    suboptimal: Policy,
+    alpha: float,
+    n: int,
+    rng: np.random.Generator,
+    seed: int,
+    stochastic: bool = True,
+    mode: str = "separate",
+) -> Trajectories:
+    """One demonstrator with expertise alpha and n samples (see the module docstring)."""
+    if mode == "separate":
+        n_opt = round(alpha * n)
+        eps = [(e, True) for e in rollouts(env, optimal, n_opt, rng, stochastic, seed)] if n_opt else []
+        if n - n_opt:
+            eps += [(e, False) for e in rollouts(env, suboptimal, n - n_opt, rng, stochastic, seed + 100_000)]
+        order = rng.permutation(len(eps))
+        parts = [eps[i] for i in order]
+        return Trajectories(
+            states=np.concatenate([e["states"] for e, _ in parts]).astype(np.float32),
+            actions=np.concatenate([e["actions"] for e, _ in parts]).astype(np.float32),
+            episodes=np.concatenate([np.full(len(e["states"]), k, np.uint32) for k, (e, _) in enumerate(parts)]),
+            steps=np.concatenate([np.arange(len(e["states"]), dtype=np.uint32) for e, _ in parts]),
+            optimal=np.concatenate([np.full(len(e["states"]), opt) for e, opt in parts]),
+            returns=[e["return"] for e, _ in parts if e["complete"]],
+        )
+    if mode != "per_step":
+        raise ValueError(f"mode must be 'separate' or 'per_step', got {mode!r}")
+    # per step: exactly round(alpha n) steps use π*, at random positions of one long recording
+    use_opt = np.zeros(n, bool)
+    use_opt[: round(alpha * n)] = True
+    rng.shuffle(use_opt)
+    states, actions, episodes, steps, returns = [], [], [], [], []
+    k, t = 0, 0
+    obs, _ = env.reset(seed=seed)
+    ret = 0.0
+    for i in range(n):
+        for p in (optimal, suboptimal):
+            if t == 0 and hasattr(p, "reset"):
+                p.reset()
+        policy = optimal if use_opt[i] else suboptimal
+        action = policy.act(obs, rng if stochastic else None)
+        states.append(obs), actions.append(action), episodes.append(k), steps.append(t)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        ret += float(reward)
+        t += 1
+        if terminated or truncated:
+            returns.append(ret)
+            k, t, ret = k + 1, 0, 0.0
+            obs, _ = env.reset(seed=seed + k)
+    return Trajectories(
+        np.array(states, np.float32),
+        np.array(actions, np.float32),
+        np.array(episodes, np.uint32),
+        np.array(steps, np.uint32),
+        use_opt,
+        returns,
+    )
+
+
+def table6_alphas(m: int, test: str) -> np.ndarray:
+    """The expertise levels of the paper's Table 6: m levels spread evenly over the test's range."""
+    low, high = {"general": (0.1, 0.9), "low": (0.05, 0.15)}[test]
+    return np.linspace(low, high, m)
+
+
+def fleet_alphas(spec: str | Sequence[float], m: int = 6) -> np.ndarray:
+    if isinstance(spec, str):
+        return table6_alphas(m, spec)
+    return np.asarray(spec, float)
