@@ -1,0 +1,198 @@
+"""Stage 1 benchmark: expertise error, labelling quality and cost on recorded MuJoCo fleets.
+
+    .venv/bin/python bench/stage1.py --policies bags/policies/Hopper-v5 --tests general low \
+        --seeds 0 1 2 --variants paper hard-lr1e-3 hybrid-lr1e-3 --out bench/results/stage1_hopper.json
+
+For every (test, seed) a fleet is recorded afresh (Table 6 levels, 6 x 5000 samples by default),
+then every variant scores the same fleet in the same run, so the variants compare side by side.
+Also measured on each fit: how often n alignment queries (1, 3, 5, 10) settle the orientation
+correctly when the expert answers wrongly with probability 0.2 (a perfect oracle is always right).
+Prints markdown tables; writes every number to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.bag_io.record import record_fleet
+from hetero_il_ros.core.alignment import GroundTruthOracle, decide
+from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.fleet_sim import table6_alphas
+
+VARIANTS = {
+    "paper": Stage1Config(e_step="hard"),  # Table 13 as written
+    "hard-lr1e-3": Stage1Config(e_step="hard", lr=1e-3),
+    "hybrid-lr1e-3": Stage1Config(e_step="hybrid", lr=1e-3),
+    "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3),
+    "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3),
+}
+PAPER_STAGE1 = {  # Table 3 (Hopper-v4) and Table 4/8 precision where reported
+    "general": {"Hopper": "(3.83 ± 2.73)e-3"},
+    "low": {"Hopper": "(1.05 ± 0.02)e-1"},
+}
+
+
+def confusion(scores: list[np.ndarray], labels: list[np.ndarray]) -> dict[str, float]:
+    pred, true = np.concatenate(scores) > 0.5, np.concatenate(labels)
+    tp, tn = int((pred & true).sum()), int((~pred & ~true).sum())
+    fp, fn = int((pred & ~true).sum()), int((~pred & true).sum())
+    return {
+        "TP": tp,
+        "TN": tn,
+        "FP": fp,
+        "FN": fn,
+        "accuracy": (tp + tn) / len(pred),
+        "precision": tp / max(tp + fp, 1),
+    }
+
+
+def query_ablation(result, dataset, oracle, truly_aligned: bool, trials: int, rng) -> dict[int, float]:
+    """P(orientation right after the vote) for n queries and an expert wrong 20% of the time."""
+    out = {}
+    for n in (1, 3, 5, 10):
+        right = 0
+        for t in range(trials):
+            queries = result.alignment_queries(dataset, n) if t == 0 else _resample(result, dataset, n, rng)
+            answers = [a if rng.random() > 0.2 else not a for a in oracle(queries)]
+            flipped = decide(queries, answers).flipped
+            right += flipped != truly_aligned
+        out[n] = right / trials
+    return out
+
+
+def _resample(result, dataset, n, rng):
+    from hetero_il_ros.core.alignment import select_queries
+
+    return select_queries(dataset, result.scores, n, rng)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policies", type=Path, required=True)
+    parser.add_argument("--tests", nargs="+", default=["general", "low"])
+    parser.add_argument("--demonstrators", type=int, nargs="+", default=[6])
+    parser.add_argument("--samples", type=int, default=5000)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--query-trials", type=int, default=200)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
+    sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
+    env_id = optimal.metadata["env_id"]
+    rows = []
+    for test in args.tests:
+        for m in args.demonstrators:
+            alphas = table6_alphas(m, test)
+            for seed in args.seeds:
+                with tempfile.TemporaryDirectory() as tmp:
+                    t0 = time.monotonic()
+                    record_fleet(env_id, optimal, [sub], alphas, args.samples, Path(tmp) / "fleet", seed=seed)
+                    record_s = time.monotonic() - t0
+                    dataset, recs, _ = load_fleet(Path(tmp) / "fleet")
+                    truth = load_ground_truth(Path(tmp) / "fleet", recs)
+                labels = truth.aligned(dataset)
+                true_alpha = truth.realised_alphas(dataset)
+                oracle = GroundTruthOracle(dataset, truth)
+                for name in args.variants:
+                    cfg = dataclasses.replace(VARIANTS[name], seed=seed)
+                    row = {
+                        "env": env_id,
+                        "test": test,
+                        "demonstrators": m,
+                        "seed": seed,
+                        "variant": name,
+                        "record_s": record_s,
+                        "alpha_true": true_alpha.tolist(),
+                    }
+                    try:
+                        res = fit_stage1(dataset, cfg, query=oracle)
+                    except NotIdentifiableError as err:
+                        row.update(refused=str(err))
+                        rows.append(row)
+                        print(f"{test} m={m} seed={seed} {name}: REFUSED", file=sys.stderr, flush=True)
+                        continue
+                    err = np.abs(res.alpha - true_alpha)
+                    aligned = res.alignment.status in ("verified", "flipped")
+                    row.update(
+                        alpha_hat=res.alpha.tolist(),
+                        mean_abs_error=float(err.mean()),
+                        alignment=res.alignment.status,
+                        **confusion(res.scores, labels),
+                        restart_s=res.timing["restart_s"],
+                        total_s=res.timing["total_s"],
+                        restarts_accepted=sum(r.accepted for r in res.restarts),
+                        heldout_t=[r.heldout_t for r in res.restarts],
+                    )
+                    if aligned:
+                        truly = np.abs(res.alpha - true_alpha).mean() < np.abs(1 - res.alpha - true_alpha).mean()
+                        row["query_ablation"] = query_ablation(
+                            res, dataset, oracle, truly, args.query_trials, np.random.default_rng(seed)
+                        )
+                    rows.append(row)
+                    print(
+                        f"{test} m={m} seed={seed} {name}: err {err.mean():.4f} prec {row['precision']:.3f} "
+                        f"{row['total_s']:.0f}s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
+    meta = {
+        "command": " ".join(sys.argv),
+        "date": date.today().isoformat(),
+        "machine": platform.processor() or platform.machine(),
+        "cpus": torch.get_num_threads(),
+        "torch": torch.__version__,
+    }
+    atomic_write_text(args.out, json.dumps({"meta": meta, "rows": rows}, indent=1))
+    print(summarise(rows))
+
+
+def summarise(rows: list[dict]) -> str:
+    lines = [
+        "| test | m | variant | mean abs α error (mean ± std over seeds) | accuracy | precision | "
+        "Stage 1 s (total) | s per restart |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(r["test"], r["demonstrators"], r["variant"]) for r in rows}, key=str)
+    for test, m, variant in keys:
+        sel = [r for r in rows if (r["test"], r["demonstrators"], r["variant"]) == (test, m, variant)]
+        ok = [r for r in sel if "refused" not in r]
+        if not ok:
+            lines.append(f"| {test} | {m} | {variant} | refused ({len(sel)}/{len(sel)}) | | | | |")
+            continue
+        e = np.array([r["mean_abs_error"] for r in ok])
+        lines.append(
+            f"| {test} | {m} | {variant} | {e.mean():.4f} ± {e.std():.4f}"
+            f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | "
+            f"{np.mean([r['accuracy'] for r in ok]):.4f} | {np.mean([r['precision'] for r in ok]):.4f} | "
+            f"{np.mean([r['total_s'] for r in ok]):.1f} | {np.mean([np.mean(r['restart_s']) for r in ok]):.1f} |"
+        )
+    qa = [r for r in rows if "query_ablation" in r]
+    if qa:
+        lines += ["", "| queries n | P(orientation right), expert wrong 20% of the time |", "|---|---|"]
+        for n in ("1", "3", "5", "10"):
+            vals = [r["query_ablation"][n] if n in r["query_ablation"] else r["query_ablation"][int(n)] for r in qa]
+            lines.append(f"| {n} | {np.mean(vals):.3f} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
