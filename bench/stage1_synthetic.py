@@ -16,6 +16,7 @@ import torch
 
 from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.em import E_STEPS, Stage1Config, fit_stage1
+from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import table6_alphas
 from hetero_il_ros.core.synthetic import synthetic_fleet
 
@@ -32,13 +33,17 @@ def main() -> None:
         alphas = table6_alphas(6, test)
         fleets = [synthetic_fleet(alphas, samples=samples, separation=6.0, seed=s) for s in args.seeds]
         for mode in args.e_steps:
-            errs, ts, secs = [], [], []
+            errs, ts, secs, refused = [], [], [], 0
             for seed, (ds, truth, _) in zip(args.seeds, fleets, strict=True):
                 cfg = Stage1Config(
                     lr=1e-3, batch_size=batch, epochs=epochs, restarts=2, e_step=mode, seed=seed, min_heldout_t=-np.inf
                 )
                 t0 = time.monotonic()
-                res = fit_stage1(ds, dataclasses.replace(cfg), query=GroundTruthOracle(ds, truth))
+                try:
+                    res = fit_stage1(ds, dataclasses.replace(cfg), query=GroundTruthOracle(ds, truth))
+                except NotIdentifiableError:  # every restart collapsed
+                    refused += 1
+                    continue
                 secs.append(time.monotonic() - t0)
                 errs.append(np.abs(res.alpha - alphas).mean())
                 ts.append(res.restarts[res.selected].heldout_t)
