@@ -1,6 +1,18 @@
+from pathlib import Path
+
 from setuptools import find_packages, setup
 
 PACKAGE = "hetero_il_ros"
+
+
+def shipped_data() -> list[tuple[str, list[str]]]:
+    """bags/ (demonstrator checkpoints, the default fleet) installed under share/, folder by folder."""
+    groups: dict[str, list[str]] = {}
+    for f in sorted(Path("bags").rglob("*")):
+        if f.is_file() and not f.name.startswith("."):
+            groups.setdefault(f"share/{PACKAGE}/{f.parent.as_posix()}", []).append(f.as_posix())
+    return list(groups.items())
+
 
 setup(
     name=PACKAGE,
@@ -9,9 +21,10 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        *shipped_data(),
     ],
     install_requires=["setuptools"],
-    zip_safe=True,
+    zip_safe=False,
     maintainer="hetero_il_ros developers",
     maintainer_email="dev@hetero-il-ros.local",
     description="Expertise estimation, optimality scoring and imitation from heterogeneous demonstrator fleets",

@@ -7,7 +7,6 @@ Exit codes: 0 success, 1 the job ran but its input cannot be scored (e.g. a homo
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -66,9 +65,9 @@ def cmd_score(args: argparse.Namespace) -> int:
 
     from hetero_il_ros.bag_io.reader import BagReadError
     from hetero_il_ros.core.alignment import GroundTruthOracle
-    from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
     from hetero_il_ros.core.em import fit_stage1
     from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+    from hetero_il_ros.run_output import save_run
     from hetero_il_ros.tables import expertise_table
 
     torch.set_num_threads(args.threads)
@@ -106,12 +105,8 @@ def cmd_score(args: argparse.Namespace) -> int:
         f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
     )
     if args.out:
-        out = Path(args.out)
-        result.model.save(out / "model", result.metadata())
-        arrays = {f"scores/{i}": s for i, s in zip(result.ids, result.scores, strict=False)}
-        atomic_savez(out / "scores.npz", arrays)
-        atomic_write_text(out / "expertise.json", json.dumps(result.expertise(), indent=2))
-        print(f"wrote {out}/model, scores.npz, expertise.json", file=sys.stderr)
+        save_run(result, args.out)
+        print(f"wrote {args.out}/model, scores.npz, expertise.json", file=sys.stderr)
     return EXIT_OK
 
 
@@ -205,9 +200,22 @@ def cmd_record(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def default_fleet() -> Path:
+    """The shipped default fleet: in the source tree, or installed under share/ by colcon."""
+    for candidate in (
+        Path(__file__).resolve().parents[1] / "bags" / "default_fleet",
+        Path(sys.prefix) / "share" / "hetero_il_ros" / "bags" / "default_fleet",
+    ):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError("the default fleet (bags/default_fleet) is not installed")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: Stage 1 on a 6-demonstrator fleet with known expertise, answered by an oracle."""
-    return cmd_score(build_parser().parse_args(["score", "--synthetic", "general", "--lr", "1e-3", "--restarts", "3"]))
+    """The embedded default: Stage 1 on the shipped Hopper fleet (6 operators, general test), oracle-aligned."""
+    return cmd_score(
+        build_parser().parse_args(["score", "--fleet", str(default_fleet()), "--lr", "1e-3", "--restarts", "3"])
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -236,12 +244,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     _add_stage1_args(p)
     p.set_defaults(func=cmd_score)
+    p = sub.add_parser("record", help="record a simulated fleet into bags", description=cmd_record.__doc__)
+    p.add_argument("--policies", required=True, help="folder with optimal.safetensors and suboptimal.safetensors")
+    p.add_argument("--env", help="gymnasium task id (default: the one the checkpoints were trained on)")
+    p.add_argument(
+        "--preset",
+        choices=("general", "low"),
+        default="general",
+        help="Table 6 expertise levels: general [0.1-0.9] or low [0.05-0.15] (default %(default)s)",
+    )
+    p.add_argument("--demonstrators", type=int, default=6, help="how many (2, 4, 6, 8 in Table 6; default %(default)s)")
+    p.add_argument("--alphas", help="explicit comma-separated expertise levels, instead of a preset")
+    p.add_argument("--samples", type=int, default=5000, help="samples per demonstrator (default %(default)s)")
+    p.add_argument(
+        "--suboptimal",
+        choices=("shared", "per-operator"),
+        default="shared",
+        help="one early checkpoint for all, or each operator suboptimal in its own way",
+    )
+    p.add_argument(
+        "--mixture",
+        choices=("separate", "per_step"),
+        default="separate",
+        help="optimal/suboptimal pairs from separate rollouts (the paper's) or switched per step",
+    )
+    p.add_argument(
+        "--stochastic",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="sample actions from the policies' Gaussians (default) or act by their means",
+    )
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="new folder for the fleet (refused if it holds anything)")
+    p.set_defaults(func=cmd_record)
     p = sub.add_parser(
         "demo",
         help="run Stage 1 on the embedded default fleet and print the expertise table",
         description=cmd_demo.__doc__,
     )
     p.set_defaults(func=cmd_demo)
+    from hetero_il_ros.cli_curation import add_curation_commands
+
+    add_curation_commands(sub)
     return parser
 
 

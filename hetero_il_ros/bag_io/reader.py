@@ -12,6 +12,7 @@ Damage is reported, never silent: a bag whose index promises more messages than 
 
 from __future__ import annotations
 
+import io
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
@@ -124,30 +125,60 @@ def _raw_messages(path: Path, topic: str, msgtype: str) -> tuple[list[bytes], li
     except BagReadError:
         raise
     except Exception as err:  # rosbags/mcap raise many types on damage: report, then salvage
-        raws, stamps = _salvage_mcap(path, topic)
+        raws, stamps, how = _salvage_mcap(path, topic)
         problems.append(
-            f"unreadable as a whole ({type(err).__name__}: {err}); salvaged {len(raws)} messages from the intact part"
+            f"unreadable as a whole ({type(err).__name__}: {err}); salvaged {len(raws)} messages from the "
+            f"intact part ({how})"
         )
     return raws, stamps, problems
 
 
-def _salvage_mcap(path: Path, topic: str) -> tuple[list[bytes], list[int]]:
-    """Stream an MCAP front to back without its index, keeping every message before the damage."""
-    from mcap.reader import NonSeekingReader
+def _salvage_mcap(path: Path, topic: str) -> tuple[list[bytes], list[int], str]:
+    """Every intact chunk of a damaged MCAP: through its index when the summary survived (a bad
+    chunk costs only its own messages), else front to back up to the damage (a truncated file)."""
+    from mcap.exceptions import EndOfFile
+    from mcap.reader import NonSeekingReader, make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
 
     files = [path] if path.is_file() else sorted(path.glob("*.mcap"))
     raws: list[bytes] = []
     stamps: list[int] = []
+    bad_chunks, how = 0, "by chunk index"
     for f in files:
         with open(f, "rb") as fh:
             try:
-                for _, channel, message in NonSeekingReader(fh).iter_messages(log_time_order=False):
-                    if channel.topic == topic:
-                        raws.append(message.data)
-                        stamps.append(message.log_time)
-            except Exception:  # the damaged tail: what came before it is kept
-                pass
-    return raws, stamps
+                summary = make_reader(fh).get_summary()
+            except Exception:
+                summary = None
+            if summary is None or not summary.chunk_indexes:
+                how = "front to back, up to the damage"
+                fh.seek(0)
+                try:
+                    for _, channel, message in NonSeekingReader(fh).iter_messages(log_time_order=False):
+                        if channel.topic == topic:
+                            raws.append(message.data)
+                            stamps.append(message.log_time)
+                except Exception:  # the damaged tail: what came before it is kept
+                    pass
+                continue
+            wanted = {cid for cid, ch in summary.channels.items() if ch.topic == topic}
+            for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                fh.seek(index.chunk_start_offset)
+                found: list[tuple[bytes, int]] = []
+                try:
+                    for record in StreamReader(io.BytesIO(fh.read(index.chunk_length)), skip_magic=True).records:
+                        if isinstance(record, Message) and record.channel_id in wanted:
+                            found.append((record.data, record.log_time))
+                except EndOfFile:
+                    pass
+                except Exception:  # this chunk is garbled: skip it whole, its partial content is suspect
+                    bad_chunks += 1
+                    continue
+                raws += [d for d, _ in found]
+                stamps += [t for _, t in found]
+    note = f"read {how}" + (f", {bad_chunks} damaged chunk(s) skipped" if bad_chunks else "")
+    return raws, stamps, note
 
 
 def _cdr_layout(raw: bytes) -> tuple[int, ...] | None:

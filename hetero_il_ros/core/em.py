@@ -242,8 +242,7 @@ def train_scoring_model(
 
 def _new_model(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
     model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden)
-    x64 = x.astype(np.float64)
-    model.set_normalisation(x64.mean(axis=0), x64.std(axis=0))
+    model.set_normalisation(x)
     return model.to(config.device)
 
 

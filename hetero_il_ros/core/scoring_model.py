@@ -1,7 +1,10 @@
 """The optimality scoring model f(s, a) in [0, 1]: an MLP with a sigmoid output.
 
 Input normalisation is part of the model (buffers), computed once from the fleet, so a saved
-model scores raw (s, a) exactly as it did in training. Saved as safetensors + JSON metadata.
+model scores raw (s, a) exactly as it did in training. It is robust — median and interquartile
+range, then clipped to ±CLIP — because recordings carry outliers: a garbled MCAP chunk without
+CRCs decodes to finite garbage (values of 1e30 were seen), and one such row in a mean/std
+normalisation squashes every other sample to the same input. Saved as safetensors + JSON metadata.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from torch import nn
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 
 SCORE_BATCH = 65_536  # rows per forward pass when scoring: bounds memory, not a tuning knob
+CLIP = 10.0  # normalised inputs beyond this many robust scales are clipped
 
 
 class ScoringModel(nn.Module):
@@ -31,15 +35,22 @@ class ScoringModel(nn.Module):
             layers += [nn.Linear(d_in, d_out), nn.ReLU()]
         layers.append(nn.Linear(dims[-1], 1))
         self.net = nn.Sequential(*layers)
-        self.register_buffer("mean", torch.zeros(state_dim + action_dim))
-        self.register_buffer("std", torch.ones(state_dim + action_dim))
+        self.register_buffer("center", torch.zeros(state_dim + action_dim))
+        self.register_buffer("scale", torch.ones(state_dim + action_dim))
 
-    def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
-        self.mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-        self.std.copy_(torch.as_tensor(np.maximum(std, 1e-6), dtype=torch.float32))
+    def set_normalisation(self, x: np.ndarray) -> None:
+        """Per input: center = median, scale = IQR / 1.349 (the std of a Gaussian), std where the IQR is 0."""
+        x = np.asarray(x, np.float64)
+        q25, center, q75 = np.percentile(x, [25, 50, 75], axis=0)
+        scale = (q75 - q25) / 1.349
+        flat = scale < 1e-9
+        if flat.any():
+            scale[flat] = x[:, flat].std(axis=0)
+        self.center.copy_(torch.as_tensor(center, dtype=torch.float32))
+        self.scale.copy_(torch.as_tensor(np.maximum(scale, 1e-6), dtype=torch.float32))
 
     def logit(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net((x - self.mean) / self.std).squeeze(-1)
+        return self.net(((x - self.center) / self.scale).clamp(-CLIP, CLIP)).squeeze(-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.logit(x))
@@ -47,7 +58,7 @@ class ScoringModel(nn.Module):
     @torch.no_grad()
     def score(self, x: np.ndarray) -> np.ndarray:
         """f for raw (N, state_dim + action_dim) rows, as float32, in bounded-size batches."""
-        device = self.mean.device
+        device = self.center.device
         out = np.empty(len(x), dtype=np.float32)
         for start in range(0, len(x), SCORE_BATCH):
             chunk = torch.as_tensor(np.asarray(x[start : start + SCORE_BATCH], np.float32), device=device)

@@ -1,0 +1,297 @@
+"""Stage 2 benchmark: methods x fleets x seeds on recorded MuJoCo fleets, learning curves on the true reward.
+
+    .venv/bin/python bench/stage2.py --policies bags/policies/Hopper-v5 --tests general low \
+        --methods scoring scoring_no_relabel scoring_no_early_stop gail gail_os_oracle wgail bc \
+        --seeds 0 1 2 --iterations 30 --env-steps 5000 --out bench/results/stage2 \
+        --checkpoints runs/stage2_bench
+
+For every (test, seed) a fleet is recorded afresh (Table 6 levels, 6 x 5000 samples by default)
+and Stage 1 is fitted on it (Stage1Config defaults, the ground truth answering the alignment
+queries as an expert would); then every method trains from that fit with the same budget, and
+plain SB3 SAC on the true reward runs the same env-step budget in the same process, as the
+throughput reference and an upper bound on return. The deterministic actor is evaluated on the
+true reward after every iteration (the same start states for every method and iteration).
+
+Writes <out>/stage2.json (every iteration's record), and per task a learning-curve PNG and
+<env>_<test>_curves.json (for `hetero-il report --learning-curves`); prints a markdown table.
+With --checkpoints every run checkpoints each iteration and a rerun of the same command resumes
+where it stopped. --relabel-cost measures full-buffer against sample-time relabelling of the
+replay buffer and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3
+import torch
+
+from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.bag_io.record import record_fleet
+from hetero_il_ros.core.alignment import GroundTruthOracle
+from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.fleet_sim import table6_alphas
+from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Trainer
+from hetero_il_ros.core.stage2.reward import log_score, relabel_replay_buffer
+from hetero_il_ros.core.stage2.trainer import EVAL_SEED
+
+LAST = 5  # the paper reports the mean over the last five checkpoints
+SAC_TRUE = "sac_true_reward_oracle"  # plain SB3 SAC on the env's reward: reads what imitation may not
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policies", type=Path, default=Path("bags/policies/Hopper-v5"))
+    parser.add_argument("--tests", nargs="+", default=["general", "low"], choices=["general", "low"])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--demonstrators", type=int, default=6)
+    parser.add_argument("--samples", type=int, default=5000, help="per demonstrator")
+    parser.add_argument("--iterations", type=int, default=30)
+    parser.add_argument("--env-steps", type=int, default=5000, help="SAC env steps per iteration")
+    parser.add_argument("--f-steps", type=int, default=200, help="updates of f per iteration")
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--no-sac-reference", action="store_true", help="skip plain SAC on the true reward")
+    parser.add_argument("--checkpoints", type=Path, help="checkpoint every iteration here; resume what is there")
+    parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
+    parser.add_argument("--relabel-cost", action="store_true", help="measure relabelling costs and exit")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
+    sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
+    env_id = optimal.metadata["env_id"]
+    if args.relabel_cost:
+        print(relabel_cost(env_id))
+        return
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    buffer = min(SACConfig().buffer_size, SACConfig().learning_starts + args.iterations * args.env_steps)
+    budget = {
+        "env_steps": args.env_steps,
+        "f_steps": args.f_steps,
+        "eval_episodes": args.eval_episodes,
+        "sac": dataclasses.replace(SACConfig(), buffer_size=buffer),  # nothing is ever evicted either way
+    }
+    meta = {
+        "command": " ".join(sys.argv),
+        "date": date.today().isoformat(),
+        "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "env_id": env_id,
+        "budget": {**budget, "sac": dataclasses.asdict(budget["sac"]), "iterations": args.iterations},
+        "reference_returns": {n: p.metadata.get("reeval_return_mean") for n, p in (("*", optimal), ("sub", sub))},
+    }
+    rows: list[dict] = []
+    for test in args.tests:
+        for seed in args.seeds:
+            dataset, truth, fit = fleet_and_stage1(env_id, optimal, sub, test, seed, args)
+            for method in args.methods:
+                config = dataclasses.replace(METHODS[method], **budget, seed=seed)
+                where = None if args.checkpoints is None else args.checkpoints / env_id / test / str(seed) / method
+                rows.append(run_method(env_id, dataset, truth, fit, method, config, args.iterations, where))
+                rows[-1].update(test=test, seed=seed)
+                write(args.out, meta, rows)
+            if not args.no_sac_reference:
+                sac_row = run_sac_reference(env_id, budget, seed, args.iterations)
+                rows.append({**sac_row, "test": test, "seed": seed})
+                write(args.out, meta, rows)
+    for test in args.tests:
+        selected = [r for r in rows if r["test"] == test]
+        plot(args.out / f"{env_id}_{test}.png", selected, f"{env_id} {test}", meta)
+        atomic_write_text(args.out / f"{env_id}_{test}_curves.json", json.dumps(curves(selected), indent=1))
+    print(summarise(rows))
+
+
+def fleet_and_stage1(env_id, optimal, sub, test: str, seed: int, args):
+    """Record a Table 6 fleet and fit Stage 1 on it (the simulated expert answers the alignment queries)."""
+    alphas = table6_alphas(args.demonstrators, test)
+    with tempfile.TemporaryDirectory() as tmp:
+        fleet = record_fleet(env_id, optimal, [sub], alphas, args.samples, Path(tmp) / "fleet", seed=seed)
+        dataset, recordings, _ = load_fleet(fleet)
+        truth = load_ground_truth(fleet, recordings)
+    t0 = time.monotonic()
+    fit = fit_stage1(dataset, Stage1Config(seed=seed), query=GroundTruthOracle(dataset, truth))
+    print(
+        f"{test} seed {seed}: Stage 1 in {time.monotonic() - t0:.0f} s, α̂ = {np.round(fit.alpha, 3).tolist()} "
+        f"(true {np.round(truth.realised_alphas(dataset), 3).tolist()})",
+        file=sys.stderr,
+        flush=True,
+    )
+    return dataset, truth, fit
+
+
+def run_method(env_id, dataset, truth, fit, method: str, config, iterations: int, where: Path | None) -> dict:
+    started = time.monotonic()
+    if where is not None and (where / "latest").is_file():
+        trainer = Stage2Trainer.resume(where, dataset)
+    else:
+        oracle = truth if config.uses_ground_truth else None
+        trainer = Stage2Trainer.from_stage1(env_id, dataset, fit, config, truth=oracle, checkpoint_dir=where)
+
+    def show(r) -> None:
+        frozen = "" if r.d_opt_frozen is None else f" Δ={r.d_opt_changes} frozen={r.d_opt_frozen}"
+        print(
+            f"  {method} it {r.iteration}: return {r.eval_return:.0f} ± {r.eval_return_std:.0f} "
+            f"({r.env_steps} steps, {r.timing['wall_s']:.0f} s){frozen}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    log = trainer.run(iterations, progress=show)
+    truths = np.concatenate(truth.aligned(dataset))
+    train_s = sum(r.timing["wall_s"] - r.timing["eval_s"] for r in log)
+    return {
+        "method": method,
+        "config": config.to_dict(),
+        "alpha_hat": fit.alpha.tolist(),
+        "alpha_true": truth.realised_alphas(dataset).tolist(),
+        "d_opt_precision": float(truths[trainer.positives].mean()) if len(trainer.positives) else None,
+        "log": [dataclasses.asdict(r) for r in log],
+        "env_steps_per_s": log[-1].env_steps / train_s if config.learns_from_reward else None,
+        "wall_s": time.monotonic() - started,
+    }
+
+
+def run_sac_reference(env_id: str, budget: dict, seed: int, iterations: int) -> dict:
+    """Plain SB3 SAC, same hyper-parameters and env-step schedule, on the env's own reward."""
+    from stable_baselines3 import SAC
+
+    sac_config: SACConfig = budget["sac"]
+    model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, **sac_config.kwargs())
+    log, learn_s = [], 0.0
+    for it in range(1, iterations + 1):
+        steps = budget["env_steps"] + (sac_config.learning_starts if it == 1 else 0)
+        t0 = time.monotonic()
+        model.learn(steps, reset_num_timesteps=False, progress_bar=False)
+        seconds = time.monotonic() - t0
+        learn_s += seconds
+        returns = evaluate(policy_from_sb3(model, {}), env_id, budget["eval_episodes"], seed=EVAL_SEED + seed)
+        log.append(
+            {
+                "iteration": it,
+                "env_steps": model.num_timesteps,
+                "eval_return": float(returns.mean()),
+                "eval_return_std": float(returns.std()),
+                "timing": {"sac_s": seconds, "sac_steps_per_s": steps / seconds},
+            }
+        )
+        print(f"  {SAC_TRUE} it {it}: return {returns.mean():.0f}", file=sys.stderr, flush=True)
+    return {"method": SAC_TRUE, "log": log, "env_steps_per_s": model.num_timesteps / learn_s, "wall_s": learn_s}
+
+
+def relabel_cost(env_id: str) -> str:
+    """Full-buffer relabel (what the trainer does) vs sample-time relabel (one f pass per SAC batch)."""
+    from stable_baselines3 import SAC
+
+    env = gym.make(env_id)
+    ds, da = env.observation_space.shape[0], env.action_space.shape[0]
+    f = ScoringModel(ds, da).eval()
+    batch, grad_steps = SACConfig().batch_size, 5000
+    x = torch.randn(batch, ds + da)
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        for _ in range(200):
+            f(x)
+        per_batch = (time.perf_counter() - t0) / 200
+    lines = [
+        f"sample-time relabel: {per_batch * 1e3:.3f} ms per {batch}-row batch -> "
+        f"{per_batch * grad_steps:.2f} s per iteration of {grad_steps} gradient steps",
+        "| buffer transitions | full relabel s | µs per transition |",
+        "|---|---|---|",
+    ]
+    for n in (15_000, 150_000, 1_000_000):
+        model = SAC("MlpPolicy", env, buffer_size=n, device="cpu", verbose=0)
+        buf = model.replay_buffer
+        buf.observations[:] = np.random.default_rng(0).normal(size=buf.observations.shape)
+        buf.actions[:] = np.random.default_rng(1).uniform(-1, 1, size=buf.actions.shape)
+        buf.full = True
+        t0 = time.perf_counter()
+        relabel_replay_buffer(model, lambda s, a: log_score(f, s, a))
+        seconds = time.perf_counter() - t0
+        lines.append(f"| {n} | {seconds:.3f} | {seconds / n * 1e6:.2f} |")
+        del model, buf
+    return "\n".join(lines)
+
+
+def write(out: Path, meta: dict, rows: list[dict]) -> None:
+    atomic_write_text(out / "stage2.json", json.dumps({"meta": meta, "rows": rows}, indent=1))
+
+
+def plot(path: Path, rows: list[dict], title: str, meta: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for method in dict.fromkeys(r["method"] for r in rows):
+        curves = [[it["eval_return"] for it in r["log"]] for r in rows if r["method"] == method]
+        length = min(map(len, curves))
+        y = np.array([c[:length] for c in curves])
+        x = np.arange(1, length + 1)
+        mean, std = y.mean(axis=0), y.std(axis=0)
+        (line,) = ax.plot(x, mean, label=f"{method} ({len(curves)} seeds)", ls="--" if method == SAC_TRUE else "-")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+    for name, value in meta["reference_returns"].items():
+        if value is not None:
+            ax.axhline(value, color="grey", lw=0.8, ls=":")
+            ax.annotate(f"π_{name}", (1, value), color="grey", fontsize=8)
+    ax.set_xlabel(f"iteration ({meta['budget']['env_steps']} env steps each; BC: {METHODS['bc'].bc_steps} updates)")
+    ax.set_ylabel("true return (deterministic actor)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def curves(rows: list[dict]) -> dict[str, list[list[float]]]:
+    """Mean true return per iteration and method, in the format of `hetero-il report --learning-curves`."""
+    out = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        logs = [r["log"] for r in rows if r["method"] == method]
+        length = min(map(len, logs))
+        out[method] = [[i + 1, float(np.mean([log[i]["eval_return"] for log in logs]))] for i in range(length)]
+    return out
+
+
+def summarise(rows: list[dict]) -> str:
+    lines = [
+        f"| test | method | return, mean of last {LAST} iterations (mean ± std over seeds) | best iteration | "
+        "D_opt precision | env steps/s, whole iteration but evaluation | env steps/s, SAC phase (iterations ≥ 2) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for test, method in dict.fromkeys((r["test"], r["method"]) for r in rows):
+        sel = [r for r in rows if (r["test"], r["method"]) == (test, method)]
+        last = np.array([np.mean([it["eval_return"] for it in r["log"][-LAST:]]) for r in sel])
+        best = np.mean([max(it["eval_return"] for it in r["log"]) for r in sel])
+        precision = [r["d_opt_precision"] for r in sel if r.get("d_opt_precision") is not None]
+        speed = [r["env_steps_per_s"] for r in sel if r.get("env_steps_per_s")]
+        phase = [it["timing"]["sac_steps_per_s"] for r in sel for it in r["log"][1:] if "sac_s" in it["timing"]]
+        lines.append(
+            f"| {test} | {method} | {last.mean():.0f} ± {last.std():.0f} | {best:.0f} | "
+            f"{_fmt(precision, '.3f')} | {_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
+        )
+    return "\n".join(lines)
+
+
+def _fmt(values: list[float], spec: str) -> str:
+    return format(np.mean(values), spec) if values else "-"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,298 @@
+"""`hetero-il export` and `hetero-il report`: what a team acts on after `hetero-il score`.
+
+Both read a fleet and the run folder `hetero-il score --out RUN` wrote (model/model.json,
+scores.npz, expertise.json) and check that the two belong together (same demonstrators, same
+number of scored samples) before anything is written. Exit codes as in cli.py: 0 done, 2 bad
+arguments or input, with a message naming the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import shutil
+import sys
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hetero_il_ros.cli import EXIT_OK, EXIT_USAGE
+
+SCORED_DIR = "scored"
+
+
+class InputError(ValueError):
+    """Bad input to export/report; the message names the file."""
+
+
+@dataclass(frozen=True)
+class ScoringRun:
+    """What `hetero-il score --out` wrote."""
+
+    path: Path
+    meta: dict  # model/model.json
+    scores: dict[str, np.ndarray]
+
+    @property
+    def model_dir(self) -> Path:
+        return self.path / "model"
+
+
+def load_run(run_dir: str | Path) -> ScoringRun:
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise InputError(f"run folder {run} does not exist (give the --out folder of hetero-il score)")
+    meta_path, scores_path = run / "model" / "model.json", run / "scores.npz"
+    for p in (meta_path, scores_path):
+        if not p.is_file():
+            raise InputError(f"{p} is missing: {run} is not a complete hetero-il score output")
+    try:
+        meta = json.loads(meta_path.read_text())
+        with np.load(scores_path) as npz:
+            scores = {k.removeprefix("scores/"): npz[k] for k in npz.files if k.startswith("scores/")}
+    except (ValueError, OSError, zipfile.BadZipFile) as err:
+        raise InputError(f"{run}: cannot read the run ({type(err).__name__}: {err})") from None
+    missing_keys = [
+        k for k in ("demonstrators", "alpha", "restarts", "selected_restart", "config", "alignment") if k not in meta
+    ]
+    if missing_keys:
+        raise InputError(f"{meta_path}: no {', '.join(missing_keys)} in the model metadata")
+    missing = [d for d in meta["demonstrators"] if d not in scores]
+    if missing:
+        raise InputError(f"{scores_path}: no scores for {', '.join(missing)}")
+    return ScoringRun(run, meta, scores)
+
+
+def load_scored_fleet(fleet: str | Path, run: ScoringRun):
+    """The fleet's dataset, recordings and ground truth (None for a real fleet), checked against the run."""
+    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+    from hetero_il_ros.bag_io.reader import BagReadError
+
+    dataset, recordings, failures = load_fleet(fleet)
+    for demo_id, reason in failures.items():
+        print(f"warning: demonstrator {demo_id!r} skipped: {reason}", file=sys.stderr)
+    ids = run.meta["demonstrators"]
+    if sorted(dataset.ids) != sorted(ids):
+        raise InputError(
+            f"fleet {fleet} has demonstrators {dataset.ids} but run {run.path} scored {ids}: not the same fleet"
+        )
+    for demo in dataset:
+        n = len(run.scores[demo.demonstrator_id])
+        if n != len(demo):
+            raise InputError(
+                f"{recordings[demo.demonstrator_id].path}: {len(demo)} usable samples, but run {run.path} scored "
+                f"{n} for {demo.demonstrator_id!r}: the bag changed since scoring; rescore"
+            )
+    try:
+        truth = load_ground_truth(fleet, recordings)
+    except BagReadError:
+        truth = None  # a real fleet: no labels
+    return dataset, recordings, truth
+
+
+def scored_demonstrators(dataset, recordings, run: ScoringRun) -> list:
+    from hetero_il_ros.curation import ScoredDemonstrator
+
+    alpha = dict(zip(run.meta["demonstrators"], run.meta["alpha"], strict=True))
+    demos = []
+    for d in dataset:
+        rec = recordings[d.demonstrator_id]
+        demos.append(
+            ScoredDemonstrator(
+                demonstrator_id=d.demonstrator_id,
+                states=d.states,
+                actions=d.actions,
+                scores=np.asarray(run.scores[d.demonstrator_id], np.float32),
+                episodes=rec.episodes[d.source_index],
+                steps=rec.steps[d.source_index],
+                stamps_ns=rec.stamps_ns[d.source_index],
+                source_index=d.source_index,
+                alpha=float(alpha[d.demonstrator_id]),
+                source_bag=rec.path.resolve(),
+            )
+        )
+    return demos
+
+
+def _input_errors() -> tuple[type[Exception], ...]:
+    """What bad paths and arguments raise here (InputError, FleetError are ValueErrors; missing files OSErrors)."""
+    from hetero_il_ros.bag_io.reader import BagReadError
+
+    return (ValueError, OSError, BagReadError)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Curated subset (--top-k or --threshold) and/or scored bags (--scored-bags) of a scored fleet."""
+    from tqdm import tqdm
+
+    from hetero_il_ros.bag_io.scored import write_scored_bag
+    from hetero_il_ros.curation import export_curated, select
+
+    out = Path(args.out)
+    rule = "top_k" if args.top_k is not None else ("threshold" if args.threshold is not None else None)
+    parameter = args.top_k if args.top_k is not None else args.threshold
+    staging = out.parent / f".{out.name}.partial"
+    try:
+        if rule is None and not args.scored_bags:
+            raise InputError("nothing to export: give --top-k K or --threshold T, and/or --scored-bags")
+        if out.exists():
+            raise InputError(f"{out} already exists: refusing to write over an export; choose a new folder")
+        run = load_run(args.run)
+        dataset, recordings, _ = load_scored_fleet(args.fleet, run)
+        demos = scored_demonstrators(dataset, recordings, run)
+        selection = select([d.scores for d in demos], rule, parameter) if rule else None
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        if selection is not None:
+            provenance = {
+                "fleet": str(Path(args.fleet).resolve()),
+                "run": str(run.path.resolve()),
+                "model_dir": str(run.model_dir.resolve()),
+                "alignment": run.meta["alignment"],
+                "command": shlex.join(sys.argv),
+                "arguments": {k: v for k, v in vars(args).items() if k != "func"},
+            }
+            with tqdm(total=selection.kept, desc="curated bags", unit="sample", file=sys.stderr) as bar:
+                export_curated(staging, demos, selection, provenance, progress=bar.update)
+        if args.scored_bags:
+            with tqdm(desc="scored bags", unit="msg", file=sys.stderr, mininterval=0.5) as bar:
+                for d in demos:
+                    bar.set_postfix(demonstrator=d.demonstrator_id)
+                    keys = np.stack([d.episodes, d.steps], axis=1)
+                    write_scored_bag(
+                        d.source_bag,
+                        staging / SCORED_DIR / d.demonstrator_id,
+                        d.demonstrator_id,
+                        d.scores,
+                        keys,
+                        progress=bar.update,
+                    )
+        staging.rename(out)
+    except _input_errors() as err:
+        print(f"hetero-il export: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    if selection is not None:
+        print(f"kept {selection.kept} of {dataset.num_samples} samples ({rule} {parameter})")
+    print(f"wrote {out}" + (f" (scored bags in {out / SCORED_DIR})" if args.scored_bags else ""))
+    return EXIT_OK
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """One self-contained HTML page: expertise, scores, EM restarts, alignment (and learning curves if given)."""
+    from hetero_il_ros.report import write_report
+
+    try:
+        curves = load_learning_curves(args.learning_curves) if args.learning_curves else None
+        run = load_run(args.run)
+        dataset, recordings, truth = load_scored_fleet(args.fleet, run)
+        data = report_data(dataset, recordings, truth, run, {"fleet": str(args.fleet), "run": str(args.run)})
+        path = write_report(args.out, data, learning_curves=curves)
+    except _input_errors() as err:
+        print(f"hetero-il report: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"wrote {path}")
+    return EXIT_OK
+
+
+def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str]):
+    """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below)."""
+    from hetero_il_ros.report import ReportData
+
+    meta, config = run.meta, run.meta["config"]
+    ids = dataset.ids
+    scores = [np.asarray(run.scores[i], np.float32) for i in ids]
+    alpha = dict(zip(meta["demonstrators"], meta["alpha"], strict=True))
+    queries, answers, source = _alignment_queries(dataset, truth, scores, meta["alignment"], config)
+    return ReportData(
+        ids=ids,
+        alpha=np.array([alpha[i] for i in ids]),
+        scores=scores,
+        episodes=[recordings[d.demonstrator_id].episodes[d.source_index] for d in dataset],
+        steps=[recordings[d.demonstrator_id].steps[d.source_index] for d in dataset],
+        restarts=meta["restarts"],
+        selected_restart=meta["selected_restart"],
+        dispersion_eps=config["dispersion_eps"],
+        min_heldout_t=config["min_heldout_t"],
+        alignment_status=meta["alignment"],
+        queries=queries,
+        answers=answers,
+        answers_source=source,
+        true_alpha=truth.realised_alphas(dataset) if truth is not None else None,
+        labels=truth.aligned(dataset) if truth is not None else None,
+        sources=sources,
+    )
+
+
+def _alignment_queries(dataset, truth, scores: list[np.ndarray], status: str, config: dict):
+    """The queries the run asked, drawn again as fit_stage1 drew them: same seed, scores before any flip.
+
+    The run saves only the verdict, not the queries or answers; the answers shown are the ground
+    truth's (a simulated fleet) or none.
+    """
+    from hetero_il_ros.core.alignment import GroundTruthOracle, select_queries
+
+    if status == "not_requested" or config["n_queries"] <= 0:
+        return (), None, "none"
+    asked = [1.0 - s for s in scores] if status == "flipped" else scores
+    queries = select_queries(dataset, asked, config["n_queries"], np.random.default_rng(config["seed"]))
+    if truth is None:
+        return queries, None, "not stored in the run"
+    return queries, GroundTruthOracle(dataset, truth)(queries), "ground truth"
+
+
+def load_learning_curves(path: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """A JSON object {curve name: [[iteration, value], ...]}, as a trainer writes its progress."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+        curves = {str(name): [(int(i), float(v)) for i, v in points] for name, points in doc.items()}
+    except FileNotFoundError:
+        raise InputError(f"learning curves {path} do not exist") from None
+    except (ValueError, TypeError, AttributeError) as err:
+        raise InputError(
+            f"{path}: expected a JSON object {{curve name: [[iteration, value], ...]}} ({type(err).__name__}: {err})"
+        ) from None
+    return curves
+
+
+def add_curation_commands(sub: argparse._SubParsersAction) -> None:
+    """The `export` and `report` subcommands, registered on hetero-il's subparsers."""
+    p = sub.add_parser(
+        "export",
+        help="write the curated subset and/or scored bags of a scored fleet",
+        description=cmd_export.__doc__
+        + f"\n\nOUT (a new folder) gets: curated.npz, manifest.json and bags/ (one bag of kept samples per "
+        f"demonstrator, with a fleet.yaml) for --top-k/--threshold; {SCORED_DIR}/<id>/ (each input bag, "
+        f"unchanged, plus a SampleScore per scored sample, MCAP with zstd and CRCs) for --scored-bags.",
+    )
+    _add_inputs(p)
+    p.add_argument("--out", required=True, help="new folder for the export (refused if it exists)")
+    rule = p.add_mutually_exclusive_group()
+    rule.add_argument(
+        "--top-k",
+        type=float,
+        metavar="K",
+        help="keep the fraction K (0 < K <= 1) of all samples with the highest scores, floor(K·N) samples",
+    )
+    rule.add_argument("--threshold", type=float, metavar="T", help="keep every sample with score > T (0 <= T < 1)")
+    p.add_argument("--scored-bags", action="store_true", help="also write the scored bags into OUT/scored/")
+    p.set_defaults(func=cmd_export)
+    p = sub.add_parser("report", help="one self-contained HTML page on a scored fleet", description=cmd_report.__doc__)
+    _add_inputs(p)
+    p.add_argument("--out", required=True, help="HTML file to write (replaced atomically if it exists)")
+    p.add_argument(
+        "--learning-curves",
+        metavar="JSON",
+        help="trainer progress, {curve name: [[iteration, value], ...]}: adds a learning-curve section",
+    )
+    p.set_defaults(func=cmd_report)
+
+
+def _add_inputs(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fleet", required=True, help="folder with one bag per demonstrator, or a fleet.yaml manifest")
+    p.add_argument("--run", required=True, help="the --out folder of hetero-il score (model/, scores.npz)")

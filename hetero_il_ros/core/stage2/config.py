@@ -1,0 +1,144 @@
+"""Stage 2 settings: one trainer, and every baseline and ablation as a small configuration of it.
+
+The defaults are sized for this project's 2-core CPU machines, not copied from the paper's
+Table 13 where that does not fit (each departure says why):
+
+  env_steps 5000 per iteration (Table 13: 15k). SAC runs at ~70 env steps/s here, so 15k steps
+    are ~4 min per iteration and the ~150k steps a run can afford would be 10 iterations — too
+    few for the early-stop rule (it needs p + 1 = 6 iterations to fire) to act. 5k gives 30.
+  f_steps 200 Adam updates per iteration (Table 13: "500 epochs"). Read as full passes over D
+    (30k samples / 1024) that is 15k updates, minutes per iteration and more than the policy
+    gets; read as updates it is one per 30 env steps, i.e. ~170 at 5k steps. 200 keeps that
+    ratio and costs ~3 s (a few % of an iteration).
+  SAC batch 256, lr 3e-4 (SB3 defaults; Table 13: 1024, 2e-3, which runs at ~25 steps/s here,
+    a third of the defaults' speed; see /work/shared/notes/rl-on-this-machine.md).
+  learning_starts 1000 (Table 13: 100): the random warm-up is also the first D_π the agent-
+    matching penalty sees, and 100 samples is a thin first agent set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+REWARD_MODELS = ("scoring", "gail", "none")
+DEMO_SETS = ("d_opt", "all", "oracle_optimal")
+DEMO_WEIGHTS = ("uniform", "wgail")
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Hyper-parameters of stable-baselines3's SAC (everything else is SB3's default)."""
+
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    buffer_size: int = 1_000_000  # Table 13; nothing is evicted within this project's budgets
+    learning_starts: int = 1000  # uniformly random warm-up steps, collected before iteration 1's f update
+    train_freq: int = 1
+    gradient_steps: int = 1
+    gamma: float = 0.99
+    net_arch: tuple[int, int] = (256, 256)  # two layers: the snapshot format of core.demonstrators
+
+    def __post_init__(self) -> None:
+        if len(self.net_arch) != 2:
+            raise ValueError(f"net_arch must have two hidden layers (DemonstratorPolicy's layout), got {self.net_arch}")
+
+    def kwargs(self) -> dict:
+        """Keyword arguments for `stable_baselines3.SAC`."""
+        d = asdict(self)
+        d["policy_kwargs"] = {"net_arch": list(d.pop("net_arch"))}
+        return d
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    """What to learn from, how f is refined, and the per-iteration budget.
+
+    reward_model  scoring: f starts from the Stage 1 model; its demonstration term is the
+                  surrogate loss with T over all of D (Eq. 6 with the Stage 1 α̂).
+                  gail:    f is a fresh discriminator (same MLP) pushed to 1 on the positive set.
+                  none:    behaviour cloning of the positive set; no reward, no env steps to learn.
+    demos         the positive set: d_opt (top-k of f, Algorithm 2), all of D, or oracle_optimal
+                  (the truly optimal samples: reads ground truth, for oracle baselines only).
+    relabel, early_stop   Algorithm 2 lines 7-8; they act only on demos = d_opt.
+    """
+
+    reward_model: str = "scoring"
+    demos: str = "d_opt"
+    relabel: bool = True
+    early_stop: bool = True
+    demo_weights: str = "uniform"  # wgail: positives sampled by WGAIL's importance weights
+    top_k: float | None = None  # fraction of D kept in D_opt; None: the mean of α̂ (the paper's choice)
+    delta: int = 30  # δ: D_opt counts as stable when fewer samples than this changed (Table 13)
+    patience: int = 5  # p: stable for this many consecutive iterations -> D_opt frozen (Table 13)
+    env_steps: int = 5000  # SAC env steps per iteration (see the module docstring)
+    f_steps: int = 200  # Adam updates of f per iteration (see the module docstring)
+    f_batch: int = 1024  # per term of Eq. 8 (Table 13)
+    f_lr: float = 1e-4  # Table 13
+    f_hidden: tuple[int, ...] = (256, 256)  # only for a fresh discriminator (gail); scoring keeps Stage 1's
+    agent_window: int | None = None  # most recent agent samples the penalty sees; None: env_steps
+    agent_weight: float = 1.0  # weight of the agent-matching penalty in Eq. 8
+    mixup_weight: float = 1.0  # weight of the mixup term in Eq. 8
+    alpha_prime: float = 0.5  # a' of T; must match the Stage 1 fit
+    log_f_floor: float = 1e-6  # reward = log(max(f, floor)): finite (>= -13.8) when f underflows to 0
+    wgail_beta: float = 1.0  # β of WGAIL's weight (f/(1-f) · π(a|s))^(1/(β+1))
+    wgail_weight_iterations: int = 5  # WGAIL's early stop: weights re-estimated only this many times
+    bc_steps: int = 1000  # behaviour cloning: actor updates per iteration
+    bc_batch: int = 256
+    eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
+    sac: SACConfig = field(default_factory=SACConfig)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def check(ok: bool, message: str) -> None:
+            if not ok:
+                raise ValueError(message)
+
+        check(self.reward_model in REWARD_MODELS, f"reward_model must be one of {REWARD_MODELS}")
+        check(self.demos in DEMO_SETS, f"demos must be one of {DEMO_SETS}")
+        check(self.demo_weights in DEMO_WEIGHTS, f"demo_weights must be one of {DEMO_WEIGHTS}")
+        check(
+            self.demos != "d_opt" or self.reward_model == "scoring",
+            "demos='d_opt' needs reward_model='scoring': D_opt is selected by the scoring model",
+        )
+        check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
+        check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
+        budgets = (self.env_steps, self.f_steps, self.f_batch, self.bc_steps, self.bc_batch, self.eval_episodes)
+        check(min(budgets) >= 1, "budgets and batch sizes must be >= 1")
+        check(self.delta >= 0 and self.patience >= 1, "delta must be >= 0 and patience >= 1")
+        check(0.0 < self.log_f_floor < 1.0, "log_f_floor must lie in (0, 1)")
+
+    @property
+    def uses_ground_truth(self) -> bool:
+        return self.demos == "oracle_optimal"
+
+    @property
+    def learns_from_reward(self) -> bool:
+        return self.reward_model != "none"
+
+    @property
+    def selects_d_opt(self) -> bool:
+        return self.demos == "d_opt"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Stage2Config:
+        """Inverse of `to_dict` (JSON turns tuples into lists)."""
+        d = dict(d)
+        sac = d.pop("sac")
+        sac = SACConfig(**{**sac, "net_arch": tuple(sac["net_arch"])})
+        return cls(**{**d, "f_hidden": tuple(d["f_hidden"]), "sac": sac})
+
+
+# Names that read ground truth end in "_oracle": they are upper bounds, not methods one can deploy.
+METHODS: dict[str, Stage2Config] = {
+    "scoring": Stage2Config(),  # ours: Algorithm 2
+    "scoring_no_relabel": Stage2Config(relabel=False),  # D_opt stays {f > 0.5} of Stage 1 (Sec. 4.5)
+    "scoring_no_early_stop": Stage2Config(early_stop=False),  # D_opt relabelled every iteration (Sec. 4.5)
+    "scoring_opt_known_oracle": Stage2Config(demos="oracle_optimal"),  # App. C.2 "Scoring opt. known"
+    "gail": Stage2Config(reward_model="gail", demos="all"),
+    "gail_os_oracle": Stage2Config(reward_model="gail", demos="oracle_optimal"),  # Sec. 4.2 "GAIL o.s."
+    "wgail": Stage2Config(reward_model="gail", demos="all", demo_weights="wgail"),
+    "bc": Stage2Config(reward_model="none", demos="all"),
+}

@@ -1,0 +1,346 @@
+"""Stage 2 (Algorithm 2): SAC on the learned reward log f, with f refined against the agent, as one
+resumable trainer that a script or a ROS node drives an iteration at a time.
+
+One iteration (`step`), in Algorithm 2's order:
+  1. D_π = the last `agent_window` transitions the agent collected (before the first iteration,
+     SB3's `learning_starts` uniformly random warm-up steps);
+  2. update f on Eq. 8 (refinement.py);
+  3. unless frozen, relabel D_opt = top-k of f over D and apply the early-stop rule (selection.py);
+  4. recompute every reward in the replay buffer with the new f (reward.py);
+  5. SAC learns `env_steps` steps on log f, which collects the next D_π;
+  6. evaluate the deterministic actor on the true reward, log, checkpoint.
+Behaviour cloning (reward_model="none") replaces 1-5 by `bc_steps` actor updates.
+
+The env is reset and reseeded from the iteration number at the start of every `learn`, so episodes
+are cut at iteration boundaries and a resumed run restarts the env exactly as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+
+from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
+from hetero_il_ros.core.em import Stage1Result
+from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.stage2.actor import actor_log_prob, behaviour_cloning
+from hetero_il_ros.core.stage2.checkpoint import (
+    capture_rng,
+    checkpoint_name,
+    latest_checkpoint,
+    restore_rng,
+    write_checkpoint,
+)
+from hetero_il_ros.core.stage2.config import Stage2Config
+from hetero_il_ros.core.stage2.refinement import Refiner, wgail_weights
+from hetero_il_ros.core.stage2.reward import LogScoreReward, buffer_transitions, log_score, relabel_replay_buffer
+from hetero_il_ros.core.stage2.selection import (
+    RelabelState,
+    initial_d_opt,
+    next_relabel_state,
+    set_changes,
+    top_k_indices,
+)
+
+EVAL_SEED = 777_000  # + config.seed: the same start states every iteration and for every method (paired curves)
+TRAIN_SEED = 100_000  # env seed of iteration t: config.seed * TRAIN_SEED + 2t (+1 for the warm-up)
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """Everything measured in one iteration (None: does not apply to this configuration)."""
+
+    iteration: int
+    env_steps: int  # cumulative env steps, the warm-up included
+    eval_return: float  # mean true return of the deterministic actor
+    eval_return_std: float
+    surrogate_reward: float | None  # mean log f per step over the transitions SAC collected this iteration
+    loss_f: float | None  # Eq. 8 and its three terms, means over this iteration's updates of f
+    loss_demo: float | None
+    loss_agent: float | None
+    loss_mixup: float | None
+    f_demos: float | None  # mean f over D after the update
+    f_positives_before: float | None  # mean f over the positives of this update (D_opt before relabelling)
+    f_positives: float | None
+    f_agent_before: float | None  # mean f over D_π, before and after the update
+    f_agent: float | None
+    d_opt_size: int  # size of the positive set after this iteration
+    d_opt_changes: int | None  # Δ_t; None when D_opt was not relabelled
+    stable_streak: int | None  # consecutive iterations with Δ_t < δ
+    d_opt_frozen: bool | None
+    bc_loss: float | None
+    timing: dict[str, float] = field(default_factory=dict)  # seconds per phase, SAC env steps/s
+
+
+Progress = Callable[[IterationRecord], None]
+
+
+class Stage2Trainer:
+    """Algorithm 2 and its baselines; `run` or `step`, then `policy()` for the result.
+
+    `model`/`alpha`: the Stage 1 scoring model and α̂ (required for reward_model="scoring"; the
+    model is copied, never changed in place). `truth` is accepted only by oracle configurations.
+    With `checkpoint_dir`, every iteration is checkpointed there and `resume` continues it.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        dataset: FleetDataset,
+        config: Stage2Config,
+        *,
+        model: ScoringModel | None = None,
+        alpha: np.ndarray | None = None,
+        truth: GroundTruth | None = None,
+        checkpoint_dir: str | Path | None = None,
+    ):
+        if config.reward_model == "scoring" and (model is None or alpha is None):
+            raise ValueError("reward_model='scoring' refines the Stage 1 model: pass model= and alpha=")
+        if config.uses_ground_truth != (truth is not None):
+            raise ValueError(
+                "ground truth is read only by oracle configurations (demos='oracle_optimal'), and they need it"
+            )
+        if config.reward_model == "gail":
+            torch.manual_seed(config.seed)
+            f = ScoringModel(dataset.state_dim, dataset.action_dim, config.f_hidden)
+            f.set_normalisation(dataset.features()[0])
+        else:
+            f = copy.deepcopy(model).cpu().eval() if config.reward_model == "scoring" else None
+        self._setup(env_id, dataset, config, f, alpha, checkpoint_dir)
+        if config.uses_ground_truth:
+            self.positives = np.flatnonzero(np.concatenate(truth.aligned(dataset)))
+        elif config.selects_d_opt:
+            self.positives = initial_d_opt(self.f.score(self.x))
+        else:
+            self.positives = np.arange(len(self.x))
+        self.weights = np.ones(len(self.positives)) if config.demo_weights == "wgail" else None
+
+    @classmethod
+    def from_stage1(cls, env_id: str, dataset: FleetDataset, result: Stage1Result, config: Stage2Config, **kwargs):
+        """Start from a Stage 1 fit: its model, its α̂ and its a'."""
+        config = dataclasses.replace(config, alpha_prime=result.config.alpha_prime)
+        return cls(env_id, dataset, config, model=result.model, alpha=result.alpha, **kwargs)
+
+    @classmethod
+    def resume(cls, checkpoint_dir: str | Path, dataset: FleetDataset) -> Stage2Trainer:
+        """The trainer exactly as it was after its last checkpointed iteration (same fleet required)."""
+        ckpt = latest_checkpoint(checkpoint_dir)
+        state = json.loads((ckpt / "state.json").read_text())
+        if state["fleet"] != _fleet_digest(dataset):
+            raise ValueError(f"{ckpt} was written for a different fleet than the one given")
+        config = Stage2Config.from_dict(state["config"])
+        f = ScoringModel.load(ckpt / "f")[0] if (ckpt / "f").is_dir() else None
+        self = cls.__new__(cls)
+        self._setup(state["env_id"], dataset, config, f, state["alpha"], checkpoint_dir, sac_zip=ckpt / "sac.zip")
+        if config.learns_from_reward:
+            self.sac.load_replay_buffer(ckpt / "replay_buffer.pkl")
+        with np.load(ckpt / "arrays.npz") as arrays:
+            self.positives = arrays["positives"]
+            self.weights = arrays["weights"] if "weights" in arrays else None
+        torch_state = torch.load(ckpt / "torch_state.pt", weights_only=True)
+        if self.refiner is not None:
+            self.refiner.optimizer.load_state_dict(torch_state["f_optimizer"])
+        self.iteration = state["iteration"]
+        self.relabel_state = RelabelState(**state["relabel"])
+        self.log = [IterationRecord(**r) for r in state["log"]]
+        restore_rng(state["rng"], torch_state["torch_rng"], self.rng)  # last: loading SAC reseeds the globals
+        return self
+
+    def _setup(
+        self,
+        env_id: str,
+        dataset: FleetDataset,
+        config: Stage2Config,
+        f: ScoringModel | None,
+        alpha: np.ndarray | list[float] | None,
+        checkpoint_dir: str | Path | None,
+        sac_zip: Path | None = None,
+    ) -> None:
+        self.env_id, self.dataset, self.config, self.f = env_id, dataset, config, f
+        self.alpha = None if alpha is None else np.asarray(alpha, np.float64)
+        self.checkpoint_dir = None if checkpoint_dir is None else Path(checkpoint_dir)
+        self.x, z = dataset.features()
+        self.k = None  # top-k fraction, for D_opt only
+        if config.selects_d_opt:
+            self.k = config.top_k if config.top_k is not None else float(self.alpha.mean())
+        self.rng = np.random.default_rng(config.seed)
+        self.iteration, self.log, self.relabel_state = 0, [], RelabelState()
+        env = gym.make(env_id)
+        if config.learns_from_reward:
+            env = LogScoreReward(env, self._reward)
+        if sac_zip is None:
+            self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.kwargs())
+        else:
+            self.sac = SAC.load(sac_zip, env=env, device="cpu")
+        mu = dataset.sizes / dataset.num_samples
+        self.refiner = None if f is None else Refiner(f, self.x, z, self.alpha, mu, config)
+
+    def _reward(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return log_score(self.f, states, actions, self.config.log_f_floor)
+
+    def run(self, iterations: int, progress: Progress | None = None) -> list[IterationRecord]:
+        """Iterate until `iterations` are done in total (a resumed trainer continues its count)."""
+        while self.iteration < iterations:
+            record = self.step()
+            if progress is not None:
+                progress(record)
+        return self.log
+
+    def step(self) -> IterationRecord:
+        """One iteration of Algorithm 2 (or of the configured baseline); logged, and checkpointed if asked."""
+        started = time.monotonic()
+        self.iteration += 1
+        cfg, timing = self.config, {}
+        if cfg.learns_from_reward:
+            measured = self._reward_iteration(timing)
+        else:
+            t0 = time.monotonic()
+            states, actions = self._split(self.x[self.positives])
+            measured = {"bc_loss": behaviour_cloning(self.sac, states, actions, cfg.bc_steps, cfg.bc_batch, self.rng)}
+            timing["bc_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        returns = evaluate(self.policy(), self.env_id, cfg.eval_episodes, seed=EVAL_SEED + cfg.seed)
+        timing["eval_s"] = time.monotonic() - t0
+        timing["wall_s"] = time.monotonic() - started
+        unset = {f.name: None for f in dataclasses.fields(IterationRecord)}
+        record = IterationRecord(
+            **{
+                **unset,
+                **measured,
+                "iteration": self.iteration,
+                "env_steps": int(self.sac.num_timesteps),
+                "eval_return": float(returns.mean()),
+                "eval_return_std": float(returns.std()),
+                "d_opt_size": len(self.positives),
+                "timing": timing,
+            }
+        )
+        self.log.append(record)
+        if self.checkpoint_dir is not None:
+            self.save_checkpoint()
+        return record
+
+    def _reward_iteration(self, timing: dict[str, float]) -> dict:
+        """Steps 1-5 of the module docstring; returns the measured fields of the iteration's record."""
+        cfg = self.config
+        if self.sac.num_timesteps == 0:
+            self._learn(cfg.sac.learning_starts, warm_up=True)  # SB3 takes no gradient step before learning_starts
+        t0 = time.monotonic()
+        agent_x = np.concatenate(buffer_transitions(self.sac, cfg.agent_window or cfg.env_steps), axis=1)
+        agent_x = agent_x.astype(np.float32)
+        before_agent, before_pos = _mean(self.f.score(agent_x)), _mean(self.f.score(self.x[self.positives]))
+        losses = self.refiner.update(agent_x, self.positives, self.weights, self.rng)
+        scores = self.f.score(self.x)
+        measured = {
+            "loss_f": losses.total,
+            "loss_demo": losses.demo,
+            "loss_agent": losses.agent,
+            "loss_mixup": losses.mixup,
+            "f_demos": _mean(scores),
+            "f_positives_before": before_pos,
+            "f_positives": _mean(scores[self.positives]),
+            "f_agent_before": before_agent,
+            "f_agent": _mean(self.f.score(agent_x)),
+        }
+        if cfg.selects_d_opt and cfg.relabel:
+            measured.update(self._relabel(scores))
+        if cfg.demo_weights == "wgail" and self.iteration <= cfg.wgail_weight_iterations:
+            f_pos = np.clip(scores[self.positives].astype(np.float64), 1e-7, 1 - 1e-7)
+            log_pi = actor_log_prob(self.sac, *self._split(self.x[self.positives]))
+            self.weights = wgail_weights(np.log(f_pos) - np.log1p(-f_pos), log_pi, cfg.wgail_beta)
+        timing["f_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        relabel_replay_buffer(self.sac, self._reward)
+        timing["relabel_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        self._learn(cfg.env_steps)
+        timing["sac_s"] = time.monotonic() - t0
+        timing["sac_steps_per_s"] = cfg.env_steps / timing["sac_s"]
+        measured["surrogate_reward"] = _mean(self._reward(*buffer_transitions(self.sac, cfg.env_steps)))
+        return measured
+
+    def _relabel(self, scores: np.ndarray) -> dict:
+        """Algorithm 2, lines 7-8: D_opt = top-k unless frozen; count Δ_t and apply the early-stop rule."""
+        cfg = self.config
+        if self.relabel_state.frozen:
+            return {"stable_streak": self.relabel_state.streak, "d_opt_frozen": True}
+        new = top_k_indices(scores, self.k)
+        changes = set_changes(self.positives, new)
+        self.positives = new
+        # without early stopping the streak is still counted (when it would have fired), never acted on
+        patience = cfg.patience if cfg.early_stop else sys.maxsize
+        self.relabel_state = next_relabel_state(self.relabel_state, changes, cfg.delta, patience)
+        return {
+            "d_opt_changes": changes,
+            "stable_streak": self.relabel_state.streak,
+            "d_opt_frozen": self.relabel_state.frozen,
+        }
+
+    def _learn(self, steps: int, warm_up: bool = False) -> None:
+        self.sac.env.seed(self.config.seed * TRAIN_SEED + 2 * self.iteration + int(warm_up))
+        self.sac._last_obs = None  # SB3 then resets the (just reseeded) env first: see the module docstring
+        self.sac.learn(steps, reset_num_timesteps=False, progress_bar=False)
+
+    def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return x[:, : self.dataset.state_dim], x[:, self.dataset.state_dim :]
+
+    def policy(self) -> DemonstratorPolicy:
+        """The current deterministic actor as a small numpy policy (what evaluation plays)."""
+        meta = {"env_id": self.env_id, "stage2_iteration": self.iteration, "config": self.config.to_dict()}
+        return policy_from_sb3(self.sac, meta)
+
+    def save_checkpoint(self) -> Path:
+        """This iteration's checkpoint under checkpoint_dir (atomically), plus the actor in policies/."""
+        if self.checkpoint_dir is None:
+            raise ValueError("no checkpoint_dir was given")
+        name = checkpoint_name(self.iteration)
+        self.policy().save(self.checkpoint_dir / "policies" / f"{name}.safetensors")
+        return write_checkpoint(self.checkpoint_dir, name, self._write)
+
+    def _write(self, directory: Path) -> None:
+        self.sac.save(directory / "sac.zip")
+        if self.config.learns_from_reward:
+            self.sac.save_replay_buffer(directory / "replay_buffer.pkl")
+        if self.f is not None:
+            self.f.save(directory / "f", {"stage2_iteration": self.iteration})
+        arrays = {"positives": self.positives} | ({} if self.weights is None else {"weights": self.weights})
+        np.savez(directory / "arrays.npz", **arrays)
+        rng, torch_rng = capture_rng(self.rng)
+        optimizer = {} if self.refiner is None else self.refiner.optimizer.state_dict()
+        torch.save({"torch_rng": torch_rng, "f_optimizer": optimizer}, directory / "torch_state.pt")
+        state = {
+            "env_id": self.env_id,
+            "config": self.config.to_dict(),
+            "alpha": None if self.alpha is None else self.alpha.tolist(),
+            "fleet": _fleet_digest(self.dataset),
+            "iteration": self.iteration,
+            "relabel": asdict(self.relabel_state),
+            "log": [asdict(r) for r in self.log],
+            "rng": rng,
+        }
+        (directory / "state.json").write_text(json.dumps(state))
+
+
+def _mean(values: np.ndarray) -> float | None:
+    return float(np.mean(values)) if len(values) else None
+
+
+def _fleet_digest(dataset: FleetDataset) -> str:
+    x, z = dataset.features()
+    h = hashlib.sha256(json.dumps(dataset.ids).encode())
+    h.update(np.ascontiguousarray(x).tobytes())
+    h.update(np.ascontiguousarray(z).tobytes())
+    return h.hexdigest()

@@ -1,0 +1,1 @@
+"""The ROS 2 nodes: thin adapters from topics, services and parameters to the core."""

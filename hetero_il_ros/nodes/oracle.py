@@ -1,0 +1,80 @@
+"""oracle: answers the scorer's alignment queries from a simulated fleet's ground truth.
+
+It plays the careful human expert so the pipeline runs unattended (demo, tests): when the scorer
+waits for a verdict it fetches the query, looks each sample up in the bags' evaluation topic, and
+says whether the predicted label is right. It checks that each queried state/action is the one
+in its bag, so a misindexed query is caught instead of answered.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hetero_il_msgs.msg import ScorerStatus
+from hetero_il_msgs.srv import GetAlignmentQuery, SubmitAlignmentVerdict
+from rclpy.node import Node
+
+from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.core.alignment import AlignmentQuery, GroundTruthOracle
+from hetero_il_ros.nodes.common import STATUS, declare, run
+from hetero_il_ros.nodes.scorer import QUERY_SRV, STATUS_TOPIC, VERDICT_SRV
+
+
+class OracleNode(Node):
+    def __init__(self) -> None:
+        super().__init__("oracle")
+        fleet = declare(self, "fleet", "", "the simulated fleet (bags with the ground-truth evaluation topic)")
+        self.n = declare(self, "n", 0, "samples to ask for (0: the scorer's default)")
+        self.dataset, recordings, failures = load_fleet(fleet)
+        for demo_id, reason in failures.items():
+            self.get_logger().warning(f"{demo_id} has no usable bag: {reason}")
+        self.oracle = GroundTruthOracle(self.dataset, load_ground_truth(fleet, recordings))
+        self.answered = 0
+        self._busy = False
+        self._query = self.create_client(GetAlignmentQuery, QUERY_SRV)
+        self._verdict = self.create_client(SubmitAlignmentVerdict, VERDICT_SRV)
+        self.create_subscription(ScorerStatus, STATUS_TOPIC, self._on_status, STATUS)
+
+    def _on_status(self, status: ScorerStatus) -> None:
+        if status.phase != "awaiting_verdict" or self._busy or not self._query.service_is_ready():
+            return
+        self._busy = True
+        self._query.call_async(GetAlignmentQuery.Request(n=self.n)).add_done_callback(self._on_query)
+
+    def _on_query(self, future) -> None:
+        response = future.result()
+        if response is None or not response.ok:
+            self.get_logger().warning(f"no query: {response.message if response else 'service call failed'}")
+            self._busy = False
+            return
+        queries = []
+        for s in response.samples:
+            d = self.dataset.demonstrations[self.dataset.index_of(s.demonstrator_id)]
+            if s.index >= len(d) or not np.allclose(d.states[s.index], np.asarray(s.state), atol=1e-6):
+                self.get_logger().error(
+                    f"query sample {s.demonstrator_id}[{s.index}] is not in the fleet I know: "
+                    "is this oracle reading the same bags as ingest?"
+                )
+                self._busy = False
+                return
+            queries.append(
+                AlignmentQuery(
+                    s.demonstrator_id, s.index, np.asarray(s.state), np.asarray(s.action), s.score, s.predicted_optimal
+                )
+            )
+        answers = self.oracle(queries)
+        request = SubmitAlignmentVerdict.Request(query_id=response.query_id, label_correct=answers)
+        self._verdict.call_async(request).add_done_callback(self._on_verdict)
+
+    def _on_verdict(self, future) -> None:
+        response = future.result()
+        self.answered += 1
+        self.get_logger().info(f"verdict sent: {response.message if response else 'service call failed'}")
+        self._busy = False
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(OracleNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

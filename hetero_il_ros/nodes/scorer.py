@@ -1,0 +1,296 @@
+"""scorer: accumulates the fleet's demonstrations, runs Stage 1 in a worker thread, serves alignment.
+
+Topics: /scorer/status (phase, restart k of R, epoch, dispersion, ETA), /scorer/expertise
+(latched), /scorer/scores (score chunks, replayed to late subscribers). Services:
+/scorer/alignment_query, /scorer/alignment_verdict, /scorer/get_scores. The executor thread only
+adapts messages; training runs in its own thread, so services answer while EM trains.
+Results go to `output_dir` (model/, scores.npz, expertise.json); finished EM restarts are kept in
+`output_dir/restarts`, so a restarted scorer with the same inputs resumes instead of retraining.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+from hetero_il_msgs.msg import (
+    AlignmentSample,
+    DemonstrationChunk,
+    DemonstratorExpertise,
+    FleetExpertise,
+    ScoreChunk,
+    ScorerStatus,
+)
+from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict
+from rclpy.node import Node
+
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, decide
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
+from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+from hetero_il_ros.fleet_transport import FleetAssembler
+from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, chunk_from_msg, declare, f32, run
+from hetero_il_ros.nodes.ingest import DEMONSTRATIONS
+from hetero_il_ros.run_output import save_run
+
+STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/expertise", "/scorer/scores"
+QUERY_SRV, VERDICT_SRV, SCORES_SRV = "/scorer/alignment_query", "/scorer/alignment_verdict", "/scorer/get_scores"
+
+
+class ScorerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("scorer")
+        d = Stage1Config()
+        self.output_dir = Path(
+            declare(self, "output_dir", "scorer_output", "folder for the model, scores and the restart cache (resume)")
+        )
+        self.expected = declare(
+            self,
+            "expected_demonstrators",
+            0,
+            "start once this many demonstrators are complete (0: when chunks stop coming)",
+        )
+        self.settle_s = declare(self, "settle_s", 3.0, "with expected_demonstrators 0: quiet time before starting, s")
+        self.wait_for_verdict = declare(
+            self, "wait_for_verdict", True, "hold the expertise until an expert verdict arrives (or the timeout)"
+        )
+        self.verdict_timeout_s = declare(self, "verdict_timeout_s", 120.0, "how long to wait for a verdict, s")
+        self.score_chunk = declare(self, "score_chunk_size", 10_000, "scores per published ScoreChunk")
+        threads = declare(self, "torch_threads", 1, "torch threads for training (2 cores here: 1)")
+        self.config = Stage1Config(
+            e_step=declare(self, "e_step", d.e_step, "E-step: hard (paper) | soft | posterior | hybrid"),
+            restarts=declare(self, "restarts", d.restarts, "random EM restarts R"),
+            epochs=declare(self, "epochs", d.epochs, "M-step epochs per restart"),
+            lr=declare(self, "lr", d.lr, "Adam learning rate of f"),
+            batch_size=declare(self, "batch_size", d.batch_size, "minibatch size"),
+            n_queries=declare(self, "n_queries", d.n_queries, "alignment queries offered to the expert"),
+            seed=declare(self, "seed", d.seed, "random seed"),
+            device=declare(self, "device", d.device, "torch device: cpu, or cuda where present"),
+            holdout=declare(self, "holdout", d.holdout, "fraction held out for the identifiability test"),
+            min_heldout_t=declare(self, "min_heldout_t", d.min_heldout_t, "held-out t a restart must exceed"),
+            dispersion_eps=declare(self, "dispersion_eps", d.dispersion_eps, "Var(alpha) a restart must exceed"),
+        )
+        torch.set_num_threads(threads)
+        self.assembler = FleetAssembler()
+        self.phase, self.message = "waiting", ""
+        self.progress: Stage1Progress | None = None
+        self.result: Stage1Result | None = None
+        self.dataset: FleetDataset | None = None
+        self.revision = 0
+        self.run_id = ""
+        self._queries: dict[str, tuple[int, list[AlignmentQuery]]] = {}
+        self._deadline = math.inf
+        self._last_chunk = time.monotonic()
+        self._lock = threading.Lock()
+        self._worker: threading.Thread | None = None
+
+        self.create_subscription(DemonstrationChunk, DEMONSTRATIONS, self._on_chunk, REPLAYED_STREAM)
+        self._status = self.create_publisher(ScorerStatus, STATUS_TOPIC, STATUS)
+        self._expertise = self.create_publisher(FleetExpertise, EXPERTISE_TOPIC, LATCHED)
+        self._scores = self.create_publisher(ScoreChunk, SCORES_TOPIC, REPLAYED_STREAM)
+        self.create_service(GetAlignmentQuery, QUERY_SRV, self._on_query)
+        self.create_service(SubmitAlignmentVerdict, VERDICT_SRV, self._on_verdict)
+        self.create_service(GetScores, SCORES_SRV, self._on_get_scores)
+        self.create_timer(0.5, self._tick)
+
+    # -- input -----------------------------------------------------------------------------------
+    def _on_chunk(self, msg: DemonstrationChunk) -> None:
+        verdict = self.assembler.add(chunk_from_msg(msg))
+        self._last_chunk = time.monotonic()
+        if verdict.startswith("rejected"):
+            self.get_logger().error(verdict)
+        elif verdict == "new" and self.phase not in ("waiting",):
+            self.get_logger().warning(
+                f"chunk for {msg.demonstrator_id!r} arrived after training started: restart the scorer to include it"
+            )
+
+    def _ready(self) -> bool:
+        complete, incomplete = self.assembler.complete(), self.assembler.incomplete()
+        if len(complete) < 2 or incomplete:
+            return False
+        if self.expected > 0:
+            return len(complete) >= self.expected
+        return time.monotonic() - self._last_chunk >= self.settle_s
+
+    # -- training --------------------------------------------------------------------------------
+    def _tick(self) -> None:
+        if self.phase == "waiting" and self._ready():
+            self.dataset = self.assembler.dataset()
+            self.run_id = f"{self.assembler.checksum():08x}-s{self.config.seed}"
+            self.phase, self.message = (
+                "training",
+                f"{len(self.dataset)} demonstrators, {self.dataset.num_samples} samples",
+            )
+            self.get_logger().info(f"Stage 1 starts: {self.message}")
+            self._worker = threading.Thread(target=self._train, name="stage1", daemon=True)
+            self._worker.start()
+        if self.phase == "awaiting_verdict" and time.monotonic() > self._deadline:
+            with self._lock:
+                self.result.apply_alignment(AlignmentOutcome("timeout"))
+                self._publish_results()
+            self.phase, self.message = "done", "no verdict before the timeout: orientation unverified"
+            self.get_logger().warning(self.message)
+        self._publish_status()
+
+    def _train(self) -> None:
+        try:
+            result = fit_stage1(
+                self.dataset, self.config, progress=self._on_progress, cache_dir=self.output_dir / "restarts"
+            )
+        except (NotIdentifiableError, FleetError, ValueError) as err:
+            self.phase, self.message = "failed", str(err)
+            self.get_logger().error(f"Stage 1 failed: {err}")
+            return
+        with self._lock:
+            self.result = result
+            if self.wait_for_verdict and self.config.n_queries > 0:
+                self._deadline = time.monotonic() + self.verdict_timeout_s
+                self.phase = "awaiting_verdict"
+                self.message = f"call {QUERY_SRV} and answer on {VERDICT_SRV} within {self.verdict_timeout_s:g} s"
+                save_run(result, self.output_dir, {"run_id": self.run_id})
+            else:
+                self._publish_results()
+                self.phase, self.message = "done", "orientation not verified by an expert"
+        self.get_logger().info(f"Stage 1 finished in {result.timing['total_s']:.1f} s: {self.message}")
+
+    def _on_progress(self, p: Stage1Progress) -> None:
+        self.progress = p
+
+    def _publish_results(self) -> None:
+        """Save and publish expertise and scores (caller holds the lock)."""
+        res = self.result
+        self.revision += 1
+        model_dir = save_run(res, self.output_dir, {"run_id": self.run_id, "revision": self.revision})
+        msg = FleetExpertise(
+            run_id=f"{self.run_id}-r{self.revision}",
+            e_step=self.config.e_step,
+            restarts_total=len(res.restarts),
+            restarts_accepted=sum(r.accepted for r in res.restarts),
+            selected_restart=res.selected,
+            dispersion=float(np.var(res.alpha)),
+            alignment=res.alignment.status,
+            model_dir=str(model_dir.resolve()),
+            demonstrators=[
+                DemonstratorExpertise(
+                    demonstrator_id=i, alpha=float(a), num_samples=len(s), num_dropped=res.dropped.get(i, 0)
+                )
+                for i, a, s in zip(res.ids, res.alpha, res.scores, strict=True)
+            ],
+        )
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._expertise.publish(msg)
+        for demo_id, scores in zip(res.ids, res.scores, strict=True):
+            for start in range(0, len(scores), self.score_chunk):
+                part = scores[start : start + self.score_chunk]
+                chunk = ScoreChunk(
+                    run_id=msg.run_id,
+                    demonstrator_id=demo_id,
+                    first_index=start,
+                    scores=f32(part),
+                    last=start + len(part) >= len(scores),
+                )
+                chunk.header.stamp = msg.header.stamp
+                self._scores.publish(chunk)
+
+    def _publish_status(self) -> None:
+        p = self.progress
+        msg = ScorerStatus(
+            phase=self.phase,
+            message=self.message,
+            restarts_total=self.config.restarts,
+            epochs_total=self.config.epochs,
+            eta_s=math.nan,
+        )
+        if p is not None:
+            msg.restart, msg.epoch, msg.dispersion = p.restart, p.epoch, p.dispersion
+            msg.eta_s = p.eta_s if self.phase == "training" else 0.0
+        if self.phase == "waiting":
+            msg.message = (
+                f"{len(self.assembler.complete())} demonstrators complete; still incomplete: "
+                f"{self.assembler.incomplete() or 'none'}"
+            )
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._status.publish(msg)
+
+    # -- services --------------------------------------------------------------------------------
+    def _on_query(self, request: GetAlignmentQuery.Request, response: GetAlignmentQuery.Response):
+        with self._lock:
+            if self.result is None:
+                response.ok, response.message = False, f"no model yet (phase {self.phase}): try again later"
+                return response
+            n = request.n or self.config.n_queries
+            queries = self.result.alignment_queries(self.dataset, n)
+            query_id = uuid.uuid4().hex[:12]
+            self._queries[query_id] = (self.revision, queries)
+        response.ok, response.query_id = True, query_id
+        response.message = f"{len(queries)} samples: for each, is the predicted label right?"
+        response.samples = [
+            AlignmentSample(
+                demonstrator_id=q.demonstrator_id,
+                index=q.index,
+                state=f32(q.state),
+                action=f32(q.action),
+                score=q.score,
+                predicted_optimal=q.predicted_optimal,
+            )
+            for q in queries
+        ]
+        return response
+
+    def _on_verdict(self, request: SubmitAlignmentVerdict.Request, response: SubmitAlignmentVerdict.Response):
+        with self._lock:
+            entry = self._queries.get(request.query_id)
+            if entry is None:
+                response.accepted = False
+                response.message = f"unknown query_id {request.query_id!r}: call {QUERY_SRV} first and quote its id"
+                return response
+            revision, queries = entry
+            if revision != self.revision:
+                response.accepted = False
+                response.message = "this query predates the last flip: its predicted labels are stale; ask again"
+                return response
+            answers = list(request.label_correct)
+            if len(answers) != len(queries):
+                response.accepted = False
+                response.message = f"{len(answers)} answers for {len(queries)} samples: answer every sample once"
+                return response
+            outcome = decide(queries, answers)
+            self.result.apply_alignment(outcome)
+            del self._queries[request.query_id]
+            self._publish_results()
+        self.phase = "done"
+        self.message = f"expert verdict: {outcome.status} ({sum(answers)}/{len(answers)} labels right)"
+        self.get_logger().info(self.message)
+        response.accepted, response.flipped, response.message = True, outcome.flipped, self.message
+        return response
+
+    def _on_get_scores(self, request: GetScores.Request, response: GetScores.Response):
+        with self._lock:
+            if self.result is None:
+                response.ok, response.message = False, f"no scores yet (phase {self.phase})"
+                return response
+            if request.demonstrator_id not in self.result.ids:
+                response.ok = False
+                response.message = f"unknown demonstrator {request.demonstrator_id!r}; known: {self.result.ids}"
+                return response
+            scores = self.result.scores[self.result.ids.index(request.demonstrator_id)]
+        stop = len(scores) if request.stop == 0 else min(request.stop, len(scores))
+        if request.start > stop:
+            response.ok, response.message = False, f"start {request.start} is past the end ({len(scores)} samples)"
+            return response
+        response.ok, response.scores = True, f32(scores[request.start : stop])
+        response.message = f"scores {request.start}..{stop} of {len(scores)}"
+        return response
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(ScorerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,326 @@
+"""The fleet report: one self-contained HTML page a team can mail around and open anywhere.
+
+Figures are PNGs embedded as base64 data URIs, so the page has no side files to lose. Drawn
+with matplotlib's Agg canvas on bare Figure objects (no pyplot): no display needed and no global
+state shared with whatever else runs in the process.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from hetero_il_ros.core.alignment import AlignmentQuery
+from hetero_il_ros.core.atomic import atomic_write_text
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.em import Stage1Result
+
+EPISODES_SHOWN = 3  # episodes per demonstrator in the score-along-episode figure
+PANEL_COLUMNS = 3
+
+ALIGNMENT_VERDICTS = {
+    "verified": "the expert agreed with the predicted labels: f and α̂ are used as trained",
+    "flipped": "a majority of the expert's answers said the labels were upside down: f and α̂ were flipped",
+    "no_answer": "nobody answered the queries: the orientation of f is unverified",
+    "not_requested": "no expert was asked: the orientation of f is unverified (f and 1 − f fit the data equally)",
+}
+
+
+@dataclass(frozen=True)
+class ReportData:
+    """Everything the page shows; per-demonstrator lists are aligned with `ids`."""
+
+    ids: list[str]
+    alpha: np.ndarray
+    scores: list[np.ndarray]
+    episodes: list[np.ndarray]  # episode of each scored sample
+    steps: list[np.ndarray]  # step of each scored sample
+    restarts: list[dict]  # RestartResult.summary() each, as in model.json "restarts"
+    selected_restart: int
+    dispersion_eps: float
+    min_heldout_t: float
+    alignment_status: str
+    queries: Sequence[AlignmentQuery] = ()
+    answers: Sequence[bool] | None = None  # per query: was the predicted label right
+    answers_source: str = "the expert"
+    true_alpha: np.ndarray | None = None
+    labels: list[np.ndarray] | None = None  # ground truth per scored sample (simulated fleets)
+    sources: dict[str, str] = field(default_factory=dict)  # shown at the top: fleet, run, ...
+
+    @classmethod
+    def from_result(
+        cls,
+        result: Stage1Result,
+        episodes: list[np.ndarray],
+        steps: list[np.ndarray],
+        true_alpha: np.ndarray | None = None,
+        labels: list[np.ndarray] | None = None,
+        sources: dict[str, str] | None = None,
+    ) -> ReportData:
+        """From a fit in this process: the queries and answers are the ones actually exchanged."""
+        return cls(
+            ids=list(result.ids),
+            alpha=np.asarray(result.alpha),
+            scores=list(result.scores),
+            episodes=episodes,
+            steps=steps,
+            restarts=[r.summary() for r in result.restarts],
+            selected_restart=result.selected,
+            dispersion_eps=result.config.dispersion_eps,
+            min_heldout_t=result.config.min_heldout_t,
+            alignment_status=result.alignment.status,
+            queries=result.alignment.queries,
+            answers=result.alignment.label_correct or None,
+            true_alpha=true_alpha,
+            labels=labels,
+            sources=sources or {},
+        )
+
+
+def write_report(
+    path: str | Path, data: ReportData, learning_curves: dict[str, list[tuple[int, float]]] | None = None
+) -> Path:
+    """Render the page to `path` atomically; the learning-curve section appears only when curves are given."""
+    sections = [
+        _section("Estimated expertise", _expertise_table(data), _figure(_expertise_figure(data))),
+        _section(
+            "Scores per demonstrator",
+            "<p>Distribution of f(s, a) over each demonstrator's scored samples"
+            + (", split by the ground-truth label." if data.labels is not None else ".")
+            + "</p>",
+            _figure(_histogram_figure(data)),
+        ),
+        _section(
+            "Scores along episodes",
+            f"<p>f along the first {EPISODES_SHOWN} episodes of each demonstrator"
+            + ("; dots mark truly optimal steps." if data.labels is not None else ".")
+            + "</p>",
+            _figure(_episode_figure(data)),
+        ),
+        _section("EM restarts", _restart_table(data), _figure(_restart_figure(data))),
+        _section("Alignment", _alignment_html(data)),
+    ]
+    if learning_curves:
+        sections.append(
+            _section(
+                "Trainer learning curves",
+                "<p>Per-iteration progress of the policy trained on the scored data.</p>",
+                _figure(_learning_curve_figure(learning_curves)),
+            )
+        )
+    sources = "".join(f"<li>{html.escape(k)}: <code>{html.escape(v)}</code></li>" for k, v in data.sources.items())
+    page = _PAGE.format(
+        summary=f"{len(data.ids)} demonstrators, {sum(len(s) for s in data.scores)} scored samples",
+        sources=f"<ul>{sources}</ul>" if sources else "",
+        body="\n".join(sections),
+    )
+    return atomic_write_text(path, page)
+
+
+_PAGE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>Fleet report</title>
+<style>
+body {{ font-family: sans-serif; max-width: 1180px; margin: 1.5em auto; padding: 0 1em; color: #222; }}
+h1 {{ margin-bottom: 0.2em; }} h2 {{ border-bottom: 1px solid #ccc; padding-bottom: 0.2em; margin-top: 1.6em; }}
+table {{ border-collapse: collapse; margin: 0.6em 0; }}
+th, td {{ border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }}
+th {{ background: #f2f2f2; }} td:first-child, th:first-child {{ text-align: left; }}
+td.text {{ text-align: left; }} .ok {{ color: #1a7f37; }} .bad {{ color: #b3261e; }}
+img {{ max-width: 100%; }}
+</style></head><body>
+<h1>Fleet report</h1>
+<p>{summary}</p>
+{sources}
+{body}
+</body></html>
+"""
+
+
+def _section(title: str, *parts: str) -> str:
+    return f"<section><h2>{html.escape(title)}</h2>\n" + "\n".join(parts) + "\n</section>"
+
+
+def _figure(fig: Figure) -> str:
+    buf = io.BytesIO()
+    FigureCanvasAgg(fig).print_png(buf)
+    alt = html.escape(fig.get_suptitle() or "figure")
+    return f'<p><img alt="{alt}" src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}"></p>'
+
+
+def _panels(n: int, title: str, height: float = 2.6) -> tuple[Figure, list]:
+    """A grid of n small panels, PANEL_COLUMNS wide; spare cells are hidden."""
+    cols = min(PANEL_COLUMNS, n)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(4.0 * cols, height * rows + 0.6), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    fig.suptitle(title)
+    return fig, list(axes[:n])
+
+
+def _expertise_table(data: ReportData) -> str:
+    head = "<tr><th>demonstrator</th><th>scored samples</th><th>α̂</th>"
+    if data.true_alpha is not None:
+        head += "<th>α true</th><th>|error|</th>"
+    rows = [head + "</tr>"]
+    for i, demo_id in enumerate(data.ids):
+        row = f"<tr><td>{html.escape(demo_id)}</td><td>{len(data.scores[i])}</td><td>{data.alpha[i]:.3f}</td>"
+        if data.true_alpha is not None:
+            row += f"<td>{data.true_alpha[i]:.3f}</td><td>{abs(data.alpha[i] - data.true_alpha[i]):.3f}</td>"
+        rows.append(row + "</tr>")
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _expertise_figure(data: ReportData) -> Figure:
+    fig = Figure(figsize=(max(6.0, 1.1 * len(data.ids) + 2), 3.6), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(data.ids))
+    width = 0.4 if data.true_alpha is not None else 0.6
+    ax.bar(x - (width / 2 if data.true_alpha is not None else 0), data.alpha, width, label="estimated α̂")
+    if data.true_alpha is not None:
+        ax.bar(x + width / 2, data.true_alpha, width, label="true α", color="0.6")
+    ax.set_xticks(x, data.ids, rotation=30 if len(data.ids) > 6 else 0)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("demonstrator")
+    ax.set_ylabel("expertise (fraction of optimal samples)")
+    ax.legend(loc="upper left")
+    fig.suptitle("Expertise per demonstrator")
+    return fig
+
+
+def _histogram_figure(data: ReportData) -> Figure:
+    fig, axes = _panels(len(data.ids), "Score histograms")
+    bins = np.linspace(0, 1, 26)
+    for i, ax in enumerate(axes):
+        s = data.scores[i]
+        if data.labels is not None:
+            lab = data.labels[i]
+            ax.hist(
+                [s[lab], s[~lab]],
+                bins,
+                stacked=True,
+                label=["truly optimal", "truly suboptimal"],
+                color=["tab:green", "tab:red"],
+            )
+        else:
+            ax.hist(s, bins, color="tab:blue")
+        ax.set_title(f"{data.ids[i]} (α̂ = {data.alpha[i]:.2f})", fontsize=10)
+        ax.set_xlabel("score f(s, a)")
+        ax.set_ylabel("samples")
+    if data.labels is not None:
+        axes[0].legend(fontsize=8)
+    return fig
+
+
+def _episode_figure(data: ReportData) -> Figure:
+    fig, axes = _panels(len(data.ids), "Score along episodes")
+    for i, ax in enumerate(axes):
+        episodes = data.episodes[i]
+        for ep in list(dict.fromkeys(episodes.tolist()))[:EPISODES_SHOWN]:
+            rows = np.flatnonzero(episodes == ep)
+            rows = rows[np.argsort(data.steps[i][rows], kind="stable")]
+            (line,) = ax.plot(data.steps[i][rows], data.scores[i][rows], lw=1, label=f"episode {ep}")
+            if data.labels is not None:
+                good = rows[data.labels[i][rows]]
+                ax.plot(data.steps[i][good], data.scores[i][good], "o", ms=2.5, color=line.get_color())
+        ax.axhline(0.5, color="0.5", lw=0.8, ls="--")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(data.ids[i], fontsize=10)
+        ax.set_xlabel("step")
+        ax.set_ylabel("score f(s, a)")
+        ax.legend(fontsize=7, loc="lower right")
+    return fig
+
+
+def _restart_table(data: ReportData) -> str:
+    rows = [
+        "<tr><th>restart</th><th>seed</th><th>Var(α̂)</th><th>held-out gain (nats)</th><th>held-out t</th>"
+        "<th>final loss</th><th>seconds</th><th>verdict</th></tr>"
+    ]
+    for r in data.restarts:
+        verdict = "selected" if r["restart"] == data.selected_restart else ("accepted" if r["accepted"] else "rejected")
+        css = "ok" if r["accepted"] else "bad"
+        rows.append(
+            f"<tr><td>{r['restart']}</td><td>{r['seed']}</td><td>{r['dispersion']:.3g}</td>"
+            f"<td>{r['heldout_gain']:.3g}</td><td>{r['heldout_t']:.1f}</td><td>{r['loss_curve'][-1]:.4f}</td>"
+            f"<td>{r['seconds']:.1f}</td><td class='text {css}' title='{html.escape(r['reason'])}'>{verdict}</td></tr>"
+        )
+    return (
+        f"<p>A restart is accepted when Var(α̂) &gt; {data.dispersion_eps:g} and f beats the priors on held-out "
+        f"samples by t &gt; {data.min_heldout_t:g}; the accepted one with the largest held-out gain is selected.</p>"
+        "<table>" + "".join(rows) + "</table>"
+    )
+
+
+def _restart_figure(data: ReportData) -> Figure:
+    fig = Figure(figsize=(12, 3.6), layout="constrained")
+    loss_ax, disp_ax, t_ax = fig.subplots(1, 3)
+    x = np.arange(len(data.restarts))
+    colors = ["tab:green" if r["accepted"] else "tab:red" for r in data.restarts]
+    for r in data.restarts:
+        selected = r["restart"] == data.selected_restart
+        loss_ax.plot(
+            np.arange(1, len(r["loss_curve"]) + 1),
+            r["loss_curve"],
+            lw=2.2 if selected else 1,
+            label=f"restart {r['restart']}" + (" (selected)" if selected else ""),
+        )
+    loss_ax.set(title="Surrogate loss", xlabel="epoch", ylabel="training loss")
+    loss_ax.legend(fontsize=7)
+    disp_ax.bar(x, [max(r["dispersion"], 1e-12) for r in data.restarts], color=colors)
+    disp_ax.axhline(data.dispersion_eps, color="k", ls="--", lw=1, label=f"ε = {data.dispersion_eps:g}")
+    disp_ax.set_yscale("log")
+    disp_ax.set(title="Expertise dispersion", xlabel="restart", ylabel="Var(α̂)")
+    disp_ax.legend(fontsize=8)
+    t_ax.bar(x, [np.nan_to_num(r["heldout_t"]) for r in data.restarts], color=colors)
+    t_ax.axhline(data.min_heldout_t, color="k", ls="--", lw=1, label=f"minimum t = {data.min_heldout_t:g}")
+    t_ax.set(title="Held-out gain over the priors", xlabel="restart", ylabel="t statistic")
+    t_ax.legend(fontsize=8)
+    for ax in (disp_ax, t_ax):
+        ax.set_xticks(x, [str(r["restart"]) for r in data.restarts])
+    fig.suptitle("EM restarts (green: accepted, red: rejected)")
+    return fig
+
+
+def _alignment_html(data: ReportData) -> str:
+    verdict = ALIGNMENT_VERDICTS.get(data.alignment_status, data.alignment_status)
+    out = f"<p><b>Verdict: {html.escape(data.alignment_status)}</b> — {html.escape(verdict)}.</p>"
+    if not data.queries:
+        return out + "<p>No alignment queries were asked.</p>"
+    rows = [
+        "<tr><th>demonstrator</th><th>sample</th><th>score</th><th>predicted label</th>"
+        f"<th>answer ({html.escape(data.answers_source)})</th></tr>"
+    ]
+    for i, q in enumerate(data.queries):
+        if data.answers is None:
+            answer = "—"
+        else:
+            answer = "<span class='ok'>right</span>" if data.answers[i] else "<span class='bad'>wrong</span>"
+        label = "optimal" if q.predicted_optimal else "suboptimal"
+        rows.append(
+            f"<tr><td>{html.escape(q.demonstrator_id)}</td><td>{q.index}</td><td>{q.score:.3f}</td>"
+            f"<td class='text'>{label}</td><td class='text'>{answer}</td></tr>"
+        )
+    return out + "<p>Scores and labels as shown to the expert, before any flip.</p><table>" + "".join(rows) + "</table>"
+
+
+def _learning_curve_figure(curves: dict[str, list[tuple[int, float]]]) -> Figure:
+    fig, axes = _panels(len(curves), "Trainer learning curves")
+    for ax, (name, points) in zip(axes, curves.items(), strict=True):
+        it, value = np.asarray(points, float).reshape(-1, 2).T
+        ax.plot(it, value, lw=1.2)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(name)
+    return fig

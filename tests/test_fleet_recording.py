@@ -1,0 +1,129 @@
+"""Simulated fleets in MuJoCo: shipped demonstrators, the recorder's bags, and Stage 1 on them."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.bag_io.record import GROUND_TRUTH, record_fleet
+from hetero_il_ros.bag_io.writer import BagExistsError
+from hetero_il_ros.cli import main as cli
+from hetero_il_ros.core.alignment import GroundTruthOracle
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.fleet_sim import LaggedPolicy, mixture_demonstrator
+
+POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
+DEFAULT_FLEET = Path(__file__).resolve().parents[1] / "bags" / "default_fleet"
+
+
+@pytest.fixture(scope="module")
+def policies():
+    return DemonstratorPolicy.load(POLICIES / "optimal.safetensors"), DemonstratorPolicy.load(
+        POLICIES / "suboptimal.safetensors"
+    )
+
+
+@pytest.mark.parametrize("name", ["optimal", "suboptimal"])
+def test_shipped_checkpoints_reach_their_tabulated_return(name):
+    policy = DemonstratorPolicy.load(POLICIES / f"{name}.safetensors")
+    table = json.loads((POLICIES / "selection.json").read_text())[name]
+    returns = evaluate(policy, "Hopper-v5", episodes=3, seed=50_000)  # the seeds of the table, first 3
+    assert abs(returns.mean() - table["reeval_return_mean"]) <= 3 * table["reeval_return_std"] + 0.05 * abs(
+        table["reeval_return_mean"]
+    )
+
+
+def test_suboptimal_is_clearly_worse_but_purposeful(policies):
+    table = json.loads((POLICIES / "selection.json").read_text())
+    ratio = table["suboptimal"]["reeval_return_mean"] / table["optimal"]["reeval_return_mean"]
+    assert 0.1 <= ratio <= 0.4
+
+
+def test_recorder_round_trip(tmp_path, policies):
+    optimal, sub = policies
+    out = record_fleet("Hopper-v5", optimal, [sub, LaggedPolicy(optimal, 3)], [0.2, 0.7], 400, tmp_path / "f", seed=3)
+    dataset, recordings, failures = load_fleet(out)
+    assert failures == {} and dataset.ids == ["demonstrator_0", "demonstrator_1"]
+    truth = load_ground_truth(out, recordings)
+    np.testing.assert_allclose(truth.realised_alphas(dataset), [0.2, 0.7])
+    # the bags hold exactly what the simulator produced (same seeds -> same trajectories)
+    import gymnasium as gym
+
+    rng = np.random.default_rng(3)
+    env = gym.make("Hopper-v5")
+    traj = mixture_demonstrator(env, optimal, sub, 0.2, 400, rng, seed=3 * 1_000_000)
+    np.testing.assert_array_equal(recordings["demonstrator_0"].states, traj.states)
+    np.testing.assert_array_equal(recordings["demonstrator_0"].actions, traj.actions)
+    np.testing.assert_array_equal(truth.aligned(dataset)[0], traj.optimal)
+    # labels live only in ground_truth.yaml and the evaluation topic, never in the manifest
+    manifest = yaml.safe_load((out / "fleet.yaml").read_text())
+    assert "alpha" not in json.dumps(manifest) and (out / GROUND_TRUTH).is_file()
+    with pytest.raises(BagExistsError):
+        record_fleet("Hopper-v5", optimal, [sub], [0.5, 0.6], 10, out)
+
+
+def test_recorded_mini_fleet_scored_end_to_end(tmp_path, policies):
+    optimal, sub = policies
+    alphas = [0.1, 0.5, 0.9]
+    out = record_fleet("Hopper-v5", optimal, [sub], alphas, 1500, tmp_path / "f", seed=1)
+    dataset, recordings, _ = load_fleet(out)
+    truth = load_ground_truth(out, recordings)
+    cfg = Stage1Config(lr=1e-3, batch_size=500, epochs=20, restarts=2)
+    res = fit_stage1(dataset, cfg, query=GroundTruthOracle(dataset, truth))
+    assert np.abs(res.alpha - np.array(alphas)).mean() < 0.03
+
+
+def test_cli_record_then_score(tmp_path, capsys):
+    assert (
+        cli(
+            [
+                "record",
+                "--policies",
+                str(POLICIES),
+                "--alphas",
+                "0.2,0.8",
+                "--samples",
+                "300",
+                "--suboptimal",
+                "per-operator",
+                "--out",
+                str(tmp_path / "f"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        cli(
+            [
+                "score",
+                "--fleet",
+                str(tmp_path / "f"),
+                "--restarts",
+                "1",
+                "--epochs",
+                "10",
+                "--lr",
+                "1e-3",
+                "--out",
+                str(tmp_path / "run"),
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "demonstrator_0" in out and "alpha_true" in out
+    assert json.loads((tmp_path / "run" / "expertise.json").read_text()).keys() == {"demonstrator_0", "demonstrator_1"}
+    assert cli(["score", "--fleet", str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not DEFAULT_FLEET.is_dir(), reason="default fleet not shipped yet")
+def test_shipped_default_fleet_is_complete():
+    dataset, recordings, failures = load_fleet(DEFAULT_FLEET)
+    assert failures == {} and len(dataset) == 6 and all(len(r.problems) == 0 for r in recordings.values())
+    truth = load_ground_truth(DEFAULT_FLEET, recordings)
+    np.testing.assert_allclose(truth.realised_alphas(dataset), np.linspace(0.1, 0.9, 6), atol=1e-3)

@@ -1,0 +1,154 @@
+"""The Stage 2 trainer on Hopper-v5 with tiny budgets: a fleet recorded from the shipped demonstrators."""
+
+import dataclasses
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy
+from hetero_il_ros.core.em import Stage1Config, train_scoring_model
+from hetero_il_ros.core.fleet_sim import mixture_demonstrator
+from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
+from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
+
+POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
+ALPHAS = np.array([0.2, 0.8])
+# seconds, not minutes: small networks, a few hundred env steps per iteration
+TINY = {
+    "env_steps": 200,
+    "f_steps": 100,
+    "f_batch": 128,
+    "f_lr": 1e-3,
+    "f_hidden": (64, 64),
+    "bc_steps": 50,
+    "eval_episodes": 1,
+    "sac": SACConfig(batch_size=64, buffer_size=2000, learning_starts=100, net_arch=(64, 64)),
+}
+
+
+def tiny(name: str = "scoring", **changes) -> Stage2Config:
+    return dataclasses.replace(METHODS[name], **{**TINY, **changes})
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    """Two demonstrators (α = 0.2, 0.8) of 300 samples from real rollouts, and a Stage 1 f fitted with α known."""
+    optimal = DemonstratorPolicy.load(POLICIES / "optimal.safetensors")
+    sub = DemonstratorPolicy.load(POLICIES / "suboptimal.safetensors")
+    env, rng = gym.make("Hopper-v5"), np.random.default_rng(0)
+    arrays, labels = {}, {}
+    for i, alpha in enumerate(ALPHAS):
+        traj = mixture_demonstrator(env, optimal, sub, float(alpha), 300, rng, seed=1000 * i)
+        arrays[f"demo_{i}"], labels[f"demo_{i}"] = (traj.states, traj.actions), traj.optimal
+    dataset = FleetDataset.from_arrays(arrays)
+    model = train_scoring_model(dataset, ALPHAS, Stage1Config(hidden=(64, 64), lr=1e-3, batch_size=200, epochs=20))
+    return dataset, GroundTruth(labels), model
+
+
+def trainer(fleet, config: Stage2Config, **kwargs) -> Stage2Trainer:
+    dataset, truth, model = fleet
+    truth = truth if config.uses_ground_truth else None
+    return Stage2Trainer("Hopper-v5", dataset, config, model=model, alpha=ALPHAS, truth=truth, **kwargs)
+
+
+def comparable(record) -> dict:
+    """A record without its wall-clock timings."""
+    return {k: v for k, v in dataclasses.asdict(record).items() if k != "timing"}
+
+
+def test_the_learner_trains_on_log_f_never_on_the_true_reward(fleet):
+    t = trainer(fleet, tiny())
+    t.step()
+    states, actions = buffer_transitions(t.sac)
+    stored = t.sac.replay_buffer.rewards[: t.sac.replay_buffer.pos, 0]
+    np.testing.assert_allclose(stored, log_score(t.f, states, actions), rtol=1e-6)
+    # Hopper's true reward is positive while alive (+1 per step); log f is never above 0 nor below log(1e-6)
+    assert np.all(stored <= 0) and np.all(stored >= np.log(1e-6) - 1e-6)
+    assert t.sac.env.envs[0].unwrapped.spec.id == "Hopper-v5"
+
+
+def test_refinement_pushes_agent_samples_down_and_keeps_d_opt_up(fleet):
+    t = trainer(fleet, tiny())
+    first = t.step()
+    assert first.f_agent < 0.5 * first.f_agent_before
+    assert first.f_positives > first.f_positives_before - 0.05
+    for record in [first, t.step(), t.step()]:
+        assert record.f_positives > record.f_agent + 0.5
+        assert record.d_opt_size == 300  # ⌊k·|D|⌋ with k = mean(α̂) = 0.5
+
+
+def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
+    small = {"env_steps": 50, "delta": 10**9, "patience": 1}  # every Δ_t counts as small: freeze at once
+    records = trainer(fleet, tiny(**small)).run(2)
+    assert [(r.stable_streak, r.d_opt_frozen) for r in records] == [(1, True), (1, True)]
+    assert records[0].d_opt_changes is not None and records[1].d_opt_changes is None  # frozen: not relabelled
+    never = trainer(fleet, tiny("scoring_no_early_stop", **small)).run(2)
+    assert [(r.stable_streak, r.d_opt_frozen) for r in never] == [(1, False), (2, False)]  # counted, not acted on
+    assert never[1].d_opt_changes is not None
+    fixed = trainer(fleet, tiny("scoring_no_relabel", env_steps=50))
+    before = fixed.positives.copy()
+    fixed.step()
+    np.testing.assert_array_equal(fixed.positives, before)  # stays {f > 0.5} of Stage 1
+    np.testing.assert_array_equal(before, np.flatnonzero(fleet[2].score(fleet[0].features()[0]) > 0.5))
+
+
+def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path):
+    straight = trainer(fleet, tiny(), checkpoint_dir=tmp_path / "a")
+    straight.run(2)
+    first = trainer(fleet, tiny(), checkpoint_dir=tmp_path / "b")
+    first.run(1)
+    assert comparable(first.log[0]) == comparable(straight.log[0])  # same seed, same numbers: deterministic
+    resumed = Stage2Trainer.resume(tmp_path / "b", fleet[0])
+    assert resumed.iteration == 1
+    resumed.run(2)
+    assert comparable(resumed.log[1]) == comparable(straight.log[1])
+    np.testing.assert_array_equal(resumed.positives, straight.positives)
+    for a, b in zip(resumed.f.state_dict().values(), straight.f.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(resumed.sac.policy.state_dict().values(), straight.sac.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert (tmp_path / "b" / "latest").read_text() == "iter_0002"
+    assert sorted(p.name for p in (tmp_path / "b" / "policies").iterdir()) == [
+        "iter_0001.json",
+        "iter_0001.safetensors",
+        "iter_0002.json",
+        "iter_0002.safetensors",
+    ]
+
+
+def test_resume_refuses_a_different_fleet(fleet, tmp_path):
+    trainer(fleet, tiny("bc"), checkpoint_dir=tmp_path).step()
+    dataset = fleet[0]
+    other = FleetDataset.from_arrays({d.demonstrator_id: (d.states[1:], d.actions[1:]) for d in dataset})
+    with pytest.raises(ValueError, match="different fleet"):
+        Stage2Trainer.resume(tmp_path, other)
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_every_method_runs_an_iteration(fleet, name):
+    seen = []
+    t = trainer(fleet, tiny(name))
+    [record] = t.run(1, progress=seen.append)
+    assert seen == [record] and np.isfinite(record.eval_return)
+    if METHODS[name].learns_from_reward:
+        assert record.env_steps == TINY["sac"].learning_starts + TINY["env_steps"]
+        assert all(np.isfinite(v) for v in (record.loss_f, record.loss_demo, record.loss_agent, record.loss_mixup))
+        assert record.f_agent < record.f_agent_before
+    else:
+        assert record.env_steps == 0 and np.isfinite(record.bc_loss)
+    if METHODS[name].uses_ground_truth:
+        assert record.d_opt_size == int(np.concatenate(fleet[1].aligned(fleet[0])).sum())
+    if name == "wgail":
+        assert t.weights is not None and not np.allclose(t.weights, 1.0) and t.weights.mean() == pytest.approx(1.0)
+
+
+def test_ground_truth_is_refused_outside_oracle_configurations(fleet):
+    dataset, truth, model = fleet
+    with pytest.raises(ValueError, match="oracle"):
+        Stage2Trainer("Hopper-v5", dataset, tiny(), model=model, alpha=ALPHAS, truth=truth)
+    with pytest.raises(ValueError, match="oracle"):
+        Stage2Trainer("Hopper-v5", dataset, tiny("gail_os_oracle"))
