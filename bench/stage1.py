@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import platform
 import sys
@@ -32,7 +33,7 @@ from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.fleet_sim import table6_alphas
+from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
 
 VARIANTS = {
     "paper": Stage1Config(e_step="hard"),  # Table 13 as written
@@ -87,6 +88,13 @@ def main() -> None:
     parser.add_argument("--tests", nargs="+", default=["general", "low"])
     parser.add_argument("--demonstrators", type=int, nargs="+", default=[6])
     parser.add_argument("--samples", type=int, default=5000)
+    parser.add_argument(
+        "--suboptimal",
+        nargs="+",
+        default=["shared"],
+        choices=["shared", "per-operator"],
+        help="fleets with one shared π_sub, and/or each operator suboptimal in its own way",
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--query-trials", type=int, default=200)
@@ -98,13 +106,14 @@ def main() -> None:
     sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
     env_id = optimal.metadata["env_id"]
     rows = []
-    for test in args.tests:
+    for test, kind in itertools.product(args.tests, args.suboptimal):
         for m in args.demonstrators:
             alphas = table6_alphas(m, test)
             for seed in args.seeds:
                 with tempfile.TemporaryDirectory() as tmp:
                     t0 = time.monotonic()
-                    record_fleet(env_id, optimal, [sub], alphas, args.samples, Path(tmp) / "fleet", seed=seed)
+                    subs = suboptimal_policies(kind, optimal, sub, m, seed)
+                    record_fleet(env_id, optimal, subs, alphas, args.samples, Path(tmp) / "fleet", seed=seed)
                     record_s = time.monotonic() - t0
                     dataset, recs, _ = load_fleet(Path(tmp) / "fleet")
                     truth = load_ground_truth(Path(tmp) / "fleet", recs)
@@ -116,6 +125,7 @@ def main() -> None:
                     row = {
                         "env": env_id,
                         "test": test,
+                        "suboptimal": kind,
                         "demonstrators": m,
                         "seed": seed,
                         "variant": name,
@@ -127,7 +137,7 @@ def main() -> None:
                     except NotIdentifiableError as err:
                         row.update(refused=str(err))
                         rows.append(row)
-                        print(f"{test} m={m} seed={seed} {name}: REFUSED", file=sys.stderr, flush=True)
+                        print(f"{test}/{kind} m={m} seed={seed} {name}: REFUSED", file=sys.stderr, flush=True)
                         continue
                     err = np.abs(res.alpha - true_alpha)
                     aligned = res.alignment.status in ("verified", "flipped")
@@ -147,8 +157,7 @@ def main() -> None:
                             res, dataset, oracle, truly, args.query_trials, np.random.default_rng(seed)
                         )
                     rows.append(row)
-                    print(
-                        f"{test} m={m} seed={seed} {name}: err {err.mean():.4f} prec {row['precision']:.3f} "
+                    print(f"{test}/{kind} m={m} seed={seed} {name}: err {err.mean():.4f} prec {row['precision']:.3f} "
                         f"{row['total_s']:.0f}s",
                         file=sys.stderr,
                         flush=True,
@@ -167,20 +176,24 @@ def main() -> None:
 
 def summarise(rows: list[dict]) -> str:
     lines = [
-        "| test | m | variant | mean abs α error (mean ± std over seeds) | accuracy | precision | "
+        "| test | π_sub | m | variant | mean abs α error (mean ± std over seeds) | accuracy | precision | "
         "Stage 1 s (total) | s per restart |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    keys = sorted({(r["test"], r["demonstrators"], r["variant"]) for r in rows}, key=str)
-    for test, m, variant in keys:
-        sel = [r for r in rows if (r["test"], r["demonstrators"], r["variant"]) == (test, m, variant)]
+
+    def key(r: dict) -> tuple:
+        return r["test"], r.get("suboptimal", "shared"), r["demonstrators"], r["variant"]
+
+    for k in sorted({key(r) for r in rows}, key=str):
+        test, kind, m, variant = k
+        sel = [r for r in rows if key(r) == k]
         ok = [r for r in sel if "refused" not in r]
         if not ok:
-            lines.append(f"| {test} | {m} | {variant} | refused ({len(sel)}/{len(sel)}) | | | | |")
+            lines.append(f"| {test} | {kind} | {m} | {variant} | refused ({len(sel)}/{len(sel)}) | | | | |")
             continue
         e = np.array([r["mean_abs_error"] for r in ok])
         lines.append(
-            f"| {test} | {m} | {variant} | {e.mean():.4f} ± {e.std():.4f}"
+            f"| {test} | {kind} | {m} | {variant} | {e.mean():.4f} ± {e.std():.4f}"
             f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | "
             f"{np.mean([r['accuracy'] for r in ok]):.4f} | {np.mean([r['precision'] for r in ok]):.4f} | "
             f"{np.mean([r['total_s'] for r in ok]):.1f} | {np.mean([np.mean(r['restart_s']) for r in ok]):.1f} |"

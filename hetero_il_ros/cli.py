@@ -10,8 +10,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
 
 
@@ -136,26 +134,6 @@ def _load_fleet(args: argparse.Namespace):
     return dataset, truth
 
 
-def _suboptimal_policies(kind: str, optimal, checkpoint, m: int, seed: int) -> list:
-    """shared: one early checkpoint for all; per-operator: a checkpoint, a biased π* or a lagged π* by turns."""
-    from hetero_il_ros.core.fleet_sim import BiasedPolicy, LaggedPolicy
-
-    if kind == "shared":
-        return [checkpoint]
-    rng = np.random.default_rng(seed + 4242)
-    policies = []
-    for i in range(m):
-        if i % 3 == 0:
-            policies.append(checkpoint)
-        elif i % 3 == 1:
-            direction = rng.normal(size=optimal.act_dim)
-            bias = 0.5 * direction / np.linalg.norm(direction) * (optimal.action_high - optimal.action_low) / 2
-            policies.append(BiasedPolicy(optimal, bias, optimal.action_low, optimal.action_high))
-        else:
-            policies.append(LaggedPolicy(optimal, lag=2 + i // 3))
-    return policies
-
-
 def cmd_record(args: argparse.Namespace) -> int:
     """Record a simulated fleet (one bag per demonstrator) from shipped demonstrator checkpoints."""
     from tqdm import tqdm
@@ -163,7 +141,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from hetero_il_ros.bag_io.record import record_fleet
     from hetero_il_ros.bag_io.writer import BagExistsError
     from hetero_il_ros.core.demonstrators import DemonstratorPolicy
-    from hetero_il_ros.core.fleet_sim import fleet_alphas
+    from hetero_il_ros.core.fleet_sim import fleet_alphas, suboptimal_policies
 
     try:
         optimal = DemonstratorPolicy.load(Path(args.policies) / "optimal.safetensors")
@@ -173,7 +151,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             raise ValueError("the checkpoint does not name its task: pass --env")
         spec = [float(a) for a in args.alphas.split(",")] if args.alphas else args.preset
         alphas = fleet_alphas(spec, args.demonstrators)
-        subs = _suboptimal_policies(args.suboptimal, optimal, checkpoint, len(alphas), args.seed)
+        subs = suboptimal_policies(args.suboptimal, optimal, checkpoint, len(alphas), args.seed)
         with tqdm(total=len(alphas), desc="recording", unit="demonstrator", file=sys.stderr) as bar:
             out = record_fleet(
                 env_id,

@@ -2,10 +2,11 @@
 
     .venv/bin/python scripts/select_demonstrators.py runs/demonstrators/Hopper-v5 --out bags/policies/Hopper-v5
 
-π* is the snapshot with the best evaluated return (SAC's return swings between evaluations, so
-the best one, not the last). π_sub is the earliest-trained snapshot whose return lies in the
-wanted fraction of π*'s (default 10-40%): clearly worse, still purposeful. Both are re-evaluated
-on fresh seeds (they were chosen on their evaluation returns, which flatters them).
+π*: SAC's return swings between evaluations, so not the last snapshot but the best — and since a
+best-of-many on 10 episodes flatters itself, the `--finalists` best by training-time return are
+re-evaluated on fresh seeds and the best re-evaluated mean wins. π_sub is the earliest-trained
+snapshot whose return lies in the wanted fraction of π*'s (default 10-40%): clearly worse, still
+purposeful. The table records the re-evaluated returns.
 """
 
 import argparse
@@ -23,11 +24,19 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="where optimal.safetensors / suboptimal.safetensors go")
     parser.add_argument("--sub-range", type=float, nargs=2, default=(0.10, 0.40), metavar=("LOW", "HIGH"))
     parser.add_argument("--episodes", type=int, default=10, help="re-evaluation episodes per policy")
+    parser.add_argument("--finalists", type=int, default=3, help="best snapshots re-evaluated to choose π*")
     args = parser.parse_args()
 
     log = json.loads((args.run / "log.json").read_text())
-    best = max(log, key=lambda e: e["return_mean"])
-    low, high = (f * best["return_mean"] for f in args.sub_range)
+    finalists = sorted(log, key=lambda e: -e["return_mean"])[: args.finalists]
+    reeval = {}
+    for entry in finalists:
+        policy = DemonstratorPolicy.load(args.run / f"step_{entry['step']:07d}.safetensors")
+        reeval[entry["step"]] = evaluate(policy, entry["env_id"], args.episodes, seed=50_000)
+        print(f"finalist step {entry['step']:>7}: re-evaluated {reeval[entry['step']].mean():8.1f} ± "
+              f"{reeval[entry['step']].std():6.1f}")
+    best = max(finalists, key=lambda e: reeval[e["step"]].mean())
+    low, high = (f * reeval[best["step"]].mean() for f in args.sub_range)
     candidates = [e for e in log if low <= e["return_mean"] <= high and e["step"] < best["step"]]
     if not candidates:
         raise SystemExit(f"no snapshot with a return in [{low:.0f}, {high:.0f}] before step {best['step']}")
@@ -37,7 +46,9 @@ def main() -> None:
     for name, entry in (("optimal", best), ("suboptimal", sub)):
         src = args.run / f"step_{entry['step']:07d}.safetensors"
         policy = DemonstratorPolicy.load(src)
-        returns = evaluate(policy, entry["env_id"], args.episodes, seed=50_000)
+        returns = reeval.get(entry["step"])
+        if returns is None:
+            returns = evaluate(policy, entry["env_id"], args.episodes, seed=50_000)
         policy.metadata.update(
             selected_as=name,
             reeval_return_mean=float(returns.mean()),

@@ -158,3 +158,26 @@ def fleet_alphas(spec: str | Sequence[float], m: int = 6) -> np.ndarray:
     if isinstance(spec, str):
         return table6_alphas(m, spec)
     return np.asarray(spec, float)
+
+
+def suboptimal_policies(kind: str, optimal, checkpoint: Policy, m: int, seed: int) -> list[Policy]:
+    """shared: one early checkpoint for all. per-operator: by turns the checkpoint, π* with a
+    persistent action bias (half the action half-range, in a random direction per operator), and
+    π* lagging 2, 3, ... steps behind — each operator bad in its own way."""
+    if kind == "shared":
+        return [checkpoint]
+    if kind != "per-operator":
+        raise ValueError(f"suboptimal kind must be 'shared' or 'per-operator', got {kind!r}")
+    rng = np.random.default_rng(seed + 4242)
+    half_range = (optimal.action_high - optimal.action_low) / 2
+    policies: list[Policy] = []
+    for i in range(m):
+        if i % 3 == 0:
+            policies.append(checkpoint)
+        elif i % 3 == 1:
+            direction = rng.normal(size=optimal.act_dim)
+            bias = 0.5 * half_range * direction / np.linalg.norm(direction)
+            policies.append(BiasedPolicy(optimal, bias, optimal.action_low, optimal.action_high))
+        else:
+            policies.append(LaggedPolicy(optimal, lag=2 + i // 3))
+    return policies
