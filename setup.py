@@ -32,6 +32,11 @@ setup(
     entry_points={
         "console_scripts": [
             f"hetero-il = {PACKAGE}.cli:main",
+            f"ingest = {PACKAGE}.nodes.ingest:main",
+            f"scorer = {PACKAGE}.nodes.scorer:main",
+            f"oracle = {PACKAGE}.nodes.oracle:main",
+            f"trainer = {PACKAGE}.nodes.trainer:main",
+            f"alignment_console = {PACKAGE}.nodes.alignment_console:main",
         ],
     },
 )

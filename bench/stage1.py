@@ -157,7 +157,8 @@ def main() -> None:
                             res, dataset, oracle, truly, args.query_trials, np.random.default_rng(seed)
                         )
                     rows.append(row)
-                    print(f"{test}/{kind} m={m} seed={seed} {name}: err {err.mean():.4f} prec {row['precision']:.3f} "
+                    print(
+                        f"{test}/{kind} m={m} seed={seed} {name}: err {err.mean():.4f} prec {row['precision']:.3f} "
                         f"{row['total_s']:.0f}s",
                         file=sys.stderr,
                         flush=True,

@@ -190,10 +190,17 @@ def default_fleet() -> Path:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: Stage 1 on the shipped Hopper fleet (6 operators, general test), oracle-aligned."""
-    return cmd_score(
-        build_parser().parse_args(["score", "--fleet", str(default_fleet()), "--lr", "1e-3", "--restarts", "3"])
-    )
+    """The embedded default: the node suite on the shipped Hopper fleet (6 operators, general test), oracle-aligned,
+    with a short Stage 2 budget; prints the expertise table against the truth and the trainer's last report."""
+    from hetero_il_ros.pipeline import cmd_pipeline
+
+    try:
+        fleet = default_fleet()
+    except FileNotFoundError as err:
+        print(f"hetero-il demo: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    demo = ["pipeline", "--fleet", str(fleet), "--lr", "1e-3", "--restarts", "3", "--trainer-iterations", "1"]
+    return cmd_pipeline(build_parser().parse_args(demo))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -258,13 +265,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_record)
     p = sub.add_parser(
         "demo",
-        help="run Stage 1 on the embedded default fleet and print the expertise table",
+        help="run the node suite on the shipped default fleet and print the expertise table",
         description=cmd_demo.__doc__,
     )
     p.set_defaults(func=cmd_demo)
     from hetero_il_ros.cli_curation import add_curation_commands
 
     add_curation_commands(sub)
+    from hetero_il_ros.pipeline import add_pipeline_command
+
+    add_pipeline_command(sub)
     return parser
 
 

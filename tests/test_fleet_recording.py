@@ -28,17 +28,20 @@ def policies():
 
 
 @pytest.mark.parametrize("name", ["optimal", "suboptimal"])
-def test_shipped_checkpoints_reach_their_tabulated_return(name):
-    policy = DemonstratorPolicy.load(POLICIES / f"{name}.safetensors")
-    table = json.loads((POLICIES / "selection.json").read_text())[name]
-    returns = evaluate(policy, "Hopper-v5", episodes=3, seed=50_000)  # the seeds of the table, first 3
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])
+def test_shipped_checkpoints_reach_their_tabulated_return(task, name):
+    folder = POLICIES.parent / task
+    policy = DemonstratorPolicy.load(folder / f"{name}.safetensors")
+    table = json.loads((folder / "selection.json").read_text())[name]
+    returns = evaluate(policy, task, episodes=3, seed=50_000)  # the seeds of the table, first 3
     assert abs(returns.mean() - table["reeval_return_mean"]) <= 3 * table["reeval_return_std"] + 0.05 * abs(
         table["reeval_return_mean"]
     )
 
 
-def test_suboptimal_is_clearly_worse_but_purposeful(policies):
-    table = json.loads((POLICIES / "selection.json").read_text())
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])
+def test_suboptimal_is_clearly_worse_but_purposeful(task):
+    table = json.loads((POLICIES.parent / task / "selection.json").read_text())
     ratio = table["suboptimal"]["reeval_return_mean"] / table["optimal"]["reeval_return_mean"]
     assert 0.1 <= ratio <= 0.4
 

@@ -261,3 +261,30 @@ def test_bad_bags_are_reported_and_the_rest_flow(tmp_path, procs, client):
     counts = {d.demonstrator_id: d.num_samples for d in expertise.last.demonstrators}
     assert counts == {k: reports[k].accepted for k in ("demo_0", "demo_1", "demo_2", "demo_3", "demo_4")}
     assert expertise.last.alignment == "not_requested"
+
+
+def test_restarted_scorer_resumes_from_its_finished_restarts(tmp_path, procs, client):
+    write_fleet(tmp_path / "fleet", seed=2)
+    procs("ingest", {"fleet": tmp_path / "fleet"})
+    params = {"output_dir": tmp_path / "out", **FAST, "wait_for_verdict": False}
+    first = procs("scorer", params, node_name="scorer")
+    expertise = Watch(client, FleetExpertise, "/scorer/expertise", LATCHED)
+    status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
+    wait_for_expertise(client, expertise, status)
+    alpha = [d.alpha for d in expertise.last.demonstrators]
+    restarts = sorted((tmp_path / "out" / "restarts").glob("restart_*.json"))
+    assert len(restarts) == FAST["restarts"]
+    stamps = [p.stat().st_mtime_ns for p in restarts]
+    assert first.stop(signal.SIGINT) == 0
+    expertise.msgs.clear()
+    procs("scorer", params, node_name="scorer")
+    client.spin_until(
+        lambda: (
+            expertise.last is not None
+            and expertise.last.run_id.endswith("-r1")
+            and "Stage 1 finished" in (tmp_path / "scorer.log").read_text()
+        ),
+        what="the resumed expertise",
+    )
+    assert [d.alpha for d in expertise.last.demonstrators] == alpha
+    assert [p.stat().st_mtime_ns for p in restarts] == stamps  # loaded, not trained again

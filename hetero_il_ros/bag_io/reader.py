@@ -1,9 +1,11 @@
 """Reading recordings in our schema into arrays, fast, and saying exactly what was wrong.
 
-Fast path: all DemoSample messages of one demonstrator have the same byte layout (same strings,
-same dims), so the CDR bytes are decoded as one numpy matrix instead of message by message —
-about 3x faster than per-message deserialisation. When the layouts differ, each message is
-decoded on its own and the malformed ones are rejected with a reason.
+Fast path: a bag that is one indexed MCAP file is read chunk by chunk without rosbags' message
+iterator (`read_indexed_mcap`; other storages go through rosbags). All DemoSample messages of one
+demonstrator have the same byte layout (same strings, same dims), so the CDR bytes are decoded as
+one numpy matrix instead of message by message — about 3x faster than per-message
+deserialisation. When the layouts differ, each message is decoded on its own and the malformed
+ones are rejected with a reason.
 
 Damage is reported, never silent: a bag whose index promises more messages than it delivers
 (a garbled chunk), or a truncated MCAP file (read back as far as it is intact), comes back with
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import io
 import struct
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,9 +117,13 @@ def _raw_messages(path: Path, topic: str, msgtype: str) -> tuple[list[bytes], li
             if wrong:
                 raise BagReadError(f"{path}: topic {topic} carries {wrong[0]}, expected {msgtype}")
             expected = sum(c.msgcount for c in conns)
-            for _, stamp, raw in reader.messages(connections=conns):
-                raws.append(bytes(raw))
-                stamps.append(stamp)
+            fast = read_indexed_mcap(mcap_file, (topic,)) if (mcap_file := single_mcap(path)) else None
+            if fast is not None:
+                raws, stamps = fast[topic]
+            else:
+                for _, stamp, raw in reader.messages(connections=conns):
+                    raws.append(bytes(raw))
+                    stamps.append(stamp)
             if len(raws) < expected:
                 problems.append(
                     f"the bag index lists {expected} messages on {topic} but only {len(raws)} could be "
@@ -131,6 +138,96 @@ def _raw_messages(path: Path, topic: str, msgtype: str) -> tuple[list[bytes], li
             f"intact part ({how})"
         )
     return raws, stamps, problems
+
+
+def single_mcap(path: Path) -> Path | None:
+    """The bag's storage file when it is one MCAP file (the fast path can take it), else None."""
+    if path.is_file():
+        return path if path.suffix == ".mcap" else None
+    files = [f for f in path.iterdir() if f.name.endswith((".mcap", ".db3")) or ".mcap." in f.name]
+    return files[0] if len(files) == 1 and files[0].suffix == ".mcap" else None
+
+
+def read_indexed_mcap(file: Path, topics: tuple[str, ...]) -> dict[str, tuple[list[bytes], list[int]]] | None:
+    """Raw messages of `topics` read straight from the chunks of an indexed MCAP file, per topic in
+    log-time order (ties in file order, as rosbags yields them); None when there is no chunk index.
+
+    rosbags yields each message through nested generators and a heap merge, most of the ingest
+    node's time; this loop over each decompressed chunk is about 3x faster (bench/ingest_speed.py).
+    It also finds messages by the file's own channel ids, where rosbags 0.11.9 matches them to
+    metadata.yaml's topic order and reads nothing from some rosbag2-written bags. Damage is treated
+    as rosbags treats it (what raises there raises here, so the caller salvages).
+    """
+    from mcap.reader import make_reader
+
+    with open(file, "rb") as fh:
+        try:
+            summary = make_reader(fh).get_summary()
+        except Exception:  # a damaged summary: rosbags reads what it can of it, as before
+            return None
+        wanted = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics} if summary else {}
+        if not wanted or not summary.chunk_indexes:  # channels or chunks not in the summary: leave it to rosbags
+            return None
+        found: dict[str, tuple[list[bytes], list[int]]] = {t: ([], []) for t in topics}
+        for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            fh.seek(index.chunk_start_offset)
+            records = _chunk_records(fh.read(index.chunk_length), index)
+            end, pos = len(records), 0
+            first, last = index.message_start_time, index.message_end_time
+            while pos < end:
+                (length,) = _U64.unpack_from(records, pos + 1)
+                stop = pos + 9 + length
+                if stop > end:  # a garbled length: an error on a message, else the rest of the chunk is
+                    if records[pos] == 0x05:  # skipped (as rosbags does; the count check reports the loss)
+                        raise ValueError(f"chunk at {index.chunk_start_offset}: a message overruns the chunk")
+                    break
+                if records[pos] == 0x05:  # Message: channel u16, sequence u32, log time u64, publish time u64, data
+                    if length < 22:
+                        raise ValueError(f"chunk at {index.chunk_start_offset}: a message record is too short")
+                    channel, _, log_time, _ = _MESSAGE.unpack_from(records, pos + 9)
+                    topic = wanted.get(channel)
+                    # outside its chunk's time range: garbled (CRC-less chunks), dropped as rosbags does, so
+                    # that the count check reports it
+                    if topic is not None and first <= log_time <= last:
+                        raws, stamps = found[topic]
+                        raws.append(records[pos + 31 : stop])
+                        stamps.append(log_time)
+                pos = stop
+    for topic, (raws, stamps) in found.items():
+        times = np.asarray(stamps, np.int64)
+        if len(times) > 1 and (np.diff(times) < 0).any():
+            order = np.argsort(times, kind="stable")
+            found[topic] = ([raws[i] for i in order], times[order].tolist())
+    return found
+
+
+_U64 = struct.Struct("<Q")
+_MESSAGE = struct.Struct("<HIQQ")
+
+
+def _chunk_records(chunk: bytes, index) -> bytes:
+    """The decompressed, CRC-checked records of one MCAP Chunk record. Sizes and compression come
+    from the chunk index, as rosbags takes them (a garbled chunk header is then ignored the same way)."""
+    offset, start = index.chunk_start_offset, 49 + len(index.compression)  # fixed fields, then the data
+    if len(chunk) < start + index.compressed_size:
+        raise ValueError(f"chunk at {offset} is truncated")
+    (crc,) = struct.unpack_from("<I", chunk, 33)
+    data = chunk[start : start + index.compressed_size]
+    if index.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=index.uncompressed_size)
+    elif index.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(data)
+    elif index.compression:
+        raise ValueError(f"chunk at {offset}: unsupported compression {index.compression!r}")
+    if len(data) != index.uncompressed_size:
+        raise ValueError(f"chunk at {offset}: {len(data)} bytes decompressed, the index says {index.uncompressed_size}")
+    if crc and zlib.crc32(data) != crc:
+        raise ValueError(f"chunk at {offset}: checksum mismatch")
+    return data
 
 
 def _salvage_mcap(path: Path, topic: str) -> tuple[list[bytes], list[int], str]:

@@ -95,6 +95,11 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM arrived while the node was being built (rclpy then invalidates the
+        # context under it): that is a requested stop, not a failure
     finally:
         if node is not None:
             close = getattr(node, "close", None)

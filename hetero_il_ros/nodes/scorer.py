@@ -20,7 +20,6 @@ import numpy as np
 import torch
 from hetero_il_msgs.msg import (
     AlignmentSample,
-    DemonstrationChunk,
     DemonstratorExpertise,
     FleetExpertise,
     ScoreChunk,
@@ -33,9 +32,8 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, decid
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
-from hetero_il_ros.fleet_transport import FleetAssembler
-from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, chunk_from_msg, declare, f32, run
-from hetero_il_ros.nodes.ingest import DEMONSTRATIONS
+from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
+from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
 
 STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/expertise", "/scorer/scores"
@@ -76,7 +74,10 @@ class ScorerNode(Node):
             dispersion_eps=declare(self, "dispersion_eps", d.dispersion_eps, "Var(alpha) a restart must exceed"),
         )
         torch.set_num_threads(threads)
-        self.assembler = FleetAssembler()
+        # The first optimiser pulls in torch._dynamo and sympy (~1 s of imports holding the GIL):
+        # do it now, not in the training thread, where it stalled service calls by up to 180 ms.
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+        self.fleet = FleetInput(self)
         self.phase, self.message = "waiting", ""
         self.progress: Stage1Progress | None = None
         self.result: Stage1Result | None = None
@@ -85,11 +86,9 @@ class ScorerNode(Node):
         self.run_id = ""
         self._queries: dict[str, tuple[int, list[AlignmentQuery]]] = {}
         self._deadline = math.inf
-        self._last_chunk = time.monotonic()
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
 
-        self.create_subscription(DemonstrationChunk, DEMONSTRATIONS, self._on_chunk, REPLAYED_STREAM)
         self._status = self.create_publisher(ScorerStatus, STATUS_TOPIC, STATUS)
         self._expertise = self.create_publisher(FleetExpertise, EXPERTISE_TOPIC, LATCHED)
         self._scores = self.create_publisher(ScoreChunk, SCORES_TOPIC, REPLAYED_STREAM)
@@ -99,29 +98,20 @@ class ScorerNode(Node):
         self.create_timer(0.5, self._tick)
 
     # -- input -----------------------------------------------------------------------------------
-    def _on_chunk(self, msg: DemonstrationChunk) -> None:
-        verdict = self.assembler.add(chunk_from_msg(msg))
-        self._last_chunk = time.monotonic()
-        if verdict.startswith("rejected"):
-            self.get_logger().error(verdict)
-        elif verdict == "new" and self.phase not in ("waiting",):
-            self.get_logger().warning(
-                f"chunk for {msg.demonstrator_id!r} arrived after training started: restart the scorer to include it"
-            )
-
     def _ready(self) -> bool:
-        complete, incomplete = self.assembler.complete(), self.assembler.incomplete()
+        complete, incomplete = self.fleet.assembler.complete(), self.fleet.assembler.incomplete()
         if len(complete) < 2 or incomplete:
             return False
         if self.expected > 0:
             return len(complete) >= self.expected
-        return time.monotonic() - self._last_chunk >= self.settle_s
+        return time.monotonic() - self.fleet.last_chunk >= self.settle_s
 
     # -- training --------------------------------------------------------------------------------
     def _tick(self) -> None:
         if self.phase == "waiting" and self._ready():
-            self.dataset = self.assembler.dataset()
-            self.run_id = f"{self.assembler.checksum():08x}-s{self.config.seed}"
+            self.fleet.started = True
+            self.dataset = self.fleet.assembler.dataset()
+            self.run_id = f"{self.fleet.assembler.checksum():08x}-s{self.config.seed}"
             self.phase, self.message = (
                 "training",
                 f"{len(self.dataset)} demonstrators, {self.dataset.num_samples} samples",
@@ -211,8 +201,8 @@ class ScorerNode(Node):
             msg.eta_s = p.eta_s if self.phase == "training" else 0.0
         if self.phase == "waiting":
             msg.message = (
-                f"{len(self.assembler.complete())} demonstrators complete; still incomplete: "
-                f"{self.assembler.incomplete() or 'none'}"
+                f"{len(self.fleet.assembler.complete())} demonstrators complete; still incomplete: "
+                f"{self.fleet.assembler.incomplete() or 'none'}"
             )
         msg.header.stamp = self.get_clock().now().to_msg()
         self._status.publish(msg)

@@ -1,0 +1,392 @@
+"""`hetero-il pipeline`: the node suite on one fleet, every node its own process, watched to the end.
+
+ingest publishes the fleet; once it has finished, the scorer starts and waits for exactly the
+demonstrators ingest accepted (the stream is replayed to it); the oracle answers the alignment
+query from the fleet's labels (a simulated fleet); the trainer runs Stage 2 on the scorer's model.
+Each is `python -m hetero_il_ros.nodes.<name> --ros-args -p ...` with localhost-only discovery on a
+ROS domain of the run's own (both unless already set), logging to OUT/logs/<node>.log. Progress
+goes to stderr; the expertise table (against the truth when the fleet has labels) and the
+trainer's last report to stdout. Every node is stopped with SIGTERM at the end. ROS and torch are
+imported only when the command runs: every `hetero-il` command builds this module's parser.
+Exit codes: 0 done, 1 a node failed, exited early, or the run timed out (the reason is printed),
+2 bad arguments or fleet, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from hetero_il_ros.cli import EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, _add_stage1_args
+
+EXIT_INTERRUPTED = 130
+
+
+class PipelineError(RuntimeError):
+    """A node failed or the run cannot go on; the message says which and why."""
+
+
+def ros_param(value) -> str:
+    """A value as `-p name:=value` wants it (YAML)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(ros_param(v) for v in value) + "]"
+    return str(value)
+
+
+class NodeProcess:
+    """One node of the suite in its own process, its output in a log file."""
+
+    def __init__(self, name: str, params: dict, log_dir: Path) -> None:
+        self.name = name
+        self.log = log_dir / f"{name}.log"
+        args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
+        for key, value in params.items():
+            args += ["-p", f"{key}:={ros_param(value)}"]
+        with open(self.log, "w") as fh:  # the child keeps its own descriptor
+            self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def tail(self, lines: int = 15) -> str:
+        return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+
+    def terminate(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+    def wait(self, timeout: float = 20.0) -> int:
+        """The exit code; SIGKILL if it has not exited within `timeout` (of a SIGTERM)."""
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+def isolate_ros() -> str:
+    """Localhost-only discovery and a domain of this run's own, unless the caller chose them; the domain."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    return os.environ["ROS_DOMAIN_ID"]
+
+
+def fleet_env_id(fleet: Path) -> str | None:
+    """The task a recorded fleet names in its manifest (`hetero-il record` writes it), if any."""
+    manifest = fleet if fleet.is_file() else fleet / "fleet.yaml"
+    if not manifest.is_file():
+        return None
+    doc = yaml.safe_load(manifest.read_text()) or {}
+    return (doc.get("recording") or {}).get("env_id")
+
+
+class Console:
+    """Progress lines on stderr, stamped with the time since the start."""
+
+    def __init__(self) -> None:
+        self.t0 = time.monotonic()
+
+    def __call__(self, text: str) -> None:
+        print(f"[{time.monotonic() - self.t0:7.1f} s] {text}", file=sys.stderr, flush=True)
+
+
+class Pipeline:
+    """Starts the nodes, watches their topics and processes, and stops them all."""
+
+    def __init__(self, args: argparse.Namespace, out: Path, truth: dict[str, float] | None, say: Console) -> None:
+        import rclpy
+        from hetero_il_msgs.msg import FleetExpertise, IngestSummary, ScorerStatus, TrainerProgress
+        from rclpy.signals import SignalHandlerOptions
+
+        from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS
+        from hetero_il_ros.nodes.ingest import SUMMARY
+        from hetero_il_ros.nodes.scorer import EXPERTISE_TOPIC, STATUS_TOPIC
+        from hetero_il_ros.nodes.trainer import PROGRESS_TOPIC
+
+        self.args, self.out, self.truth = args, out, truth
+        self.say = say
+        self.nodes: list[NodeProcess] = []
+        self.summary = self.status = self.expertise = None
+        self.progress: list[TrainerProgress] = []
+        self._last_status = 0.0
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)  # signals are ours
+        self.node = rclpy.create_node("pipeline_monitor", context=self.context)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        sub = self.node.create_subscription
+        sub(IngestSummary, SUMMARY, self._on_summary, LATCHED)
+        sub(ScorerStatus, STATUS_TOPIC, self._on_status, STATUS)
+        sub(FleetExpertise, EXPERTISE_TOPIC, self._on_expertise, LATCHED)
+        sub(TrainerProgress, PROGRESS_TOPIC, self._on_progress, REPLAYED_STREAM)
+
+    def start(self, name: str, params: dict) -> None:
+        self.nodes.append(NodeProcess(name, params, self.out / "logs"))
+        self.say(f"started {name} (pid {self.nodes[-1].proc.pid}, log {self.nodes[-1].log})")
+
+    # -- what the nodes report ------------------------------------------------------------------
+    def _on_summary(self, msg) -> None:
+        self.summary = msg
+
+    def _on_status(self, msg) -> None:
+        changed = self.status is None or msg.phase != self.status.phase
+        self.status = msg
+        if changed or (msg.phase == "training" and time.monotonic() - self._last_status > 5.0):
+            self._last_status = time.monotonic()
+            detail = msg.message
+            if msg.phase == "training" and msg.epoch:
+                detail = (
+                    f"restart {msg.restart + 1}/{msg.restarts_total}, epoch {msg.epoch}/{msg.epochs_total}, "
+                    f"Var(alpha) {msg.dispersion:.2e}, ETA {msg.eta_s:.0f} s"
+                )
+            self.say(f"scorer: {msg.phase}" + (f" - {detail}" if detail else ""))
+
+    def _on_expertise(self, msg) -> None:
+        if self.expertise is None or msg.run_id != self.expertise.run_id:
+            self.say(f"scorer: expertise {msg.run_id} published, alignment {msg.alignment}")
+        self.expertise = msg
+
+    def _on_progress(self, msg) -> None:
+        self.progress.append(msg)
+        self.say(f"trainer: {msg.message}")
+
+    # -- waiting --------------------------------------------------------------------------------
+    def wait(self, condition, what: str, deadline: float) -> None:
+        """Spin until `condition()`; raise PipelineError if a node exits, fails, or time runs out."""
+        from hetero_il_ros.nodes.trainer import FAILED
+
+        while not condition():
+            for n in self.nodes:
+                if n.proc.poll() is not None:
+                    raise PipelineError(f"{n.name} exited with code {n.proc.returncode}; its log ends:\n{n.tail()}")
+            if self.status is not None and self.status.phase == "failed":
+                raise PipelineError(f"the scorer failed: {self.status.message}")
+            if self.progress and self.progress[-1].message.startswith(FAILED):
+                raise PipelineError(f"the trainer {self.progress[-1].message}")
+            if time.monotonic() > deadline:
+                raise PipelineError(f"timed out after {self.args.timeout:.0f} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.1)
+
+    def stop(self) -> list[str]:
+        """SIGTERM every running node at once, then wait for each; those that did not exit cleanly.
+
+        A node that exited before has been reported by `wait` already. One killed by the SIGTERM
+        itself (-15) had not yet installed rclpy's handler: it was still importing, with nothing to lose."""
+        running = [n for n in self.nodes if n.proc.poll() is None]
+        for n in running:
+            n.terminate()
+        bad = []
+        for n in running:
+            code = n.wait()
+            if code == -signal.SIGTERM:
+                self.say(f"{n.name} was stopped while still starting up")
+            elif code != 0:
+                bad.append(f"{n.name} exited with code {code} (log {n.log})")
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+        return bad
+
+    # -- the run --------------------------------------------------------------------------------
+    def run(self) -> None:
+        from hetero_il_ros.nodes.trainer import DONE
+
+        a = self.args
+        deadline = time.monotonic() + a.timeout
+        threads = {"torch_threads": a.threads}
+        self.start("ingest", {"fleet": a.fleet})
+        self.start(
+            "trainer",
+            {
+                **threads,
+                "env_id": a.env,
+                "method": a.method,
+                "checkpoint_dir": self.out / "trainer",
+                "iterations": a.trainer_iterations,
+                "env_steps": a.env_steps,
+                "learning_starts": a.learning_starts,
+                "eval_episodes": a.eval_episodes,
+                "seed": a.seed,
+            },
+        )
+        if a.alignment == "oracle":
+            self.start("oracle", {"fleet": a.fleet})
+        self.wait(lambda: self.summary is not None and self.summary.finished, "ingest to finish", deadline)
+        accepted = [r.demonstrator_id for r in self.summary.reports if r.accepted]
+        for r in self.summary.reports:
+            if r.status != "ok":
+                self.say(f"ingest: {r.demonstrator_id} {r.status}: {'; '.join(r.reasons)}")
+        if len(accepted) < 2:
+            raise PipelineError(f"ingest accepted {len(accepted)} demonstrators ({accepted}); Stage 1 needs 2 or more")
+        self.say(f"ingest: {len(accepted)} demonstrators, {sum(r.accepted for r in self.summary.reports)} samples")
+        self.start(
+            "scorer",
+            {
+                **threads,
+                "output_dir": self.out / "scorer",
+                "expected_demonstrators": len(accepted),
+                "wait_for_verdict": a.alignment != "none",
+                "verdict_timeout_s": a.verdict_timeout,
+                "e_step": a.e_step,
+                "restarts": a.restarts,
+                "epochs": a.epochs,
+                "lr": a.lr,
+                "batch_size": a.batch_size,
+                "n_queries": a.queries,
+                "seed": a.seed,
+                "device": a.device,
+            },
+        )
+        if a.alignment == "human":
+            self.say(
+                f"answer the alignment query from another terminal: ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} "
+                f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']} alignment_console"
+            )
+        self.wait(lambda: self.expertise is not None, "the scorer's expertise", deadline)
+        self.print_expertise()
+        self.wait(lambda: self.progress and self.progress[-1].message.startswith(DONE), "the trainer", deadline)
+
+    def print_expertise(self) -> None:
+        from hetero_il_ros.tables import expertise_table
+
+        e = self.expertise
+        ids = [d.demonstrator_id for d in e.demonstrators]
+        truth = [self.truth.get(i, math.nan) for i in ids] if self.truth is not None else None
+        print(f"expertise {e.run_id} (alignment {e.alignment}, model {e.model_dir}):")
+        print(expertise_table(ids, [d.alpha for d in e.demonstrators], [d.num_samples for d in e.demonstrators], truth))
+        sys.stdout.flush()
+
+    def print_trainer(self) -> None:
+        """The last iteration's report (a failure has been printed as the reason already)."""
+        from hetero_il_ros.nodes.trainer import FAILED
+
+        reports = [p for p in self.progress if not p.message.startswith(FAILED)]
+        if not reports:
+            return
+        p = reports[-1]
+        print(
+            f"trainer: iteration {p.iteration}, {p.env_steps} env steps, true return {p.eval_return:.1f}, "
+            f"surrogate reward {p.surrogate_reward:.3f}, D_opt {p.dopt_size} ({p.dopt_changes} changed, "
+            f"stable {p.stable_iterations}, frozen {p.early_stopped})\n  {p.message}"
+        )
+
+
+def _truth(fleet: str) -> dict[str, float] | None:
+    """Realised expertise per demonstrator from the fleet's labels; None for a fleet without them."""
+    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+    from hetero_il_ros.bag_io.reader import BagReadError
+
+    dataset, recordings, _ = load_fleet(fleet)
+    try:
+        truth = load_ground_truth(fleet, recordings)
+    except BagReadError:
+        return None
+    return dict(zip(dataset.ids, truth.realised_alphas(dataset).tolist(), strict=True))
+
+
+def _interrupt(signum: int, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def cmd_pipeline(args: argparse.Namespace) -> int:
+    """Run ingest, scorer, oracle and trainer as separate processes on a fleet and report what they found."""
+    from hetero_il_ros.bag_io.reader import BagReadError
+    from hetero_il_ros.core.errors import FleetError
+
+    say = Console()
+    try:
+        fleet = Path(args.fleet)
+        args.env = args.env or fleet_env_id(fleet)
+        if not args.env:
+            raise ValueError(f"{fleet} does not name its task (no recording.env_id in fleet.yaml): pass --env")
+        if min(args.trainer_iterations, args.env_steps, args.eval_episodes) < 1:
+            raise ValueError("--trainer-iterations, --env-steps and --eval-episodes must be >= 1")
+        truth = _truth(args.fleet)
+    except (FileNotFoundError, ValueError, FleetError, BagReadError, yaml.YAMLError) as err:
+        print(f"hetero-il pipeline: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.alignment is None:
+        args.alignment = "oracle" if truth is not None else "none"
+    if args.alignment == "oracle" and truth is None:
+        print(
+            f"hetero-il pipeline: {args.fleet} has no labels for the oracle: use --alignment human|none",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    domain = isolate_ros()
+    say(f"fleet {fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
+    # SIGTERM must unwind like Ctrl-C, or the nodes would outlive the pipeline
+    signal.signal(signal.SIGTERM, _interrupt)
+    pipeline = Pipeline(args, out, truth, say)
+    code, reason = EXIT_OK, ""
+    try:
+        pipeline.run()
+    except PipelineError as err:
+        code, reason = EXIT_UNSCORABLE, str(err)
+    except KeyboardInterrupt:
+        code, reason = EXIT_INTERRUPTED, "interrupted"
+    finally:
+        bad = pipeline.stop()
+    pipeline.print_trainer()
+    for line in bad:
+        say(f"not a clean stop: {line}")
+    if reason:
+        print(f"hetero-il pipeline: {reason}", file=sys.stderr)
+        return code
+    if bad:
+        print("hetero-il pipeline: a node did not stop cleanly (see above)", file=sys.stderr)
+        return EXIT_UNSCORABLE
+    say(f"done: scorer output {out / 'scorer'}, policy {out / 'trainer' / 'policy.safetensors'}, logs {out / 'logs'}")
+    return EXIT_OK
+
+
+def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
+    """`hetero-il pipeline`, registered on hetero-il's subparsers."""
+    p = sub.add_parser(
+        "pipeline",
+        help="run the node suite (ingest, scorer, oracle, trainer) on a fleet, each node a process",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--fleet", required=True, help="folder with one bag per demonstrator, or a fleet.yaml manifest")
+    p.add_argument(
+        "--out",
+        help="folder for logs, scorer output and trainer checkpoints (default: a new temp dir); "
+        "a trainer checkpoint already there is resumed",
+    )
+    p.add_argument(
+        "--alignment",
+        choices=("oracle", "human", "none"),
+        help="who answers the alignment query: the fleet's labels (default when it has them), a person "
+        "at alignment_console, or nobody (default otherwise)",
+    )
+    p.add_argument(
+        "--verdict-timeout", type=float, default=600.0, help="longest wait for a verdict, s (default %(default)s)"
+    )
+    p.add_argument(
+        "--timeout", type=float, default=3600.0, help="longest the whole run may take, s (default %(default)s)"
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch threads per node (default %(default)s)")
+    _add_stage1_args(p)
+    g = p.add_argument_group("Stage 2 (the trainer node)")
+    g.add_argument("--env", help="gymnasium task (default: the one the fleet's manifest names)")
+    g.add_argument(
+        "--method", default="scoring", help="Stage 2 method, a non-oracle name of METHODS (default %(default)s)"
+    )
+    g.add_argument("--trainer-iterations", type=int, default=2, help="Stage 2 iterations (default %(default)s)")
+    g.add_argument("--env-steps", type=int, default=1000, help="SAC env steps per iteration (default %(default)s)")
+    g.add_argument("--learning-starts", type=int, default=1000, help="random warm-up env steps (default %(default)s)")
+    g.add_argument(
+        "--eval-episodes", type=int, default=3, help="evaluation episodes per iteration (default %(default)s)"
+    )
+    p.set_defaults(func=cmd_pipeline)

@@ -1,0 +1,191 @@
+"""The trainer node in its own process, and `hetero-il pipeline` running the whole suite end to end.
+
+The trainer test plays the scorer and ingest itself (a latched FleetExpertise naming a saved
+model, the fleet's chunks on the replayed stream), so only the trainer's own behaviour is timed
+there; the pipeline test runs every node, as the demo does, on a tiny recorded fleet.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from ros_harness import Client, NodeProcess, isolate_ros
+
+isolate_ros()
+
+from hetero_il_msgs.msg import DemonstrationChunk, DemonstratorExpertise, FleetExpertise, TrainerProgress  # noqa: E402
+
+from hetero_il_ros.cli import main as hetero_il  # noqa: E402
+from hetero_il_ros.core.dataset import FleetDataset  # noqa: E402
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy  # noqa: E402
+from hetero_il_ros.core.em import Stage1Config, train_scoring_model  # noqa: E402
+from hetero_il_ros.core.fleet_sim import mixture_demonstrator  # noqa: E402
+from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
+from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, chunk_to_msg  # noqa: E402
+from hetero_il_ros.nodes.trainer import DONE, FAILED, POLICY, SOURCE  # noqa: E402
+
+POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
+ALPHAS = [0.2, 0.8]
+# a few seconds per iteration: a short warm-up, a few hundred SAC steps, one evaluation episode
+TINY = {"env_steps": 150, "learning_starts": 100, "f_steps": 20, "eval_episodes": 1}
+
+
+@pytest.fixture(scope="module")
+def hopper_fleet(tmp_path_factory):
+    """Two Hopper demonstrators (α = 0.2, 0.8) of 300 real samples and a Stage 1 model saved as the scorer does."""
+    optimal = DemonstratorPolicy.load(POLICIES / "optimal.safetensors")
+    sub = DemonstratorPolicy.load(POLICIES / "suboptimal.safetensors")
+    env, rng = gym.make("Hopper-v5"), np.random.default_rng(0)
+    arrays = {}
+    for i, alpha in enumerate(ALPHAS):
+        traj = mixture_demonstrator(env, optimal, sub, alpha, 300, rng, seed=1000 * i)
+        arrays[f"demo_{i}"] = (traj.states, traj.actions)
+    dataset = FleetDataset.from_arrays(arrays)
+    config = Stage1Config(hidden=(32, 32), lr=1e-3, batch_size=200, epochs=5)
+    model = train_scoring_model(dataset, np.array(ALPHAS), config)
+    model_dir = tmp_path_factory.mktemp("scorer") / "model"
+    model.save(model_dir, {"demonstrators": dataset.ids, "alpha": ALPHAS, "alpha_prime": 0.5})
+    return dataset, model_dir
+
+
+class FakeUpstream:
+    """What ingest and the scorer would publish, from the test's own client (kept for late joiners)."""
+
+    def __init__(self, client: Client, dataset: FleetDataset, model_dir: Path):
+        self.client, self.dataset, self.model_dir = client, dataset, model_dir
+        self.expertise = client.node.create_publisher(FleetExpertise, "/scorer/expertise", LATCHED)
+        self.chunks = client.node.create_publisher(DemonstrationChunk, "/fleet/demonstrations", REPLAYED_STREAM)
+
+    def publish_expertise(self, run_id: str) -> None:
+        self.expertise.publish(
+            FleetExpertise(
+                run_id=run_id,
+                alignment="verified",
+                model_dir=str(self.model_dir),
+                demonstrators=[
+                    DemonstratorExpertise(demonstrator_id=d.demonstrator_id, alpha=a, num_samples=len(d))
+                    for d, a in zip(self.dataset, ALPHAS, strict=True)
+                ],
+            )
+        )
+
+    def publish_fleet(self) -> None:
+        for d in self.dataset:
+            n = len(d)
+            for c in make_chunks("test", d.demonstrator_id, "", d.states, d.actions, np.zeros(n), np.arange(n), 128):
+                self.chunks.publish(chunk_to_msg(c))
+
+
+class Progress:
+    def __init__(self, client: Client):
+        self.msgs: list[TrainerProgress] = []
+        client.node.create_subscription(TrainerProgress, "/trainer/progress", self.msgs.append, REPLAYED_STREAM)
+
+    def iterations(self) -> list[int]:
+        for m in self.msgs:
+            assert not m.message.startswith(FAILED), m.message
+        return [m.iteration for m in self.msgs]
+
+
+@pytest.fixture
+def client():
+    c = Client()
+    yield c
+    c.close()
+
+
+def wait_for_log(client: Client, proc: NodeProcess, text: str) -> None:
+    client.spin_until(lambda: text in proc.output(), what=f"{text!r} in {proc.log.name}")
+
+
+def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fleet, tmp_path, client):
+    dataset, model_dir = hopper_fleet
+    upstream, progress = FakeUpstream(client, dataset, model_dir), Progress(client)
+    params = {**TINY, "checkpoint_dir": tmp_path / "ckpt", "iterations": 3}
+    first = NodeProcess("trainer", params, tmp_path)
+    try:
+        upstream.publish_expertise("a-r1")
+        wait_for_log(client, first, "model of expertise a-r1")
+        upstream.publish_expertise("b-r2")  # a flip before training started: replaces the model
+        wait_for_log(client, first, "model of expertise b-r2 (alignment verified), replacing a-r1")
+        upstream.publish_fleet()
+        client.spin_until(lambda: progress.iterations(), what="the first iteration's progress")
+        one = progress.msgs[0]
+        assert one.iteration == 1 and one.env_steps == TINY["learning_starts"] + TINY["env_steps"]
+        assert math.isfinite(one.eval_return) and one.surrogate_reward <= 0  # log f
+        assert one.dopt_size == 300  # ⌊mean(α̂)·|D|⌋
+        assert one.message.startswith("iteration 1/3: return")
+        assert json.loads((tmp_path / "ckpt" / SOURCE).read_text())["run_id"] == "b-r2"
+        upstream.publish_expertise("c-r3")  # after training started: only reported
+        wait_for_log(client, first, "expertise c-r3 (alignment verified) arrived after training started from b-r2")
+    finally:
+        first.stop(signal.SIGKILL)
+    done = int((tmp_path / "ckpt" / "latest").read_text().strip().removeprefix("iter_"))
+    assert done >= 1
+    progress.msgs.clear()
+    second = NodeProcess("trainer", {**params, "iterations": done + 1}, tmp_path, node_name="trainer_again")
+    try:
+        client.spin_until(lambda: progress.iterations(), what="progress after the restart")
+        assert progress.iterations() == [done + 1]  # continues from the checkpoint, not from 1
+        assert progress.msgs[0].message.startswith(f"{DONE}iteration {done + 1}/{done + 1}")
+        log = second.output()
+        assert f"resuming {tmp_path / 'ckpt'} after iteration {done}" in log
+        assert "started from expertise b-r2, the scorer now publishes c-r3" in log
+        policy = DemonstratorPolicy.load(tmp_path / "ckpt" / POLICY)
+        assert policy.metadata["stage2_iteration"] == done + 1
+    finally:
+        assert second.stop() == 0  # SIGTERM: clean exit
+
+
+def pipeline(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "hetero_il_ros.cli", "pipeline", *args, "--timeout", str(timeout)]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout + 30)
+
+
+@pytest.fixture(scope="module")
+def recorded_fleet(tmp_path_factory) -> Path:
+    fleet = tmp_path_factory.mktemp("recorded") / "fleet"
+    record = ["record", "--policies", str(POLICIES), "--alphas", "0.2,0.5,0.8", "--samples", "600", "--out", str(fleet)]
+    assert hetero_il(record) == 0
+    return fleet
+
+
+STAGE1 = ["--restarts", "2", "--epochs", "15", "--lr", "1e-3", "--batch-size", "300"]
+STAGE2 = ["--trainer-iterations", "1", "--env-steps", "150", "--learning-starts", "100", "--eval-episodes", "1"]
+
+
+def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fleet, tmp_path):
+    run = pipeline("--fleet", str(recorded_fleet), "--out", str(tmp_path / "run"), *STAGE1, *STAGE2)
+    assert run.returncode == 0, run.stderr
+    for node in ("ingest", "trainer", "oracle", "scorer"):
+        assert f"started {node} (pid" in run.stderr
+    assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 1800 samples" in run.stderr
+    assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout)  # the oracle settled it
+    rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
+    assert [r[0] for r in rows] == ["demonstrator_0", "demonstrator_1", "demonstrator_2"]
+    assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, _ in rows)  # against the labels
+    assert "trainer: iteration 1, 250 env steps, true return" in run.stdout
+    assert DemonstratorPolicy.load(tmp_path / "run" / "trainer" / POLICY).metadata["stage2_iteration"] == 1
+    assert "not a clean stop" not in run.stderr  # every node exited 0 on SIGTERM
+
+
+def test_pipeline_stops_everything_and_says_why_when_a_node_fails(recorded_fleet, tmp_path):
+    run = pipeline("--fleet", str(recorded_fleet), "--out", str(tmp_path / "run"), "--method", "gail_os_oracle")
+    assert run.returncode == 1
+    assert "hetero-il pipeline: trainer exited with code 1" in run.stderr
+    assert "method must be one of" in run.stderr  # the tail of the node's log
+    pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)", run.stderr)]
+    assert len(pids) >= 3  # ingest, trainer, oracle (and the scorer if ingest finished before the trainer failed)
+    for pid in pids:  # each one stopped and reaped (nodes stopped mid-start-up may exit non-zero: reported)
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
