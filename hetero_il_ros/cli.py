@@ -203,6 +203,26 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return cmd_pipeline(build_parser().parse_args(demo))
 
 
+BENCHMARKS = ("stage1", "stage1_synthetic", "stage1_scale", "stage2", "ingest_speed")
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    """Run one of the benchmarks under bench/ (a source checkout only); its own --help lists its options."""
+    import runpy
+
+    script = Path(__file__).resolve().parents[1] / "bench" / f"{args.name}.py"
+    if not script.is_file():
+        print(f"hetero-il benchmark: {script} not found: benchmarks run from a source checkout", file=sys.stderr)
+        return EXIT_USAGE
+    sys.argv = [str(script), *args.rest]
+    sys.path.insert(0, str(script.parent))  # as `python bench/x.py` would: its sibling modules import
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as done:
+        return int(done.code or 0) if not isinstance(done.code, str) else EXIT_USAGE
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hetero-il", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -269,6 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
         description=cmd_demo.__doc__,
     )
     p.set_defaults(func=cmd_demo)
+    p = sub.add_parser(
+        "benchmark",
+        help="run a benchmark from bench/ (results belong in BENCHMARKS.md)",
+        description=cmd_benchmark.__doc__,
+    )
+    p.add_argument("name", choices=BENCHMARKS, help="which benchmark")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="its own arguments (see: hetero-il benchmark NAME --help)")
+    p.set_defaults(func=cmd_benchmark)
     from hetero_il_ros.cli_curation import add_curation_commands
 
     add_curation_commands(sub)
