@@ -98,6 +98,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--query-trials", type=int, default=200)
+    parser.add_argument("--stochastic", action=argparse.BooleanOptionalAction, default=False,
+                        help="record with actions sampled from the policies' Gaussians instead of their means")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -113,7 +115,8 @@ def main() -> None:
                 with tempfile.TemporaryDirectory() as tmp:
                     t0 = time.monotonic()
                     subs = suboptimal_policies(kind, optimal, sub, m, seed)
-                    record_fleet(env_id, optimal, subs, alphas, args.samples, Path(tmp) / "fleet", seed=seed)
+                    record_fleet(env_id, optimal, subs, alphas, args.samples, Path(tmp) / "fleet", seed=seed,
+                                 stochastic=args.stochastic)
                     record_s = time.monotonic() - t0
                     dataset, recs, _ = load_fleet(Path(tmp) / "fleet")
                     truth = load_ground_truth(Path(tmp) / "fleet", recs)

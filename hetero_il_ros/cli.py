@@ -276,8 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--stochastic",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="sample actions from the policies' Gaussians (default) or act by their means",
+        default=False,
+        help="sample actions from the policies' Gaussians instead of acting by their means (the default, as "
+        "trained policies are usually run to demonstrate); much harder to score: see BENCHMARKS.md",
     )
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--seed", type=int, default=0)

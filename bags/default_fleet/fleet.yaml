@@ -10,7 +10,7 @@ recording:
   samples_per_demonstrator: 5000
   storage: mcap
   seed: 0
-  stochastic_actions: true
+  stochastic_actions: false
   mixture: separate
   preset: general
   suboptimal: shared

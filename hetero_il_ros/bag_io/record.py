@@ -40,7 +40,7 @@ def record_fleet(
     out_dir: str | Path,
     storage: str = "mcap",
     seed: int = 0,
-    stochastic: bool = True,
+    stochastic: bool = False,
     mode: str = "separate",
     describe: dict | None = None,
     progress: Callable[[int], None] | None = None,

@@ -10,6 +10,11 @@ switching variant for robustness studies.
 
 Real operators are not all bad in the same way, so each demonstrator may have its own suboptimal
 policy: an early checkpoint, or π* with a persistent action bias or a reaction lag.
+
+Policies act by their Gaussian's mean by default (`stochastic=False`), as trained policies are
+usually run to demonstrate. Sampling instead (`stochastic=True`) spreads an early checkpoint's
+actions over π*'s and makes the low-expertise test far harder (BENCHMARKS.md: Hopper low-test
+error 0.02 deterministic against 0.25 stochastic).
 """
 
 from __future__ import annotations
@@ -95,7 +100,7 @@ def mixture_demonstrator(
     n: int,
     rng: np.random.Generator,
     seed: int,
-    stochastic: bool = True,
+    stochastic: bool = False,
     mode: str = "separate",
 ) -> Trajectories:
     """One demonstrator with expertise alpha and n samples (see the module docstring)."""
