@@ -18,6 +18,8 @@ from pathlib import Path
 import rclpy
 from rclpy.node import Node
 
+from hetero_il_ros.pipeline import ros_param
+
 TIMEOUT = 60.0
 
 
@@ -32,7 +34,7 @@ class NodeProcess:
     def __init__(self, name: str, params: dict, log_dir: Path, node_name: str | None = None):
         args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
         for k, v in params.items():
-            args += ["-p", f"{k}:={_param(v)}"]
+            args += ["-p", f"{k}:={ros_param(v)}"]
         if node_name:
             args += ["-r", f"__node:={node_name}"]
         self.log = log_dir / f"{node_name or name}.log"
@@ -53,14 +55,6 @@ class NodeProcess:
                 self.proc.wait()
         self._fh.close()
         return self.proc.returncode
-
-
-def _param(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ",".join(_param(x) for x in v) + "]"
-    return str(v)
 
 
 class Client:
