@@ -8,6 +8,7 @@ never a fixed sleep: discovery here takes from 5 ms to about 2.5 s.
 from __future__ import annotations
 
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -25,7 +26,8 @@ TIMEOUT = 60.0
 
 def isolate_ros() -> None:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    # random, not pid-based: two concurrent runs (a developer's and CI's) must not share a domain
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randrange(1, 101)))
 
 
 class NodeProcess:

@@ -108,7 +108,8 @@ def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, p
         node_name="ingest_b",
     )
     client.spin_until(
-        lambda: len({m.source_id for m in summary.msgs if m.finished}) == 2, what="both ingests to finish"
+        lambda: {"/ingest_a", "/ingest_b"} <= {m.source_id for m in summary.msgs if m.finished},
+        what="both ingests to finish",
     )
     # the scorer starts only now: transient-local replay must still deliver everything
     procs("scorer", {"output_dir": tmp_path / "out", **FAST})

@@ -155,7 +155,10 @@ def pipeline(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def recorded_fleet(tmp_path_factory) -> Path:
     fleet = tmp_path_factory.mktemp("recorded") / "fleet"
-    record = ["record", "--policies", str(POLICIES), "--alphas", "0.2,0.5,0.8", "--samples", "600", "--out", str(fleet)]
+    # 1500 samples: with 600, the optimal share of the 0.2 operator is the first 120 steps of one
+    # π* episode, which look like every π_sub episode's start (measured error 0.16 there)
+    record = ["record", "--policies", str(POLICIES), "--alphas", "0.2,0.5,0.8", "--samples", "1500"]
+    record += ["--out", str(fleet)]
     assert hetero_il(record) == 0
     return fleet
 
@@ -169,7 +172,7 @@ def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fl
     assert run.returncode == 0, run.stderr
     for node in ("ingest", "trainer", "oracle", "scorer"):
         assert f"started {node} (pid" in run.stderr
-    assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 1800 samples" in run.stderr
+    assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 4500 samples" in run.stderr
     assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout)  # the oracle settled it
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
     assert [r[0] for r in rows] == ["demonstrator_0", "demonstrator_1", "demonstrator_2"]
