@@ -149,7 +149,8 @@ def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, p
 def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client):
     write_fleet(tmp_path / "fleet", seed=1)
     procs("ingest", {"fleet": tmp_path / "fleet"})
-    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "verdict_timeout_s": 300.0})
+    # 60 epochs: training must outlast discovery (up to ~2.5 s here) so the probes below see it
+    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "epochs": 60, "verdict_timeout_s": 300.0})
     status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
     latencies = []
 
