@@ -42,10 +42,52 @@ VARIANTS = {
     "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3),
     "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3),
 }
-PAPER_STAGE1 = {  # Table 3 (Hopper-v4) and Table 4/8 precision where reported
-    "general": {"Hopper": "(3.83 ± 2.73)e-3"},
-    "low": {"Hopper": "(1.05 ± 0.02)e-1"},
+# The paper's figures (its -v4 tasks), printed beside ours. Table 3: mean abs α error, 6 demonstrators.
+PAPER_ERROR = {
+    "general": {
+        "Ant": "2.67e-4",
+        "HalfCheetah": "2.00e-5",
+        "Hopper": "3.83e-3",
+        "Swimmer": "2.00e-5",
+        "Walker2d": "3.27e-4",
+    },
+    "low": {
+        "Ant": "9.65e-2",
+        "HalfCheetah": "3.67e-2",
+        "Hopper": "1.05e-1",
+        "Swimmer": "2.81e-2",
+        "Walker2d": "1.34e-1",
+    },
 }
+PAPER_ERROR_BY_M = {  # Table 11, Ant only: the number of demonstrators
+    "general": {2: "9.60e-4", 4: "4.50e-4", 6: "2.67e-4", 8: "2.50e-4"},
+    "low": {2: "1.40e-1", 4: "5.77e-2", 6: "9.65e-2", 8: "2.31e-2"},
+}
+PAPER_STAGE1_ACC_PREC = {  # Table 4 / 8, Stage 1 rows (Hopper is not reported there)
+    "general": {
+        "Ant": "0.9991 / 0.9989",
+        "HalfCheetah": "1.0000 / 1.0000",
+        "Swimmer": "1.0000 / 1.0000",
+        "Walker2d": "0.9992 / 0.9990",
+    },
+    "low": {
+        "Ant": "0.9033 / 0.5178",
+        "HalfCheetah": "0.9633 / 0.7368",
+        "Swimmer": "0.9719 / 0.7884",
+        "Walker2d": "0.8639 / 0.4301",
+    },
+}
+
+
+def paper_figures(env: str, test: str, m: int) -> tuple[str, str]:
+    """(error, accuracy / precision) the paper reports for this task, test and fleet size, or '-'."""
+    task = env.split("-")[0]
+    if m == 6:
+        error = PAPER_ERROR.get(test, {}).get(task, "-")
+    else:
+        error = PAPER_ERROR_BY_M.get(test, {}).get(m, "-") if task == "Ant" else "-"
+    acc_prec = PAPER_STAGE1_ACC_PREC.get(test, {}).get(task, "-") if m == 6 else "-"
+    return error, acc_prec
 
 
 def confusion(scores: list[np.ndarray], labels: list[np.ndarray]) -> dict[str, float]:
@@ -98,8 +140,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--query-trials", type=int, default=200)
-    parser.add_argument("--stochastic", action=argparse.BooleanOptionalAction, default=False,
-                        help="record with actions sampled from the policies' Gaussians instead of their means")
+    parser.add_argument(
+        "--stochastic",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="record with actions sampled from the policies' Gaussians instead of their means",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -115,8 +161,16 @@ def main() -> None:
                 with tempfile.TemporaryDirectory() as tmp:
                     t0 = time.monotonic()
                     subs = suboptimal_policies(kind, optimal, sub, m, seed)
-                    record_fleet(env_id, optimal, subs, alphas, args.samples, Path(tmp) / "fleet", seed=seed,
-                                 stochastic=args.stochastic)
+                    record_fleet(
+                        env_id,
+                        optimal,
+                        subs,
+                        alphas,
+                        args.samples,
+                        Path(tmp) / "fleet",
+                        seed=seed,
+                        stochastic=args.stochastic,
+                    )
                     record_s = time.monotonic() - t0
                     dataset, recs, _ = load_fleet(Path(tmp) / "fleet")
                     truth = load_ground_truth(Path(tmp) / "fleet", recs)
@@ -180,26 +234,32 @@ def main() -> None:
 
 def summarise(rows: list[dict]) -> str:
     lines = [
-        "| test | π_sub | m | variant | mean abs α error (mean ± std over seeds) | accuracy | precision | "
-        "Stage 1 s (total) | s per restart |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | test | π_sub | m | variant | seeds | mean abs α error (mean ± std over seeds) | paper | "
+        "accuracy / precision | paper | TP / TN / FP / FN (mean) | Stage 1 s (total) | s per restart |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def key(r: dict) -> tuple:
-        return r["test"], r.get("suboptimal", "shared"), r["demonstrators"], r["variant"]
+        return r["env"], r["test"], r.get("suboptimal", "shared"), r["demonstrators"], r["variant"]
 
     for k in sorted({key(r) for r in rows}, key=str):
-        test, kind, m, variant = k
+        env, test, kind, m, variant = k
+        paper_error, paper_acc_prec = paper_figures(env, test, m)
+        head = f"| {env} | {test} | {kind} | {m} | {variant} |"
         sel = [r for r in rows if key(r) == k]
         ok = [r for r in sel if "refused" not in r]
         if not ok:
-            lines.append(f"| {test} | {kind} | {m} | {variant} | refused ({len(sel)}/{len(sel)}) | | | | |")
+            lines.append(
+                f"{head} {len(sel)} | refused ({len(sel)}/{len(sel)}) | {paper_error} | | {paper_acc_prec} | | | |"
+            )
             continue
         e = np.array([r["mean_abs_error"] for r in ok])
+        counts = " / ".join(f"{np.mean([r[c] for r in ok]):.0f}" for c in ("TP", "TN", "FP", "FN"))
         lines.append(
-            f"| {test} | {kind} | {m} | {variant} | {e.mean():.4f} ± {e.std():.4f}"
-            f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | "
-            f"{np.mean([r['accuracy'] for r in ok]):.4f} | {np.mean([r['precision'] for r in ok]):.4f} | "
+            f"{head} {len(sel)} | {e.mean():.4f} ± {e.std():.4f}"
+            f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | {paper_error} | "
+            f"{np.mean([r['accuracy'] for r in ok]):.4f} / {np.mean([r['precision'] for r in ok]):.4f} | "
+            f"{paper_acc_prec} | {counts} | "
             f"{np.mean([r['total_s'] for r in ok]):.1f} | {np.mean([np.mean(r['restart_s']) for r in ok]):.1f} |"
         )
     qa = [r for r in rows if "query_ablation" in r]

@@ -68,7 +68,11 @@ def main() -> None:
     parser.add_argument("--checkpoints", type=Path, help="checkpoint every iteration here; resume what is there")
     parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
     parser.add_argument("--relabel-cost", action="store_true", help="measure relabelling costs and exit")
+    parser.add_argument("--merge", type=Path, nargs="+", metavar="STAGE2_JSON", help="report these as one run")
     args = parser.parse_args()
+    if args.merge:
+        merge(args.merge, args.out)
+        return
     torch.set_num_threads(1)
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
     sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
@@ -96,8 +100,8 @@ def main() -> None:
         "reference_returns": {n: p.metadata.get("reeval_return_mean") for n, p in (("*", optimal), ("sub", sub))},
     }
     rows: list[dict] = []
-    for test in args.tests:
-        for seed in args.seeds:
+    for seed in args.seeds:  # seed-major: a run cut short still covers every test and method
+        for test in args.tests:
             dataset, truth, fit = fleet_and_stage1(env_id, optimal, sub, test, seed, args)
             for method in args.methods:
                 config = dataclasses.replace(METHODS[method], **budget, seed=seed)
@@ -105,15 +109,34 @@ def main() -> None:
                 rows.append(run_method(env_id, dataset, truth, fit, method, config, args.iterations, where))
                 rows[-1].update(test=test, seed=seed)
                 write(args.out, meta, rows)
-            if not args.no_sac_reference:
-                sac_row = run_sac_reference(env_id, budget, seed, args.iterations)
-                rows.append({**sac_row, "test": test, "seed": seed})
-                write(args.out, meta, rows)
-    for test in args.tests:
-        selected = [r for r in rows if r["test"] == test]
-        plot(args.out / f"{env_id}_{test}.png", selected, f"{env_id} {test}", meta)
-        atomic_write_text(args.out / f"{env_id}_{test}_curves.json", json.dumps(curves(selected), indent=1))
+        if not args.no_sac_reference:  # it never sees the fleet, so once per seed serves every test
+            rows.append({**run_sac_reference(env_id, budget, seed, args.iterations), "test": None, "seed": seed})
+            write(args.out, meta, rows)
+    report(args.out, meta, rows)
+
+
+def report(out: Path, meta: dict, rows: list[dict]) -> None:
+    """Learning-curve PNG and curves JSON per test, and the markdown table on stdout."""
+    env_id = meta["env_id"]
+    for test in dict.fromkeys(r["test"] for r in rows if r["test"] is not None):
+        selected = [r for r in rows if r["test"] in (test, None)]
+        plot(out / f"{env_id}_{test}.png", selected, f"{env_id} {test}", meta)
+        atomic_write_text(out / f"{env_id}_{test}_curves.json", json.dumps(curves(selected), indent=1))
     print(summarise(rows))
+
+
+def merge(paths: list[Path], out: Path) -> None:
+    """Report several result files of one task and budget (e.g. one process per test) as one run."""
+    loaded = [json.loads(p.read_text()) for p in paths]
+    metas = [d["meta"] for d in loaded]
+    for p, m in zip(paths[1:], metas[1:], strict=True):
+        if (m["env_id"], m["budget"]) != (metas[0]["env_id"], metas[0]["budget"]):
+            raise SystemExit(f"{p}: task or budget differs from {paths[0]}; only results of one budget can be merged")
+    meta = {**metas[0], "command": [m["command"] for m in metas], "merged_from": [str(p) for p in paths]}
+    rows = [r for d in loaded for r in d["rows"]]
+    out.mkdir(parents=True, exist_ok=True)
+    write(out, meta, rows)
+    report(out, meta, rows)
 
 
 def fleet_and_stage1(env_id, optimal, sub, test: str, seed: int, args):
@@ -275,8 +298,8 @@ def summarise(rows: list[dict]) -> str:
         "D_opt precision | env steps/s, whole iteration but evaluation | env steps/s, SAC phase (iterations ≥ 2) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for test, method in dict.fromkeys((r["test"], r["method"]) for r in rows):
-        sel = [r for r in rows if (r["test"], r["method"]) == (test, method)]
+    for test, method in dict.fromkeys((r["test"] or "any", r["method"]) for r in rows):
+        sel = [r for r in rows if (r["test"] or "any", r["method"]) == (test, method)]
         last = np.array([np.mean([it["eval_return"] for it in r["log"][-LAST:]]) for r in sel])
         best = np.mean([max(it["eval_return"] for it in r["log"]) for r in sel])
         precision = [r["d_opt_precision"] for r in sel if r.get("d_opt_precision") is not None]

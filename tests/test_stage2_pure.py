@@ -75,8 +75,13 @@ def _model_with_bias(bias: float) -> ScoringModel:
 def test_log_score_is_log_f_and_finite_where_f_is_exactly_zero():
     states, actions = np.zeros((4, 3)), np.zeros((4, 2))
     assert np.all(_model_with_bias(-1e4).score(np.zeros((4, 5))) == 0.0)  # sigmoid underflows to exactly 0
-    np.testing.assert_array_equal(log_score(_model_with_bias(-1e4), states, actions), np.float32(math.log(1e-6)))
-    np.testing.assert_allclose(log_score(_model_with_bias(0.7), states, actions), math.log(1 / (1 + math.exp(-0.7))))
+    log_f = math.log(1 / (1 + math.exp(-0.7)))
+    unshifted = log_score(_model_with_bias(-1e4), states, actions, shift=False)
+    np.testing.assert_array_equal(unshifted, np.float32(math.log(1e-6)))
+    np.testing.assert_allclose(log_score(_model_with_bias(0.7), states, actions, shift=False), log_f)
+    # the default shifts by -log(floor): the same differences between actions, never negative
+    np.testing.assert_array_equal(log_score(_model_with_bias(-1e4), states, actions), np.float32(0.0))
+    np.testing.assert_allclose(log_score(_model_with_bias(0.7), states, actions), log_f - math.log(1e-6), rtol=1e-6)
 
 
 def test_wrapper_returns_log_f_and_hides_the_true_reward_in_info():
@@ -85,7 +90,7 @@ def test_wrapper_returns_log_f_and_hides_the_true_reward_in_info():
 
     def reward_fn(s, a):
         seen.append((s.copy(), a.copy()))
-        return log_score(model, s[:, :3], a[:, :2])
+        return log_score(model, s[:, :3], a[:, :2], shift=False)
 
     env = LogScoreReward(gym.make("Hopper-v5"), reward_fn)
     obs, _ = env.reset(seed=0)

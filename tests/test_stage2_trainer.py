@@ -66,8 +66,8 @@ def test_the_learner_trains_on_log_f_never_on_the_true_reward(fleet):
     states, actions = buffer_transitions(t.sac)
     stored = t.sac.replay_buffer.rewards[: t.sac.replay_buffer.pos, 0]
     np.testing.assert_allclose(stored, log_score(t.f, states, actions), rtol=1e-6)
-    # Hopper's true reward is positive while alive (+1 per step); log f is never above 0 nor below log(1e-6)
-    assert np.all(stored <= 0) and np.all(stored >= np.log(1e-6) - 1e-6)
+    # log(max(f, 1e-6)) - log(1e-6) lies in [0, 13.82]: never negative, so falling early never pays
+    assert np.all(stored >= 0) and np.all(stored <= -np.log(1e-6) + 1e-4)
     assert t.sac.env.envs[0].unwrapped.spec.id == "Hopper-v5"
 
 

@@ -122,7 +122,7 @@ def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fl
         client.spin_until(lambda: progress.iterations(), what="the first iteration's progress")
         one = progress.msgs[0]
         assert one.iteration == 1 and one.env_steps == TINY["learning_starts"] + TINY["env_steps"]
-        assert math.isfinite(one.eval_return) and one.surrogate_reward <= 0  # log f
+        assert math.isfinite(one.eval_return) and 0 <= one.surrogate_reward <= 13.82  # log f - log 1e-6
         assert one.dopt_size == 300  # ⌊mean(α̂)·|D|⌋
         assert one.message.startswith("iteration 1/3: return")
         assert json.loads((tmp_path / "ckpt" / SOURCE).read_text())["run_id"] == "b-r2"

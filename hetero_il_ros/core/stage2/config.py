@@ -80,6 +80,7 @@ class Stage2Config:
     mixup_weight: float = 1.0  # weight of the mixup term in Eq. 8
     alpha_prime: float = 0.5  # a' of T; must match the Stage 1 fit
     log_f_floor: float = 1e-6  # reward = log(max(f, floor)): finite (>= -13.8) when f underflows to 0
+    shift_reward: bool = True  # minus log(floor), so reward >= 0 and falling early never pays (reward.py)
     wgail_beta: float = 1.0  # β of WGAIL's weight (f/(1-f) · π(a|s))^(1/(β+1))
     wgail_weight_iterations: int = 5  # WGAIL's early stop: weights re-estimated only this many times
     bc_steps: int = 1000  # behaviour cloning: actor updates per iteration

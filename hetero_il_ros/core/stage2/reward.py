@@ -1,8 +1,13 @@
 """The learned reward log f(s, a): computed in batches, put in place of the env's reward, kept fresh.
 
-Reward = log(max(f, floor)). f is a sigmoid, so it underflows to exactly 0 in float32 once the
-logit is below about -88, and log 0 = -inf would poison SAC's critic; the floor (1e-6 by default,
-i.e. rewards >= -13.8) bounds the penalty of an action f is sure is not optimal.
+Reward = log(max(f, floor)) - log(floor) by default, in [0, -log floor]. f is a sigmoid, so it
+underflows to exactly 0 in float32 once the logit is below about -88, and log 0 = -inf would poison
+SAC's critic; the floor (1e-6 by default) bounds the penalty of an action f is sure is not optimal.
+The shift by -log(floor) keeps every preference between actions that log f expresses, but in tasks
+that end an episode when the robot falls (Hopper, Walker2d, Ant) a reward that is never positive
+pays the agent to fall at once: measured, SAC on the unshifted log f reached a true return of 4
+(falls on the first steps) within 5 iterations on Hopper, every method alike. `shift=False` gives
+the paper's reward literally, for tasks without termination or to reproduce that failure.
 
 Stale rewards: SB3 stores each transition's reward when it is collected, and f changes every
 iteration. We relabel the whole replay buffer after every update of f (one batched forward pass,
@@ -24,10 +29,13 @@ from hetero_il_ros.core.scoring_model import ScoringModel
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (states (B, ds), actions (B, da)) -> rewards (B,)
 
 
-def log_score(model: ScoringModel, states: np.ndarray, actions: np.ndarray, floor: float = 1e-6) -> np.ndarray:
-    """log(max(f(s, a), floor)) for batches of raw states and actions (env units), as float32."""
+def log_score(
+    model: ScoringModel, states: np.ndarray, actions: np.ndarray, floor: float = 1e-6, shift: bool = True
+) -> np.ndarray:
+    """log(max(f(s, a), floor)), minus log(floor) if `shift`, for raw states and actions (env units), as float32."""
     x = np.concatenate([np.asarray(states, np.float32), np.asarray(actions, np.float32)], axis=1)
-    return np.log(np.maximum(model.score(x), np.float32(floor)))
+    reward = np.log(np.maximum(model.score(x), np.float32(floor)))
+    return reward - np.float32(np.log(floor)) if shift else reward
 
 
 class LogScoreReward(gym.Wrapper):

@@ -67,7 +67,7 @@ class IterationRecord:
     env_steps: int  # cumulative env steps, the warm-up included
     eval_return: float  # mean true return of the deterministic actor
     eval_return_std: float
-    surrogate_reward: float | None  # mean log f per step over the transitions SAC collected this iteration
+    surrogate_reward: float | None  # mean learned reward per step over this iteration's transitions
     loss_f: float | None  # Eq. 8 and its three terms, means over this iteration's updates of f
     loss_demo: float | None
     loss_agent: float | None
@@ -189,7 +189,7 @@ class Stage2Trainer:
         self.refiner = None if f is None else Refiner(f, self.x, z, self.alpha, mu, config)
 
     def _reward(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return log_score(self.f, states, actions, self.config.log_f_floor)
+        return log_score(self.f, states, actions, self.config.log_f_floor, self.config.shift_reward)
 
     def run(self, iterations: int, progress: Progress | None = None) -> list[IterationRecord]:
         """Iterate until `iterations` are done in total (a resumed trainer continues its count)."""
