@@ -53,6 +53,15 @@ SAC_TRUE = "sac_true_reward_oracle"  # plain SB3 SAC on the env's reward: reads 
 
 
 def main() -> None:
+    parser = build_parser()
+    args = parser.parse_args()
+    if args.merge:
+        merge(args.merge, args.out)
+        return
+    run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policies", type=Path, default=Path("bags/policies/Hopper-v5"))
     parser.add_argument("--tests", nargs="+", default=["general", "low"], choices=["general", "low"])
@@ -69,10 +78,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
     parser.add_argument("--relabel-cost", action="store_true", help="measure relabelling costs and exit")
     parser.add_argument("--merge", type=Path, nargs="+", metavar="STAGE2_JSON", help="report these as one run")
-    args = parser.parse_args()
-    if args.merge:
-        merge(args.merge, args.out)
-        return
+    return parser
+
+
+def run(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
     sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
@@ -98,6 +107,7 @@ def main() -> None:
         "env_id": env_id,
         "budget": {**budget, "sac": dataclasses.asdict(budget["sac"]), "iterations": args.iterations},
         "reference_returns": {n: p.metadata.get("reeval_return_mean") for n, p in (("*", optimal), ("sub", sub))},
+        "samples": args.samples,
     }
     rows: list[dict] = []
     for seed in args.seeds:  # seed-major: a run cut short still covers every test and method
@@ -122,7 +132,7 @@ def report(out: Path, meta: dict, rows: list[dict]) -> None:
         selected = [r for r in rows if r["test"] in (test, None)]
         plot(out / f"{env_id}_{test}.png", selected, f"{env_id} {test}", meta)
         atomic_write_text(out / f"{env_id}_{test}_curves.json", json.dumps(curves(selected), indent=1))
-    print(summarise(rows))
+    print(summarise(rows, meta))
 
 
 def merge(paths: list[Path], out: Path) -> None:
@@ -132,6 +142,8 @@ def merge(paths: list[Path], out: Path) -> None:
     for p, m in zip(paths[1:], metas[1:], strict=True):
         if (m["env_id"], m["budget"]) != (metas[0]["env_id"], metas[0]["budget"]):
             raise SystemExit(f"{p}: task or budget differs from {paths[0]}; only results of one budget can be merged")
+    for m in metas:  # results written before meta held the fleet size: the command says it
+        m.setdefault("samples", build_parser().parse_args(m["command"].split()[1:]).samples)
     meta = {**metas[0], "command": [m["command"] for m in metas], "merged_from": [str(p) for p in paths]}
     rows = [r for d in loaded for r in d["rows"]]
     out.mkdir(parents=True, exist_ok=True)
@@ -292,22 +304,43 @@ def curves(rows: list[dict]) -> dict[str, list[list[float]]]:
     return out
 
 
-def summarise(rows: list[dict]) -> str:
+def labelling(row: dict, samples: int) -> dict[str, float] | None:
+    """Table 8's figures for the final positive set: predicted optimal = in D_opt (or the oracle's set)."""
+    if row.get("d_opt_precision") is None:
+        return None
+    positives = row["log"][-1]["d_opt_size"]
+    total, optimal = samples * len(row["alpha_true"]), sum(round(a * samples) for a in row["alpha_true"])
+    tp = round(row["d_opt_precision"] * positives)
+    fp, fn = positives - tp, optimal - tp
+    tn = total - tp - fp - fn
+    return {"TP": tp, "TN": tn, "FP": fp, "FN": fn, "accuracy": (tp + tn) / total, "precision": tp / positives}
+
+
+def summarise(rows: list[dict], meta: dict) -> str:
+    """Per test and method; π* is the shipped optimal policy's re-evaluated return."""
+    samples, optimal = meta["samples"], meta["reference_returns"]["*"]
     lines = [
-        f"| test | method | return, mean of last {LAST} iterations (mean ± std over seeds) | best iteration | "
-        "D_opt precision | env steps/s, whole iteration but evaluation | env steps/s, SAC phase (iterations ≥ 2) |",
-        "|---|---|---|---|---|---|---|",
+        f"| test | method | seeds | return, mean of last {LAST} iterations (mean ± std over seeds) | ÷ π* | "
+        "best iteration | D_opt accuracy / precision | TP / TN / FP / FN (mean) | "
+        "env steps/s, whole iteration but evaluation | env steps/s, SAC phase (iterations ≥ 2) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for test, method in dict.fromkeys((r["test"] or "any", r["method"]) for r in rows):
         sel = [r for r in rows if (r["test"] or "any", r["method"]) == (test, method)]
         last = np.array([np.mean([it["eval_return"] for it in r["log"][-LAST:]]) for r in sel])
         best = np.mean([max(it["eval_return"] for it in r["log"]) for r in sel])
-        precision = [r["d_opt_precision"] for r in sel if r.get("d_opt_precision") is not None]
+        labels = [x for x in (labelling(r, samples) for r in sel) if x is not None]
+        quality = counts = "-"
+        if labels:
+            quality = (
+                f"{np.mean([x['accuracy'] for x in labels]):.4f} / {np.mean([x['precision'] for x in labels]):.4f}"
+            )
+            counts = " / ".join(f"{np.mean([x[c] for x in labels]):.0f}" for c in ("TP", "TN", "FP", "FN"))
         speed = [r["env_steps_per_s"] for r in sel if r.get("env_steps_per_s")]
         phase = [it["timing"]["sac_steps_per_s"] for r in sel for it in r["log"][1:] if "sac_s" in it["timing"]]
         lines.append(
-            f"| {test} | {method} | {last.mean():.0f} ± {last.std():.0f} | {best:.0f} | "
-            f"{_fmt(precision, '.3f')} | {_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
+            f"| {test} | {method} | {len(sel)} | {last.mean():.0f} ± {last.std():.0f} | {last.mean() / optimal:.2f} | "
+            f"{best:.0f} | {quality} | {counts} | {_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
         )
     return "\n".join(lines)
 

@@ -2,7 +2,7 @@
 std_msgs/Header header                    # stamp = time the estimate was published
 string run_id                             # identifier of the scorer run
 DemonstratorExpertise[] demonstrators     # one entry per demonstrator
-string e_step                             # EM E-step used: hard | soft
+string e_step                             # EM E-step used: hard | soft | posterior | hybrid
 uint32 restarts_total                     # EM restarts run
 uint32 restarts_accepted                  # restarts that passed the acceptance checks
 uint32 selected_restart                   # index of the restart whose model was kept
