@@ -126,7 +126,7 @@ def _resample(result, dataset, n, rng):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policies", type=Path, required=True)
+    parser.add_argument("--policies", type=Path, help="the task's optimal/suboptimal checkpoints (required to run)")
     parser.add_argument("--tests", nargs="+", default=["general", "low"])
     parser.add_argument("--demonstrators", type=int, nargs="+", default=[6])
     parser.add_argument("--samples", type=int, default=5000)
@@ -147,7 +147,13 @@ def main() -> None:
         help="record with actions sampled from the policies' Gaussians instead of their means",
     )
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--merge", type=Path, nargs="+", metavar="STAGE1_JSON", help="report these as one run")
     args = parser.parse_args()
+    if args.merge:
+        merge(args.merge, args.out)
+        return
+    if args.policies is None:
+        parser.error("--policies is required unless --merge is given")
     torch.set_num_threads(1)
 
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
@@ -229,6 +235,18 @@ def main() -> None:
         "torch": torch.__version__,
     }
     atomic_write_text(args.out, json.dumps({"meta": meta, "rows": rows}, indent=1))
+    print(summarise(rows))
+
+
+def merge(paths: list[Path], out: Path) -> None:
+    """One report from several runs (e.g. a cell rerun after an interruption); commands kept in order."""
+    loaded = [json.loads(p.read_text()) for p in paths]
+    rows = [r for d in loaded for r in d["rows"]]
+    commands = [
+        d.get("meta", {}).get("command", f"{p}: no meta (run interrupted)") for p, d in zip(paths, loaded, strict=True)
+    ]
+    meta = {"merged_from": [str(p) for p in paths], "commands": commands, "date": date.today().isoformat()}
+    atomic_write_text(out, json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(summarise(rows))
 
 

@@ -32,13 +32,16 @@ def one(size: int, epochs: int) -> dict:
     )
     build_s = time.monotonic() - t0
     cfg = Stage1Config(restarts=1, epochs=epochs, e_step_every=5, lr=1e-3)
-    res = fit_stage1(dataset, cfg)
+    stamps = [time.monotonic()]
+    res = fit_stage1(dataset, cfg, progress=lambda _: stamps.append(time.monotonic()))
+    epoch_s = np.diff(stamps[1:])  # from the end of epoch 1 on: the first also holds model set-up
     return {
         "samples": dataset.num_samples,
         "epochs": epochs,
         "build_s": build_s,
         "fit_s": res.timing["total_s"],
-        "s_per_epoch": res.timing["total_s"] / epochs,
+        "s_per_epoch": float(np.median(epoch_s)),
+        "fixed_s": res.timing["total_s"] - float(np.median(epoch_s)) * epochs,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -63,12 +66,15 @@ def main() -> None:
         rows.append(json.loads(out.strip().splitlines()[-1]))
         print(rows[-1], file=sys.stderr, flush=True)
     base = rows[0]["s_per_epoch"] / rows[0]["samples"]
-    print("| samples | s per epoch | per-sample cost vs smallest | peak RSS MB | 5 restarts x 50 epochs (est.) |")
-    print("|---|---|---|---|---|")
+    print(
+        "| samples | s per epoch (median) | per-sample epoch cost vs smallest | fixed s (split, scoring, E-steps, "
+        "held-out test) | peak RSS MB | 5 restarts x 50 epochs (est.) |"
+    )
+    print("|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['samples']:,} | {r['s_per_epoch']:.2f} | {r['s_per_epoch'] / r['samples'] / base:.2f}x | "
-            f"{r['peak_rss_mb']:.0f} | {r['s_per_epoch'] * 250 / 60:.1f} min |"
+            f"{r['fixed_s']:.1f} | {r['peak_rss_mb']:.0f} | {(r['s_per_epoch'] * 50 + r['fixed_s']) * 5 / 60:.1f} min |"
         )
 
 
