@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--f-steps", type=int, default=200, help="updates of f per iteration")
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--no-sac-reference", action="store_true", help="skip plain SAC on the true reward")
+    parser.add_argument(
+        "--no-shift-reward", action="store_true", help="the paper's log f as is, never positive (see stage2/reward.py)"
+    )
     parser.add_argument("--checkpoints", type=Path, help="checkpoint every iteration here; resume what is there")
     parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
     parser.add_argument("--relabel-cost", action="store_true", help="measure relabelling costs and exit")
@@ -114,7 +117,9 @@ def run(args: argparse.Namespace) -> None:
         for test in args.tests:
             dataset, truth, fit = fleet_and_stage1(env_id, optimal, sub, test, seed, args)
             for method in args.methods:
-                config = dataclasses.replace(METHODS[method], **budget, seed=seed)
+                config = dataclasses.replace(
+                    METHODS[method], **budget, seed=seed, shift_reward=not args.no_shift_reward
+                )
                 where = None if args.checkpoints is None else args.checkpoints / env_id / test / str(seed) / method
                 rows.append(run_method(env_id, dataset, truth, fit, method, config, args.iterations, where))
                 rows[-1].update(test=test, seed=seed)

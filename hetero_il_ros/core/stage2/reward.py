@@ -5,9 +5,10 @@ underflows to exactly 0 in float32 once the logit is below about -88, and log 0 
 SAC's critic; the floor (1e-6 by default) bounds the penalty of an action f is sure is not optimal.
 The shift by -log(floor) keeps every preference between actions that log f expresses, but in tasks
 that end an episode when the robot falls (Hopper, Walker2d, Ant) a reward that is never positive
-pays the agent to fall at once: measured, SAC on the unshifted log f reached a true return of 4
-(falls on the first steps) within 5 iterations on Hopper, every method alike. `shift=False` gives
-the paper's reward literally, for tasks without termination or to reproduce that failure.
+pays the agent to fall at once: measured, the scoring method on the unshifted log f was down to
+a true return of 2-4 (a fall in the first steps) by its second iteration on both Hopper fleets
+(BENCHMARKS.md, Stage 2). `shift=False` gives the paper's reward literally, for tasks without
+termination or to reproduce that failure.
 
 Stale rewards: SB3 stores each transition's reward when it is collected, and f changes every
 iteration. We relabel the whole replay buffer after every update of f (one batched forward pass,
