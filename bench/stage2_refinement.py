@@ -34,6 +34,8 @@ VARIANTS = {
     "no mixup": {"mixup_weight": 0.0},
     "no agent penalty": {"agent_weight": 0.0},
     "demonstration term only": {"mixup_weight": 0.0, "agent_weight": 0.0},
+    "mixup weight 0.1": {"mixup_weight": 0.1},
+    "mixup weight 0.3": {"mixup_weight": 0.3},
 }
 
 
@@ -44,6 +46,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--env-steps", type=int, default=2000)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS)[:4], choices=list(VARIANTS))
     args = parser.parse_args()
     torch.set_num_threads(1)
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
@@ -62,7 +65,8 @@ def main() -> None:
     stage1 = np.concatenate(fit.scores)
     top = top_k_indices(stage1, float(fit.alpha.mean()))
     print(f"| Stage 1 | 0 | {stage1[label].mean():.3f} | {stage1[~label].mean():.3f} | {label[top].mean():.4f} | |")
-    for name, overrides in VARIANTS.items():
+    for name in args.variants:
+        overrides = VARIANTS[name]
         config = dataclasses.replace(METHODS["scoring"], env_steps=args.env_steps, seed=args.seed, **overrides)
         trainer = Stage2Trainer.from_stage1(env_id, dataset, fit, config)
         for _ in range(args.iterations):
