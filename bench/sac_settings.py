@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
-from datetime import date
 from pathlib import Path
 
 import gymnasium as gym
-import stable_baselines3
 import torch
+from run_meta import run_meta
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -78,13 +76,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    meta = {
-        "command": " ".join(sys.argv),
-        "date": date.today().isoformat(),
-        "machine": platform.processor() or platform.machine(),
-        "torch": torch.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-    }
+    meta = run_meta()
     rows = []
     for name in args.settings:
         print(f"{name}: {SETTINGS[name] or 'SACConfig defaults'}", file=sys.stderr, flush=True)

@@ -16,7 +16,6 @@ import argparse
 import dataclasses
 import itertools
 import json
-import platform
 import sys
 import tempfile
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
@@ -227,13 +227,7 @@ def main() -> None:
                         flush=True,
                     )
                     atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
-    meta = {
-        "command": " ".join(sys.argv),
-        "date": date.today().isoformat(),
-        "machine": platform.processor() or platform.machine(),
-        "cpus": torch.get_num_threads(),
-        "torch": torch.__version__,
-    }
+    meta = run_meta()
     atomic_write_text(args.out, json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(summarise(rows))
 

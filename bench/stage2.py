@@ -24,17 +24,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import sys
 import tempfile
 import time
-from datetime import date
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import stable_baselines3
 import torch
+from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
@@ -101,17 +99,12 @@ def run(args: argparse.Namespace) -> None:
         "eval_episodes": args.eval_episodes,
         "sac": dataclasses.replace(SACConfig(), buffer_size=buffer),  # nothing is ever evicted either way
     }
-    meta = {
-        "command": " ".join(sys.argv),
-        "date": date.today().isoformat(),
-        "machine": platform.processor() or platform.machine(),
-        "torch": torch.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-        "env_id": env_id,
-        "budget": {**budget, "sac": dataclasses.asdict(budget["sac"]), "iterations": args.iterations},
-        "reference_returns": {n: p.metadata.get("reeval_return_mean") for n, p in (("*", optimal), ("sub", sub))},
-        "samples": args.samples,
-    }
+    meta = run_meta(
+        env_id=env_id,
+        budget={**budget, "sac": dataclasses.asdict(budget["sac"]), "iterations": args.iterations},
+        reference_returns={n: p.metadata.get("reeval_return_mean") for n, p in (("*", optimal), ("sub", sub))},
+        samples=args.samples,
+    )
     rows: list[dict] = []
     for seed in args.seeds:  # seed-major: a run cut short still covers every test and method
         for test in args.tests:
