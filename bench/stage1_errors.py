@@ -14,18 +14,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
-
-from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
-from hetero_il_ros.bag_io.record import record_fleet
-from hetero_il_ros.core.alignment import GroundTruthOracle
-from hetero_il_ros.core.demonstrators import DemonstratorPolicy
-from hetero_il_ros.core.em import Stage1Config, fit_stage1
-from hetero_il_ros.core.fleet_sim import table6_alphas
+from recorded_fleet import load_policies, record_and_fit
 
 BUCKETS = ((0, 10), (10, 30), (30, 100), (100, 300), (300, 1000))
 
@@ -37,8 +30,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     args = parser.parse_args()
     torch.set_num_threads(1)
-    optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
-    sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
+    optimal, sub = load_policies(args.policies)
     env_id = optimal.metadata["env_id"]
     print(f"{env_id}, {args.test} test, 6 x 5000; per seed: samples (errors) by step within the episode")
     print(
@@ -47,11 +39,8 @@ def main() -> None:
     )
     print("|---" * (2 + 2 * len(BUCKETS)) + "|")
     for seed in args.seeds:
-        with tempfile.TemporaryDirectory() as tmp:
-            fleet = record_fleet(env_id, optimal, [sub], table6_alphas(6, args.test), 5000, Path(tmp) / "f", seed=seed)
-            dataset, recordings, _ = load_fleet(fleet)
-            truth = load_ground_truth(fleet, recordings)
-        fit = fit_stage1(dataset, Stage1Config(seed=seed), query=GroundTruthOracle(dataset, truth))
+        fleet = record_and_fit(optimal, sub, args.test, seed)
+        dataset, recordings, truth, fit = fleet.dataset, fleet.recordings, fleet.truth, fleet.fit
         steps = np.concatenate([recordings[d.demonstrator_id].steps[d.source_index] for d in dataset.demonstrations])
         label = np.concatenate(truth.aligned(dataset))
         said = np.concatenate(fit.scores) > 0.5

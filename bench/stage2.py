@@ -25,22 +25,17 @@ import argparse
 import dataclasses
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from recorded_fleet import load_policies, record_and_fit
 from run_meta import run_meta
 
-from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
-from hetero_il_ros.bag_io.record import record_fleet
-from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.atomic import atomic_write_text
-from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
-from hetero_il_ros.core.em import Stage1Config, fit_stage1
-from hetero_il_ros.core.fleet_sim import table6_alphas
+from hetero_il_ros.core.demonstrators import evaluate, policy_from_sb3
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Trainer
 from hetero_il_ros.core.stage2.reward import log_score, relabel_replay_buffer
@@ -84,8 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
-    optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
-    sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
+    optimal, sub = load_policies(args.policies)
     env_id = optimal.metadata["env_id"]
     if args.relabel_cost:
         print(relabel_cost(env_id))
@@ -108,7 +102,7 @@ def run(args: argparse.Namespace) -> None:
     rows: list[dict] = []
     for seed in args.seeds:  # seed-major: a run cut short still covers every test and method
         for test in args.tests:
-            dataset, truth, fit = fleet_and_stage1(env_id, optimal, sub, test, seed, args)
+            dataset, truth, fit = fleet_and_stage1(optimal, sub, test, seed, args)
             for method in args.methods:
                 config = dataclasses.replace(
                     METHODS[method], **budget, seed=seed, shift_reward=not args.no_shift_reward
@@ -149,17 +143,12 @@ def merge(paths: list[Path], out: Path) -> None:
     report(out, meta, rows)
 
 
-def fleet_and_stage1(env_id, optimal, sub, test: str, seed: int, args):
-    """Record a Table 6 fleet and fit Stage 1 on it (the simulated expert answers the alignment queries)."""
-    alphas = table6_alphas(args.demonstrators, test)
-    with tempfile.TemporaryDirectory() as tmp:
-        fleet = record_fleet(env_id, optimal, [sub], alphas, args.samples, Path(tmp) / "fleet", seed=seed)
-        dataset, recordings, _ = load_fleet(fleet)
-        truth = load_ground_truth(fleet, recordings)
-    t0 = time.monotonic()
-    fit = fit_stage1(dataset, Stage1Config(seed=seed), query=GroundTruthOracle(dataset, truth))
+def fleet_and_stage1(optimal, sub, test: str, seed: int, args):
+    """A recorded Table 6 fleet and its Stage 1 fit (the simulated expert answers the alignment queries)."""
+    fleet = record_and_fit(optimal, sub, test, seed, args.demonstrators, args.samples)
+    dataset, truth, fit = fleet.dataset, fleet.truth, fleet.fit
     print(
-        f"{test} seed {seed}: Stage 1 in {time.monotonic() - t0:.0f} s, α̂ = {np.round(fit.alpha, 3).tolist()} "
+        f"{test} seed {seed}: Stage 1 in {fit.timing['total_s']:.0f} s, α̂ = {np.round(fit.alpha, 3).tolist()} "
         f"(true {np.round(truth.realised_alphas(dataset), 3).tolist()})",
         file=sys.stderr,
         flush=True,

@@ -14,18 +14,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+from recorded_fleet import load_policies, record_and_fit
 
-from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
-from hetero_il_ros.bag_io.record import record_fleet
-from hetero_il_ros.core.alignment import GroundTruthOracle
-from hetero_il_ros.core.demonstrators import DemonstratorPolicy
-from hetero_il_ros.core.em import Stage1Config, fit_stage1
-from hetero_il_ros.core.fleet_sim import table6_alphas
 from hetero_il_ros.core.stage2 import METHODS, Stage2Trainer
 from hetero_il_ros.core.stage2.selection import top_k_indices
 
@@ -49,15 +43,10 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS)[:4], choices=list(VARIANTS))
     args = parser.parse_args()
     torch.set_num_threads(1)
-    optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
-    sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
+    optimal, sub = load_policies(args.policies)
     env_id = optimal.metadata["env_id"]
-    with tempfile.TemporaryDirectory() as tmp:
-        alphas = table6_alphas(6, args.test)
-        fleet = record_fleet(env_id, optimal, [sub], alphas, 5000, Path(tmp) / "f", seed=args.seed)
-        dataset, recordings, _ = load_fleet(fleet)
-        truth = load_ground_truth(fleet, recordings)
-    fit = fit_stage1(dataset, Stage1Config(seed=args.seed), query=GroundTruthOracle(dataset, truth))
+    fleet = record_and_fit(optimal, sub, args.test, args.seed)
+    dataset, truth, fit = fleet.dataset, fleet.truth, fleet.fit
     label = np.concatenate(truth.aligned(dataset))
     print(f"{env_id}, {args.test} test, seed {args.seed}, {args.env_steps} env steps per iteration")
     print("| refinement | iteration | mean f, optimal demos | mean f, suboptimal demos | D_opt precision | return |")
