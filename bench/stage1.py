@@ -36,11 +36,15 @@ from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
 
 VARIANTS = {
-    "paper": Stage1Config(e_step="hard"),  # Table 13 as written
-    "hard-lr1e-3": Stage1Config(e_step="hard", lr=1e-3),
-    "hybrid-lr1e-3": Stage1Config(e_step="hybrid", lr=1e-3),
-    "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3),
-    "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3),
+    "paper": Stage1Config(e_step="hard", pool="sample"),  # Table 13 as written
+    "soft": Stage1Config(e_step="soft", pool="sample"),
+    "hard-lr1e-3": Stage1Config(e_step="hard", lr=1e-3, pool="sample"),
+    "hybrid-lr1e-3": Stage1Config(e_step="hybrid", lr=1e-3, pool="sample"),
+    "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3, pool="sample"),
+    "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3, pool="sample"),
+    # ours: the paper's settings with f pooled over each episode in the E-step and the labels
+    "episode": Stage1Config(e_step="hard", pool="episode"),
+    "episode-soft": Stage1Config(e_step="soft", pool="episode"),
 }
 # The paper's figures (its -v4 tasks), printed beside ours. Table 3: mean abs α error, 6 demonstrators.
 PAPER_ERROR = {
@@ -137,6 +141,13 @@ def main() -> None:
         choices=["shared", "per-operator"],
         help="fleets with one shared π_sub, and/or each operator suboptimal in its own way",
     )
+    parser.add_argument(
+        "--mixture",
+        nargs="+",
+        default=["separate"],
+        choices=["separate", "per_step"],
+        help="whole episodes of π* or π_sub (the paper's), and/or switching policy at random steps",
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--query-trials", type=int, default=200)
@@ -160,7 +171,7 @@ def main() -> None:
     sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
     env_id = optimal.metadata["env_id"]
     rows = []
-    for test, kind in itertools.product(args.tests, args.suboptimal):
+    for test, kind, mixture in itertools.product(args.tests, args.suboptimal, args.mixture):
         for m in args.demonstrators:
             alphas = table6_alphas(m, test)
             for seed in args.seeds:
@@ -176,6 +187,7 @@ def main() -> None:
                         Path(tmp) / "fleet",
                         seed=seed,
                         stochastic=args.stochastic,
+                        mode=mixture,
                     )
                     record_s = time.monotonic() - t0
                     dataset, recs, _ = load_fleet(Path(tmp) / "fleet")
@@ -189,6 +201,7 @@ def main() -> None:
                         "env": env_id,
                         "test": test,
                         "suboptimal": kind,
+                        "mixture": mixture,
                         "demonstrators": m,
                         "seed": seed,
                         "variant": name,
@@ -212,6 +225,7 @@ def main() -> None:
                         restart_s=res.timing["restart_s"],
                         total_s=res.timing["total_s"],
                         restarts_accepted=sum(r.accepted for r in res.restarts),
+                        episode_agreement=res.episode_agreement,
                         heldout_t=[r.heldout_t for r in res.restarts],
                     )
                     if aligned:
@@ -221,7 +235,8 @@ def main() -> None:
                         )
                     rows.append(row)
                     print(
-                        f"{test}/{kind} m={m} seed={seed} {name}: err {err.mean():.4f} prec {row['precision']:.3f} "
+                        f"{test}/{kind}/{mixture} m={m} seed={seed} {name}: err {err.mean():.4f} "
+                        f"prec {row['precision']:.3f} "
                         f"{row['total_s']:.0f}s",
                         file=sys.stderr,
                         flush=True,
@@ -252,7 +267,8 @@ def summarise(rows: list[dict]) -> str:
     ]
 
     def key(r: dict) -> tuple:
-        return r["env"], r["test"], r.get("suboptimal", "shared"), r["demonstrators"], r["variant"]
+        kind = r.get("suboptimal", "shared") + (", switching per step" if r.get("mixture") == "per_step" else "")
+        return r["env"], r["test"], kind, r["demonstrators"], r["variant"]
 
     for k in sorted({key(r) for r in rows}, key=str):
         env, test, kind, m, variant = k

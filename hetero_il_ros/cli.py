@@ -15,10 +15,17 @@ EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
 
 def _add_stage1_args(p: argparse.ArgumentParser) -> None:
     from hetero_il_ros.core.em import E_STEPS, Stage1Config
+    from hetero_il_ros.core.pooling import POOLS
 
     d = Stage1Config()
     g = p.add_argument_group("Stage 1 (defaults: the paper's Table 13)")
     g.add_argument("--e-step", choices=E_STEPS, default=d.e_step, help="expertise update rule (default %(default)s)")
+    g.add_argument(
+        "--pool",
+        choices=POOLS,
+        default=d.pool,
+        help="label each sample alone (the paper) or pool f over its episode (default %(default)s)",
+    )
     g.add_argument("--restarts", type=int, default=d.restarts, help="random EM restarts (default %(default)s)")
     g.add_argument("--epochs", type=int, default=d.epochs, help="M-step epochs per restart (default %(default)s)")
     g.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate of f (default %(default)s)")
@@ -33,6 +40,7 @@ def _stage1_config(args: argparse.Namespace):
 
     return Stage1Config(
         e_step=args.e_step,
+        pool=args.pool,
         restarts=args.restarts,
         epochs=args.epochs,
         lr=args.lr,

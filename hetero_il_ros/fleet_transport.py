@@ -8,7 +8,7 @@ a re-sent chunk, a late-joiner replay), see gaps, and know when a demonstrator i
 from __future__ import annotations
 
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -154,9 +154,14 @@ class FleetAssembler:
         blocks = [self._demos[demonstrator_id].blocks[k] for k in sorted(self._demos[demonstrator_id].blocks)]
         return np.concatenate([b.states for b in blocks]), np.concatenate([b.actions for b in blocks])
 
-    def dataset(self) -> FleetDataset:
-        """The complete demonstrators as a validated fleet (sorted by id, so runs are reproducible)."""
-        return FleetDataset.from_arrays({d: self.arrays(d) for d in self.complete()})
+    def episodes(self, demonstrator_id: str) -> np.ndarray:
+        blocks = self._demos[demonstrator_id].blocks
+        return np.concatenate([blocks[k].episodes for k in sorted(blocks)])
+
+    def dataset(self, ids: Sequence[str] | None = None) -> FleetDataset:
+        """These demonstrators in this order, or every complete one sorted by id (so runs are reproducible)."""
+        ids = self.complete() if ids is None else list(ids)
+        return FleetDataset.from_arrays({d: self.arrays(d) for d in ids}, episodes={d: self.episodes(d) for d in ids})
 
     def checksum(self) -> int:
         """CRC over every complete demonstrator's samples in order: equal fleets, equal checksums."""

@@ -236,6 +236,7 @@ class Pipeline:
                 "wait_for_verdict": a.alignment != "none",
                 "verdict_timeout_s": a.verdict_timeout,
                 "e_step": a.e_step,
+                "pool": a.pool,
                 "restarts": a.restarts,
                 "epochs": a.epochs,
                 "lr": a.lr,

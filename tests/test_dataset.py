@@ -63,3 +63,23 @@ def test_features_concatenate_in_demonstrator_order():
     assert x.shape == (8, 5) and x.dtype == np.float32
     np.testing.assert_array_equal(z, [0, 0, 0, 1, 1, 1, 1, 1])
     np.testing.assert_array_equal(ds.offsets(), [0, 3, 8])
+
+
+def test_episodes_follow_the_kept_rows_and_enter_the_digest():
+    s, a = demo(n=6)
+    s[1, 0] = np.nan
+    episodes = {"alice": np.array([0, 0, 1, 1, 2, 2]), "bob": np.zeros(10, int)}
+    ds = FleetDataset.from_arrays({"alice": (s, a), "bob": demo(seed=1)}, episodes=episodes)
+    assert ds.has_episodes
+    np.testing.assert_array_equal(ds.demonstrations[0].episodes, [0, 1, 1, 2, 2])
+    without = FleetDataset.from_arrays({"alice": (s, a), "bob": demo(seed=1)})
+    assert not without.has_episodes and without.digest() != ds.digest()
+    shifted = {**episodes, "bob": np.ones(10, int)}
+    assert FleetDataset.from_arrays({"alice": (s, a), "bob": demo(seed=1)}, episodes=shifted).digest() != ds.digest()
+
+
+def test_episode_numbers_of_the_wrong_length_or_for_some_demonstrators_only_are_refused():
+    with pytest.raises(FleetError, match=r"'alice': \(9,\) episode numbers for 10 samples"):
+        FleetDataset.from_arrays({"alice": demo(), "bob": demo()}, episodes={"alice": np.zeros(9), "bob": np.zeros(10)})
+    with pytest.raises(FleetError, match=r"every demonstrator or none.*\['bob'\]"):
+        FleetDataset.from_arrays({"alice": demo(), "bob": demo()}, episodes={"alice": np.zeros(10)})

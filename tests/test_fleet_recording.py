@@ -62,6 +62,7 @@ def test_recorder_round_trip(tmp_path, policies):
     np.testing.assert_array_equal(recordings["demonstrator_0"].states, traj.states)
     np.testing.assert_array_equal(recordings["demonstrator_0"].actions, traj.actions)
     np.testing.assert_array_equal(truth.aligned(dataset)[0], traj.optimal)
+    np.testing.assert_array_equal(dataset.demonstrations[0].episodes, traj.episodes)
     # labels live only in ground_truth.yaml and the evaluation topic, never in the manifest
     manifest = yaml.safe_load((out / "fleet.yaml").read_text())
     assert "alpha" not in json.dumps(manifest) and (out / GROUND_TRUTH).is_file()
@@ -77,9 +78,11 @@ def test_recorded_mini_fleet_scored_end_to_end(tmp_path, policies):
     truth = load_ground_truth(out, recordings)
     cfg = Stage1Config(lr=1e-3, batch_size=500, epochs=20, restarts=2)
     res = fit_stage1(dataset, cfg, query=GroundTruthOracle(dataset, truth))
-    # measured 0.038 here (π* 3217, π_sub 612): episodes of both start from the same reset states,
-    # and the hard E-step counts that overlap against π*
-    assert np.abs(res.alpha - np.array(alphas)).mean() < 0.06
+    # per sample (pool="sample") 0.018 was measured here: episodes of both start from the same
+    # reset states, and the hard E-step counts that overlap against π*. Pooled over episodes (the
+    # default): 0.0 measured
+    assert res.pooled
+    assert np.abs(res.alpha - np.array(alphas)).mean() < 0.005
 
 
 def test_cli_record_then_score(tmp_path, capsys):

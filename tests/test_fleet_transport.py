@@ -10,7 +10,7 @@ from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
 def chunks(demo="d0", n=25, size=10, seed=0, source="ingest_a"):
     rng = np.random.default_rng(seed)
     s, a = rng.normal(size=(n, 4)), rng.normal(size=(n, 2))
-    return list(make_chunks(source, demo, "bag", s, a, np.zeros(n), np.arange(n), size)), s, a
+    return list(make_chunks(source, demo, "bag", s, a, np.arange(n) // 4, np.arange(n) % 4, size)), s, a
 
 
 def test_every_sample_once_in_any_order_with_duplicates():
@@ -23,6 +23,8 @@ def test_every_sample_once_in_any_order_with_duplicates():
     ds = asm.dataset()
     np.testing.assert_array_equal(ds.demonstrations[0].states, s0.astype(np.float32))
     np.testing.assert_array_equal(ds.demonstrations[1].actions, a1.astype(np.float32))
+    np.testing.assert_array_equal(ds.demonstrations[0].episodes, np.arange(25) // 4)
+    assert asm.dataset(["d1", "d0"]).ids == ["d1", "d0"]
 
 
 def test_gaps_and_missing_last_chunk_keep_a_demonstrator_incomplete():

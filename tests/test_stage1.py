@@ -129,3 +129,32 @@ def test_saved_model_scores_identically(fast_config, tmp_path):
     assert meta["alpha"] == res.alpha.tolist() and meta["demonstrators"] == ds.ids
     with pytest.raises(FileNotFoundError, match="model.json is missing"):
         ScoringModel.load(tmp_path / "nowhere")
+
+
+def test_pooling_over_episodes_recovers_expertise_where_single_samples_are_ambiguous(fast_config):
+    """Policies that overlap (per-sample accuracy ~0.8) but act for whole episodes: pooling fixes α."""
+    ds, truth, _ = synthetic_fleet(GENERAL, samples=1000, separation=1.5, seed=2, episode_length=50)
+    true_alpha, labels = truth.realised_alphas(ds), np.concatenate(truth.aligned(ds))
+    oracle = GroundTruthOracle(ds, truth)
+    alone = fit_stage1(ds, dataclasses.replace(fast_config, pool="sample"), query=oracle)
+    pooled = fit_stage1(ds, dataclasses.replace(fast_config, pool="episode"), query=oracle)
+    assert not alone.pooled and alone.episode_agreement is None
+    assert pooled.pooled and pooled.metadata()["pooled"]
+    err_alone, err_pooled = np.abs(alone.alpha - true_alpha).mean(), np.abs(pooled.alpha - true_alpha).mean()
+    assert err_alone > 0.03, f"this fleet should be hard sample by sample, error {err_alone}"
+    assert err_pooled < 0.01 and err_pooled < err_alone / 5
+    assert ((np.concatenate(pooled.scores) > 0.5) == labels).mean() > 0.99
+    # every sample of an episode carries its episode's score, and f still scores single pairs
+    for demo, s in zip(ds, pooled.scores, strict=True):
+        for e in np.unique(demo.episodes)[:3]:
+            assert np.ptp(s[demo.episodes == e]) < 1e-6
+    x, _ = ds.features()
+    assert np.ptp(pooled.model.score(x[:50])) > 1e-3
+    assert 0.5 < pooled.episode_agreement < 1.0
+
+
+def test_pooling_needs_no_episodes_to_run(fast_config):
+    """A fleet without episode numbers is scored sample by sample whatever `pool` says, and says so."""
+    ds, _, _ = synthetic_fleet(GENERAL, samples=600, separation=6.0, seed=1)
+    res = fit_stage1(ds, dataclasses.replace(fast_config, pool="episode", restarts=1))
+    assert not ds.has_episodes and not res.pooled and res.episode_agreement is None

@@ -12,6 +12,7 @@ from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, train_scoring_model
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator
+from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
 
@@ -40,11 +41,12 @@ def fleet():
     optimal = DemonstratorPolicy.load(POLICIES / "optimal.safetensors")
     sub = DemonstratorPolicy.load(POLICIES / "suboptimal.safetensors")
     env, rng = gym.make("Hopper-v5"), np.random.default_rng(0)
-    arrays, labels = {}, {}
+    arrays, labels, episodes = {}, {}, {}
     for i, alpha in enumerate(ALPHAS):
         traj = mixture_demonstrator(env, optimal, sub, float(alpha), 300, rng, seed=1000 * i)
         arrays[f"demo_{i}"], labels[f"demo_{i}"] = (traj.states, traj.actions), traj.optimal
-    dataset = FleetDataset.from_arrays(arrays)
+        episodes[f"demo_{i}"] = traj.episodes
+    dataset = FleetDataset.from_arrays(arrays, episodes=episodes)
     model = train_scoring_model(dataset, ALPHAS, Stage1Config(hidden=(64, 64), lr=1e-3, batch_size=200, epochs=20))
     return dataset, GroundTruth(labels), model
 
@@ -81,6 +83,20 @@ def test_refinement_pushes_agent_samples_down_and_keeps_d_opt_up(fleet):
         assert record.d_opt_size == 300  # ⌊k·|D|⌋ with k = mean(α̂) = 0.5
 
 
+def test_d_opt_takes_whole_episodes_when_pooled_and_is_more_precise(fleet):
+    dataset, truth, _ = fleet
+    labels = np.concatenate(truth.aligned(dataset))
+    episode = np.concatenate([d.episodes + 1000 * i for i, d in enumerate(dataset)])
+    pooled, alone = trainer(fleet, tiny()), trainer(fleet, tiny(pool="sample"))
+    for t in (pooled, alone):
+        t.step()
+    inside = np.isin(np.arange(len(labels)), pooled.positives)
+    split = [e for e in np.unique(episode) if 0 < inside[episode == e].mean() < 1]
+    assert len(split) <= 1, f"top-k may cut one episode at its boundary, not {len(split)}"
+    precision = {name: labels[t.positives].mean() for name, t in (("pooled", pooled), ("alone", alone))}
+    assert precision["pooled"] > 0.95 and precision["pooled"] >= precision["alone"], precision
+
+
 def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
     small = {"env_steps": 50, "delta": 10**9, "patience": 1}  # every Δ_t counts as small: freeze at once
     records = trainer(fleet, tiny(**small)).run(2)
@@ -93,7 +109,10 @@ def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
     before = fixed.positives.copy()
     fixed.step()
     np.testing.assert_array_equal(fixed.positives, before)  # stays {f > 0.5} of Stage 1
-    np.testing.assert_array_equal(before, np.flatnonzero(fleet[2].score(fleet[0].features()[0]) > 0.5))
+    dataset, _, model = fleet
+    f = np.split(model.score(dataset.features()[0]), dataset.offsets()[1:-1])
+    pooled = np.concatenate([pool_scores(s, d.episodes, "episode") for s, d in zip(f, dataset, strict=True)])
+    np.testing.assert_array_equal(before, np.flatnonzero(pooled > 0.5))  # Stage 1's f, pooled over episodes
 
 
 def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path):

@@ -72,7 +72,10 @@ def read_fleet(location: str | Path) -> tuple[dict[str, DemoRecording], dict[str
 
 def load_fleet(location: str | Path) -> tuple[FleetDataset, dict[str, DemoRecording], dict[str, str]]:
     recordings, failures = read_fleet(location)
-    dataset = FleetDataset.from_arrays({k: (r.states, r.actions) for k, r in recordings.items()})
+    dataset = FleetDataset.from_arrays(
+        {k: (r.states, r.actions) for k, r in recordings.items()},
+        episodes={k: r.episodes for k, r in recordings.items()},
+    )
     return dataset, recordings, failures
 
 

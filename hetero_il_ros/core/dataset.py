@@ -6,6 +6,8 @@ evaluation code and simulated oracles see, so nothing in the scoring path can re
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -16,13 +18,19 @@ from hetero_il_ros.core.errors import FleetError
 
 @dataclass(frozen=True)
 class Demonstration:
-    """One demonstrator's accepted samples; `source_index` maps each row to its index on input."""
+    """One demonstrator's accepted samples; `source_index` maps each row to its index on input.
+
+    `episodes` (when the recording has them) says which episode each row belongs to: an
+    operator's skill is constant within an episode far more often than between samples, and
+    Stage 1 can pool its evidence there.
+    """
 
     demonstrator_id: str
     states: np.ndarray
     actions: np.ndarray
     source_index: np.ndarray
     dropped_nonfinite: int = 0
+    episodes: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
@@ -41,8 +49,15 @@ class FleetDataset:
         cls,
         arrays: Mapping[str, tuple[np.ndarray, np.ndarray]],
         min_demonstrators: int = 2,
+        episodes: Mapping[str, np.ndarray] | None = None,
     ) -> FleetDataset:
-        """Validate `{demonstrator_id: (states, actions)}`; rows with NaN/inf are dropped and counted."""
+        """Validate `{demonstrator_id: (states, actions)}`; rows with NaN/inf are dropped and counted.
+
+        `episodes`, optional, gives every demonstrator's per-row episode numbers (all or none).
+        """
+        if episodes is not None and set(episodes) != set(arrays):
+            missing = sorted(set(arrays) ^ set(episodes))
+            raise FleetError(f"episodes must be given for every demonstrator or none; they differ for {missing}")
         if len(arrays) < min_demonstrators:
             raise FleetError(
                 f"a fleet needs at least {min_demonstrators} demonstrators to compare, got {len(arrays)}"
@@ -74,6 +89,14 @@ class FleetDataset:
             if not finite.any():
                 raise FleetError(f"demonstrator {demo_id!r}: all {len(finite)} samples contain NaN or inf")
             index = np.flatnonzero(finite)
+            demo_episodes = None
+            if episodes is not None:
+                demo_episodes = np.asarray(episodes[demo_id])
+                if demo_episodes.shape != (states.shape[0],):
+                    raise FleetError(
+                        f"demonstrator {demo_id!r}: {demo_episodes.shape} episode numbers for {states.shape[0]} samples"
+                    )
+                demo_episodes = np.ascontiguousarray(demo_episodes[index])
             demos.append(
                 Demonstration(
                     demonstrator_id=str(demo_id),
@@ -81,6 +104,7 @@ class FleetDataset:
                     actions=np.ascontiguousarray(actions[index]),
                     source_index=index,
                     dropped_nonfinite=int(len(finite) - len(index)),
+                    episodes=demo_episodes,
                 )
             )
         assert dims is not None
@@ -105,6 +129,10 @@ class FleetDataset:
         return int(self.sizes.sum())
 
     @property
+    def has_episodes(self) -> bool:
+        return all(d.episodes is not None for d in self.demonstrations)
+
+    @property
     def dropped(self) -> dict[str, int]:
         return {d.demonstrator_id: d.dropped_nonfinite for d in self.demonstrations}
 
@@ -119,6 +147,16 @@ class FleetDataset:
         x = np.concatenate([np.concatenate([d.states, d.actions], axis=1) for d in self.demonstrations])
         z = np.repeat(np.arange(len(self), dtype=np.int64), self.sizes)
         return x, z
+
+    def digest(self) -> str:
+        """SHA-256 of everything a fit depends on: ids, samples, and episodes when recorded."""
+        x, z = self.features()
+        h = hashlib.sha256(json.dumps(self.ids).encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+        h.update(np.ascontiguousarray(z).tobytes())
+        if self.has_episodes:
+            h.update(np.concatenate([np.asarray(d.episodes, np.int64) for d in self.demonstrations]).tobytes())
+        return h.hexdigest()
 
     def offsets(self) -> np.ndarray:
         """Row offset of each demonstrator in `features()` (length m + 1)."""

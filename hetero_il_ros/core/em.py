@@ -12,6 +12,10 @@ Three E-steps are offered:
   hybrid    — hard until the last `posterior_steps` E-steps, then posterior: hard finds the basin
               (posterior alone drifts outwards from a random start), posterior removes hard's bias.
 
+Pooling (`pool="episode"`, see core/pooling.py): the E-step and the per-sample labels use f's
+log-odds averaged over each sample's episode, when the fleet records episodes; f itself stays a
+per-sample model (Stage 2 scores single pairs with it).
+
 Beyond the paper's dispersion criterion, each restart must show on held-out samples that f
 predicts the demonstrator better than the priors mu do (a t-test on the per-sample log-likelihood
 gain). A homogeneous fleet fails it however the random init spreads alpha: the paper's variance
@@ -37,6 +41,7 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, Query
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.pooling import POOLS, episode_agreement, pool_scores
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 
@@ -58,6 +63,7 @@ class Stage1Config:
     dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
     e_step: str = "hard"  # hard | soft | posterior | hybrid (hard, then posterior for the last E-steps)
     posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule
+    pool: str = "episode"  # sample (the paper's) | episode: pool f's log-odds over each episode
     holdout: float = 0.1  # fraction of each demonstrator held out to test that f predicts anything
     min_heldout_t: float = 2.0  # a restart must beat the priors on held-out data by this many std errors
     n_queries: int = 5  # alignment queries asked of the expert
@@ -67,6 +73,8 @@ class Stage1Config:
     def __post_init__(self) -> None:
         if self.e_step not in E_STEPS:
             raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
+        if self.pool not in POOLS:
+            raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
         if self.restarts < 1 or self.epochs < 1 or self.e_step_every < 1 or self.batch_size < 1:
             raise ValueError("restarts, epochs, e_step_every and batch_size must all be >= 1")
         if not 0.0 <= self.holdout < 0.5:
@@ -135,13 +143,15 @@ class Stage1Result:
     ids: list[str]
     alpha: np.ndarray  # aligned with ids, after the alignment criterion
     model: ScoringModel
-    scores: list[np.ndarray]  # f on each demonstrator's accepted samples
+    scores: list[np.ndarray]  # each accepted sample's optimality: f, pooled over its episode if `pooled`
     restarts: list[RestartResult]
     selected: int
     alignment: AlignmentOutcome
     config: Stage1Config
     timing: dict[str, float]
     dropped: dict[str, int]
+    pooled: bool = False  # scores and E-steps pooled f over episodes
+    episode_agreement: float | None = None  # when pooled: samples whose own label is their episode's
 
     def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
         """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
@@ -166,6 +176,8 @@ class Stage1Result:
             "alpha": self.alpha.tolist(),
             "alpha_prime": self.config.alpha_prime,
             "e_step": self.config.e_step,
+            "pooled": self.pooled,
+            "episode_agreement": self.episode_agreement,
             "selected_restart": self.selected,
             "alignment": self.alignment.status,
             "config": asdict(self.config),
@@ -264,10 +276,10 @@ def fit_stage1(
     settings loads it instead of training it again.
     """
     started = time.monotonic()
-    x, z = dataset.features()
+    x, _ = dataset.features()
     mu = _priors(dataset, config)
     heldout = _holdout_mask(dataset, config)
-    cache = _RestartCache(cache_dir, _fingerprint(x, z, config)) if cache_dir is not None else None
+    cache = _RestartCache(cache_dir, _fingerprint(dataset, config)) if cache_dir is not None else None
 
     results: list[RestartResult] = []
     for r in range(config.restarts):
@@ -305,7 +317,9 @@ def fit_stage1(
     model.load_state_dict(best.state_dict)
     model.eval()
     alpha = best.alpha.copy()
-    scores = _split(model.score(x), dataset)
+    raw = _split(model.score(x), dataset)
+    scores = _pooled(raw, dataset, config)
+    pooled = config.pool != "sample" and dataset.has_episodes
 
     result = Stage1Result(
         dataset.ids,
@@ -318,6 +332,8 @@ def fit_stage1(
         config,
         {"train_s": train_s, "restart_s": [res.seconds for res in results]},
         dataset.dropped,
+        pooled,
+        episode_agreement(raw, scores) if pooled else None,
     )
     if query is not None and config.n_queries > 0:
         t_align = time.monotonic()
@@ -359,7 +375,7 @@ def _run_restart(
             mode = config.e_step
             if mode == "hybrid":
                 mode = "posterior" if epoch // config.e_step_every > n_e_steps - config.posterior_steps else "hard"
-            alpha = e_step(_split(model.score(x), dataset), alpha, mode, config.alpha_prime)
+            alpha = e_step(_pooled(_split(model.score(x), dataset), dataset, config), alpha, mode, config.alpha_prime)
             alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
             trajectory.append(alpha.tolist())
         on_epoch(epoch, losses[-1], alpha.copy())
@@ -429,10 +445,12 @@ def _split(scores: np.ndarray, dataset: FleetDataset) -> list[np.ndarray]:
     return [scores[offsets[i] : offsets[i + 1]] for i in range(len(dataset))]
 
 
-def _fingerprint(x: np.ndarray, z: np.ndarray, config: Stage1Config) -> str:
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(x).tobytes())
-    h.update(np.ascontiguousarray(z).tobytes())
+def _pooled(scores: list[np.ndarray], dataset: FleetDataset, config: Stage1Config) -> list[np.ndarray]:
+    return [pool_scores(s, d.episodes, config.pool) for s, d in zip(scores, dataset, strict=True)]
+
+
+def _fingerprint(dataset: FleetDataset, config: Stage1Config) -> str:
+    h = hashlib.sha256(dataset.digest().encode())
     h.update(json.dumps(config.fingerprint_fields(), sort_keys=True).encode())
     h.update(torch.__version__.encode())
     return h.hexdigest()

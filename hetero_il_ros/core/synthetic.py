@@ -3,6 +3,8 @@
 States s ~ N(0, I). The optimal policy acts a = A s + noise, the suboptimal one a = B s + c + noise,
 both with isotropic Gaussian noise, so P(z = 1 | s, a) is known in closed form. Each demonstrator
 has exactly round(alpha_i · n) optimal samples, shuffled, so its realised expertise is alpha_i.
+With `episode_length`, samples come in episodes of that length, each wholly optimal or not
+(round(alpha_i · episodes) of them optimal), and the fleet records which episode each sample is in.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ def synthetic_fleet(
     separation: float = 2.0,
     noise: float = 0.5,
     seed: int = 0,
+    episode_length: int | None = None,
 ) -> tuple[FleetDataset, GroundTruth, SyntheticPolicies]:
     """A fleet of len(alphas) demonstrators; `separation` scales how far apart the two policies act."""
     rng = np.random.default_rng(seed)
@@ -47,16 +50,24 @@ def synthetic_fleet(
     offset = rng.normal(size=action_dim)
     offset_sub = separation * 0.5 * offset / np.linalg.norm(offset)
     policies = SyntheticPolicies(gain_opt, gain_sub, offset_sub, noise)
-    arrays, labels = {}, {}
+    arrays, labels, episodes = {}, {}, {}
     for i, alpha in enumerate(alphas):
-        optimal = np.zeros(samples, bool)
-        optimal[: round(alpha * samples)] = True
-        rng.shuffle(optimal)
+        demo_id = f"demo_{i}"
+        if episode_length is None:
+            optimal = np.zeros(samples, bool)
+            optimal[: round(alpha * samples)] = True
+            rng.shuffle(optimal)
+        else:
+            episodes[demo_id] = np.arange(samples) // episode_length
+            n_episodes = int(episodes[demo_id][-1]) + 1
+            optimal_episode = np.zeros(n_episodes, bool)
+            optimal_episode[: round(alpha * n_episodes)] = True
+            rng.shuffle(optimal_episode)
+            optimal = optimal_episode[episodes[demo_id]]
         states = rng.normal(size=(samples, state_dim))
         mean_action = np.where(optimal[:, None], states @ gain_opt.T, states @ gain_sub.T + offset_sub)
         actions = mean_action + noise * rng.normal(size=(samples, action_dim))
-        demo_id = f"demo_{i}"
         arrays[demo_id] = (states.astype(np.float32), actions.astype(np.float32))
         labels[demo_id] = optimal
-    truth = GroundTruth(labels, {f"demo_{i}": float(a) for i, a in enumerate(alphas)})
-    return FleetDataset.from_arrays(arrays), truth, policies
+    truth = GroundTruth(labels, {d: float(lab.mean()) for d, lab in labels.items()})
+    return FleetDataset.from_arrays(arrays, episodes=episodes or None), truth, policies

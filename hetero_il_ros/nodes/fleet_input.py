@@ -47,4 +47,4 @@ class FleetInput:
 
     def dataset(self, ids: Sequence[str]) -> FleetDataset:
         """These demonstrators, in this order (a model's order: its α̂ and the checkpoint digest follow it)."""
-        return FleetDataset.from_arrays({i: self.assembler.arrays(i) for i in ids})
+        return self.assembler.dataset(ids)

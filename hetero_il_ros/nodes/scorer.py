@@ -62,6 +62,7 @@ class ScorerNode(Node):
         threads = declare(self, "torch_threads", 1, "torch threads for training (2 cores here: 1)")
         self.config = Stage1Config(
             e_step=declare(self, "e_step", d.e_step, "E-step: hard (paper) | soft | posterior | hybrid"),
+            pool=declare(self, "pool", d.pool, "sample (paper) | episode: pool f's log-odds over each episode"),
             restarts=declare(self, "restarts", d.restarts, "random EM restarts R"),
             epochs=declare(self, "epochs", d.epochs, "M-step epochs per restart"),
             lr=declare(self, "lr", d.lr, "Adam learning rate of f"),
@@ -159,6 +160,8 @@ class ScorerNode(Node):
         msg = FleetExpertise(
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,
+            pool=self.config.pool if res.pooled else "sample",
+            episode_agreement=float("nan") if res.episode_agreement is None else res.episode_agreement,
             restarts_total=len(res.restarts),
             restarts_accepted=sum(r.accepted for r in res.restarts),
             selected_restart=res.selected,

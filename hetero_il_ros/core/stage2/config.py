@@ -20,6 +20,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+from hetero_il_ros.core.pooling import POOLS
+
 REWARD_MODELS = ("scoring", "gail", "none")
 DEMO_SETS = ("d_opt", "all", "oracle_optimal")
 DEMO_WEIGHTS = ("uniform", "wgail")
@@ -68,6 +70,7 @@ class Stage2Config:
     early_stop: bool = True
     demo_weights: str = "uniform"  # wgail: positives sampled by WGAIL's importance weights
     top_k: float | None = None  # fraction of D kept in D_opt; None: the mean of α̂ (the paper's choice)
+    pool: str = "episode"  # D_opt ranks f pooled over each demonstration episode (core/pooling.py), or per sample
     delta: int = 30  # δ: D_opt counts as stable when fewer samples than this changed (Table 13)
     patience: int = 5  # p: stable for this many consecutive iterations -> D_opt frozen (Table 13)
     env_steps: int = 5000  # SAC env steps per iteration (see the module docstring)
@@ -102,6 +105,7 @@ class Stage2Config:
             "demos='d_opt' needs reward_model='scoring': D_opt is selected by the scoring model",
         )
         check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
+        check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
         budgets = (self.env_steps, self.f_steps, self.f_batch, self.bc_steps, self.bc_batch, self.eval_episodes)
         check(min(budgets) >= 1, "budgets and batch sizes must be >= 1")

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import json
 import sys
 import time
@@ -35,6 +34,7 @@ from stable_baselines3 import SAC
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
 from hetero_il_ros.core.em import Stage1Result
+from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2.actor import actor_log_prob, behaviour_cloning
 from hetero_il_ros.core.stage2.checkpoint import (
@@ -123,7 +123,7 @@ class Stage2Trainer:
         if config.uses_ground_truth:
             self.positives = np.flatnonzero(np.concatenate(truth.aligned(dataset)))
         elif config.selects_d_opt:
-            self.positives = initial_d_opt(self.f.score(self.x))
+            self.positives = initial_d_opt(self._demo_scores(self.f.score(self.x)))
         else:
             self.positives = np.arange(len(self.x))
         self.weights = np.ones(len(self.positives)) if config.demo_weights == "wgail" else None
@@ -139,7 +139,7 @@ class Stage2Trainer:
         """The trainer exactly as it was after its last checkpointed iteration (same fleet required)."""
         ckpt = latest_checkpoint(checkpoint_dir)
         state = json.loads((ckpt / "state.json").read_text())
-        if state["fleet"] != _fleet_digest(dataset):
+        if state["fleet"] != dataset.digest():
             raise ValueError(f"{ckpt} was written for a different fleet than the one given")
         config = Stage2Config.from_dict(state["config"])
         f = ScoringModel.load(ckpt / "f")[0] if (ckpt / "f").is_dir() else None
@@ -256,7 +256,7 @@ class Stage2Trainer:
             "f_agent": _mean(self.f.score(agent_x)),
         }
         if cfg.selects_d_opt and cfg.relabel:
-            measured.update(self._relabel(scores))
+            measured.update(self._relabel(self._demo_scores(scores)))
         if cfg.demo_weights == "wgail" and self.iteration <= cfg.wgail_weight_iterations:
             f_pos = np.clip(scores[self.positives].astype(np.float64), 1e-7, 1 - 1e-7)
             log_pi = actor_log_prob(self.sac, *self._split(self.x[self.positives]))
@@ -271,6 +271,16 @@ class Stage2Trainer:
         timing["sac_steps_per_s"] = cfg.env_steps / timing["sac_s"]
         measured["surrogate_reward"] = _mean(self._reward(*buffer_transitions(self.sac, cfg.env_steps)))
         return measured
+
+    def _demo_scores(self, scores: np.ndarray) -> np.ndarray:
+        """f on the demonstrations as D_opt ranks it: pooled over each episode when configured and known."""
+        offsets = self.dataset.offsets()
+        return np.concatenate(
+            [
+                pool_scores(scores[offsets[i] : offsets[i + 1]], d.episodes, self.config.pool)
+                for i, d in enumerate(self.dataset)
+            ]
+        )
 
     def _relabel(self, scores: np.ndarray) -> dict:
         """Algorithm 2, lines 7-8: D_opt = top-k unless frozen; count Δ_t and apply the early-stop rule."""
@@ -325,7 +335,7 @@ class Stage2Trainer:
             "env_id": self.env_id,
             "config": self.config.to_dict(),
             "alpha": None if self.alpha is None else self.alpha.tolist(),
-            "fleet": _fleet_digest(self.dataset),
+            "fleet": self.dataset.digest(),
             "iteration": self.iteration,
             "relabel": asdict(self.relabel_state),
             "log": [asdict(r) for r in self.log],
@@ -336,11 +346,3 @@ class Stage2Trainer:
 
 def _mean(values: np.ndarray) -> float | None:
     return float(np.mean(values)) if len(values) else None
-
-
-def _fleet_digest(dataset: FleetDataset) -> str:
-    x, z = dataset.features()
-    h = hashlib.sha256(json.dumps(dataset.ids).encode())
-    h.update(np.ascontiguousarray(x).tobytes())
-    h.update(np.ascontiguousarray(z).tobytes())
-    return h.hexdigest()

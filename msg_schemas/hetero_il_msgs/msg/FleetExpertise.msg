@@ -3,6 +3,8 @@ std_msgs/Header header                    # stamp = time the estimate was publis
 string run_id                             # identifier of the scorer run
 DemonstratorExpertise[] demonstrators     # one entry per demonstrator
 string e_step                             # EM E-step used: hard | soft | posterior | hybrid
+string pool                               # sample | episode: whether f was pooled over each episode
+float64 episode_agreement                 # pooled: share of samples whose own label is their episode's (NaN if not)
 uint32 restarts_total                     # EM restarts run
 uint32 restarts_accepted                  # restarts that passed the acceptance checks
 uint32 selected_restart                   # index of the restart whose model was kept
