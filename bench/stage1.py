@@ -225,7 +225,7 @@ def main() -> None:
                         restart_s=res.timing["restart_s"],
                         total_s=res.timing["total_s"],
                         restarts_accepted=sum(r.accepted for r in res.restarts),
-                        episode_agreement=res.episode_agreement,
+                        homogeneity=res.homogeneity,
                         heldout_t=[r.heldout_t for r in res.restarts],
                     )
                     if aligned:

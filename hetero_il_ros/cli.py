@@ -103,6 +103,9 @@ def cmd_score(args: argparse.Namespace) -> int:
     except NotIdentifiableError as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_UNSCORABLE
+    advice = result.pooling_advice()
+    if advice:
+        print(f"warning: {advice}", file=sys.stderr)
     true_alpha = truth.realised_alphas(dataset) if truth is not None else None
     print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha))
     accepted = sum(r.accepted for r in result.restarts)

@@ -30,7 +30,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def write_fleet(root: Path, alphas=(0.2, 0.55, 0.9), samples=300, nan_rows=(7,)) -> Path:
     """A fleet folder of bags from a synthetic fleet; `nan_rows` of each demonstrator hold NaN states."""
-    dataset, truth, _ = synthetic_fleet(alphas, samples=samples, separation=6.0, seed=3)
+    dataset, truth, _ = synthetic_fleet(alphas, samples=samples, separation=6.0, seed=3, episode_length=EPISODE)
     for d in dataset:
         states = d.states.copy()
         states[list(nan_rows)] = np.nan

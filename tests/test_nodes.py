@@ -27,14 +27,14 @@ FAST = {"lr": 0.001, "restarts": 2, "epochs": 15, "batch_size": 500, "expected_d
 
 
 def write_fleet(root, alphas=ALPHAS, samples=1000, seed=0, nan_rows=()):
-    dataset, truth, _ = synthetic_fleet(alphas, samples=samples, separation=6.0, seed=seed)
+    dataset, truth, _ = synthetic_fleet(alphas, samples=samples, separation=6.0, seed=seed, episode_length=50)
     for d, labels in zip(dataset, truth.aligned(dataset), strict=True):
         with DemoBagWriter(root / d.demonstrator_id, d.demonstrator_id) as w:
             for i in range(len(d)):
                 state = d.states[i].copy()
                 if d.demonstrator_id == "demo_0" and i in nan_rows:
                     state[0] = np.nan
-                w.write(i // 200, i % 200, 1_000_000_000 + 10_000_000 * i, state, d.actions[i], bool(labels[i]))
+                w.write(d.episodes[i], i % 50, 1_000_000_000 + 10_000_000 * i, state, d.actions[i], bool(labels[i]))
     return dataset, truth
 
 
@@ -122,6 +122,7 @@ def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, p
     assert msg.alignment in ("verified", "flipped")
     alpha = np.array([d.alpha for d in msg.demonstrators])
     assert np.abs(alpha - np.array(ALPHAS)).mean() < 0.03
+    assert msg.pool == "episode" and msg.homogeneity > 0  # the ingest carried every sample's episode
     # a late subscriber still gets the latched expertise and every score chunk
     late = Client("late_subscriber")
     try:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hetero_il_ros.core.pooling import episode_agreement, pool_scores
+from hetero_il_ros.core.pooling import homogeneity_evidence, pool_scores
 
 
 def test_episode_pool_is_the_sigmoid_of_the_mean_log_odds_per_episode():
@@ -39,5 +39,15 @@ def test_unknown_pool_is_refused():
         pool_scores(np.zeros(2), None, "trajectory")
 
 
-def test_agreement_counts_samples_labelled_as_their_episode():
-    assert episode_agreement([np.array([0.9, 0.4, 0.7])], [np.array([0.6, 0.6, 0.6])]) == pytest.approx(2 / 3)
+def test_homogeneity_evidence_prefers_the_description_that_made_the_scores():
+    """Scores drawn as a calibrated f would give them: whole-episode skill vs skill drawn per sample."""
+    rng = np.random.default_rng(0)
+    episodes = np.arange(2000) // 40
+    whole = rng.random(50)[episodes] < 0.5
+    apart = rng.random(2000) < 0.5
+
+    def scores(optimal):  # log-odds ~ N(+-1, 1): weak evidence per sample
+        return 1 / (1 + np.exp(-(np.where(optimal, 1.0, -1.0) + rng.normal(size=len(optimal)))))
+
+    assert homogeneity_evidence([scores(whole)], [episodes]) > 0.1
+    assert homogeneity_evidence([scores(apart)], [episodes]) < -0.05

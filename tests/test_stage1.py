@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from hetero_il_ros.core.alignment import GroundTruthOracle, decide
+from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import e_step, fit_stage1, train_scoring_model
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.scoring_model import ScoringModel
@@ -138,7 +139,7 @@ def test_pooling_over_episodes_recovers_expertise_where_single_samples_are_ambig
     oracle = GroundTruthOracle(ds, truth)
     alone = fit_stage1(ds, dataclasses.replace(fast_config, pool="sample"), query=oracle)
     pooled = fit_stage1(ds, dataclasses.replace(fast_config, pool="episode"), query=oracle)
-    assert not alone.pooled and alone.episode_agreement is None
+    assert not alone.pooled and alone.homogeneity > 0.05 and "pool = episode" in alone.pooling_advice()
     assert pooled.pooled and pooled.metadata()["pooled"]
     err_alone, err_pooled = np.abs(alone.alpha - true_alpha).mean(), np.abs(pooled.alpha - true_alpha).mean()
     assert err_alone > 0.03, f"this fleet should be hard sample by sample, error {err_alone}"
@@ -150,11 +151,25 @@ def test_pooling_over_episodes_recovers_expertise_where_single_samples_are_ambig
             assert np.ptp(s[demo.episodes == e]) < 1e-6
     x, _ = ds.features()
     assert np.ptp(pooled.model.score(x[:50])) > 1e-3
-    assert 0.5 < pooled.episode_agreement < 1.0
+    assert pooled.homogeneity > 0.05 and pooled.pooling_advice() is None
 
 
 def test_pooling_needs_no_episodes_to_run(fast_config):
     """A fleet without episode numbers is scored sample by sample whatever `pool` says, and says so."""
     ds, _, _ = synthetic_fleet(GENERAL, samples=600, separation=6.0, seed=1)
     res = fit_stage1(ds, dataclasses.replace(fast_config, pool="episode", restarts=1))
-    assert not ds.has_episodes and not res.pooled and res.episode_agreement is None
+    assert not ds.has_episodes and not res.pooled and res.homogeneity is None and res.pooling_advice() is None
+
+
+def test_episodes_that_mix_skill_are_detected_and_the_user_told_to_score_samples_apart(fast_config):
+    """Labels drawn per sample, episodes numbered anyway: the evidence says so, whatever the pool."""
+    ds, truth, _ = synthetic_fleet(GENERAL, samples=1000, separation=6.0, seed=2)
+    ds = FleetDataset.from_arrays(
+        {d.demonstrator_id: (d.states, d.actions) for d in ds}, episodes={i: np.arange(1000) // 50 for i in ds.ids}
+    )
+    oracle = GroundTruthOracle(ds, truth)
+    pooled = fit_stage1(ds, dataclasses.replace(fast_config, pool="episode"), query=oracle)
+    alone = fit_stage1(ds, dataclasses.replace(fast_config, pool="sample"), query=oracle)
+    assert pooled.homogeneity < 0 and "rerun with pool = sample" in pooled.pooling_advice()
+    assert alone.homogeneity < -0.5 and alone.pooling_advice() is None
+    assert np.abs(alone.alpha - GENERAL).mean() < MAX_GENERAL_ERROR  # the per-sample model is the right one here

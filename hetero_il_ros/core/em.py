@@ -41,7 +41,7 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, Query
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.pooling import POOLS, episode_agreement, pool_scores
+from hetero_il_ros.core.pooling import POOLS, homogeneity_evidence, pool_scores
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 
@@ -151,7 +151,7 @@ class Stage1Result:
     timing: dict[str, float]
     dropped: dict[str, int]
     pooled: bool = False  # scores and E-steps pooled f over episodes
-    episode_agreement: float | None = None  # when pooled: samples whose own label is their episode's
+    homogeneity: float | None = None  # nats/sample for whole-episode skill over per-sample (pooling.py)
 
     def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
         """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
@@ -166,6 +166,24 @@ class Stage1Result:
             self.scores = [1.0 - s for s in self.scores]
         self.alignment = outcome
 
+    def pooling_advice(self) -> str | None:
+        """A warning when the recordings contradict the pooling choice (homogeneity evidence), else None."""
+        h = self.homogeneity
+        if h is None:
+            return None
+        if self.pooled and h < 0:
+            return (
+                f"skill looks mixed inside episodes: scoring each sample apart explains the recordings better "
+                f"by {-h:.3f} nats/sample, so pooling over episodes may bias the expertise; if operators change "
+                "skill within an episode, rerun with pool = sample"
+            )
+        if not self.pooled and h > 0:
+            return (
+                f"skill looks constant within episodes (by {h:.3f} nats/sample): pool = episode would label "
+                "ambiguous samples by their episode and estimate expertise more accurately"
+            )
+        return None
+
     def expertise(self) -> dict[str, float]:
         return dict(zip(self.ids, map(float, self.alpha), strict=False))
 
@@ -177,7 +195,7 @@ class Stage1Result:
             "alpha_prime": self.config.alpha_prime,
             "e_step": self.config.e_step,
             "pooled": self.pooled,
-            "episode_agreement": self.episode_agreement,
+            "homogeneity": self.homogeneity,
             "selected_restart": self.selected,
             "alignment": self.alignment.status,
             "config": asdict(self.config),
@@ -333,7 +351,7 @@ def fit_stage1(
         {"train_s": train_s, "restart_s": [res.seconds for res in results]},
         dataset.dropped,
         pooled,
-        episode_agreement(raw, scores) if pooled else None,
+        homogeneity_evidence(raw, [d.episodes for d in dataset], config.alpha_prime) if dataset.has_episodes else None,
     )
     if query is not None and config.n_queries > 0:
         t_align = time.monotonic()

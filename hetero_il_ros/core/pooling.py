@@ -5,8 +5,8 @@ states π* and an early checkpoint act almost alike, so the paper's per-sample l
 first steps of good episodes (BENCHMARKS.md, "Where the general test's errors are"). When whole
 episodes come from one policy, every sample of an episode carries evidence about all the others.
 Pooling adds the per-sample log-odds, averaged: the episode's score is sigmoid(mean logit f).
-It is wrong for operators whose skill switches inside an episode; `episode_agreement` measures
-how far the per-sample labels agree with their episode's, so such fleets can be spotted.
+It is wrong for operators whose skill switches inside an episode; `homogeneity_evidence` says
+from f itself which of the two descriptions of the fleet explains the recordings better.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import numpy as np
 
 POOLS = ("sample", "episode")
 _EPS = 1e-6  # scores are clipped to [eps, 1 - eps] before taking log-odds
+_CHUNK = 20_000  # samples per (samples x grid) block: bounds memory on large fleets
 
 
 def logit(scores: np.ndarray) -> np.ndarray:
@@ -34,7 +35,29 @@ def pool_scores(scores: np.ndarray, episodes: np.ndarray | None, pool: str) -> n
     return (1.0 / (1.0 + np.exp(-mean[group]))).astype(np.float32)
 
 
-def episode_agreement(scores: list[np.ndarray], pooled: list[np.ndarray]) -> float:
-    """Fraction of samples whose own label (f > 0.5) equals their episode's pooled label."""
-    own = np.concatenate(scores) > 0.5
-    return float(np.mean(own == (np.concatenate(pooled) > 0.5)))
+def homogeneity_evidence(
+    scores: list[np.ndarray], episodes: list[np.ndarray], alpha_prime: float = 0.5, grid: int = 199
+) -> float:
+    """Nats per sample by which "each episode is wholly optimal or not" beats "each sample is, independently".
+
+    f (calibrated to the prior a') gives every sample's likelihood ratio optimal : suboptimal,
+    l_t = odds(f_t) / odds(a'). For demonstrator i with expertise a:
+      episodes whole:   log L = sum_e log(a prod_t l_t + 1 - a)
+      samples apart:    log L = sum_t log(a l_t + 1 - a)
+    each maximised over a on a grid. Positive: pooling over episodes fits the recordings; negative:
+    operators change skill inside episodes and pool="sample" is the right model.
+    """
+    a = np.linspace(0.5 / grid, 1 - 0.5 / grid, grid)
+    log_a, log_1a = np.log(a), np.log1p(-a)
+    total, n = 0.0, 0
+    for s, ep in zip(scores, episodes, strict=True):
+        log_l = logit(s) - np.log(alpha_prime / (1 - alpha_prime))
+        _, group = np.unique(ep, return_inverse=True)
+        log_l_episode = np.bincount(group, weights=log_l)
+        whole = np.logaddexp(log_a + log_l_episode[:, None], log_1a).sum(axis=0).max()
+        apart = sum(
+            np.logaddexp(log_a + log_l[k : k + _CHUNK, None], log_1a).sum(axis=0) for k in range(0, len(log_l), _CHUNK)
+        )
+        total += whole - apart.max()
+        n += len(s)
+    return float(total / n)

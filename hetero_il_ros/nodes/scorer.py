@@ -148,6 +148,9 @@ class ScorerNode(Node):
                 self._publish_results()
                 self.phase, self.message = "done", "orientation not verified by an expert"
         self.get_logger().info(f"Stage 1 finished in {result.timing['total_s']:.1f} s: {self.message}")
+        advice = result.pooling_advice()
+        if advice:
+            self.get_logger().warning(advice)
 
     def _on_progress(self, p: Stage1Progress) -> None:
         self.progress = p
@@ -161,7 +164,7 @@ class ScorerNode(Node):
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,
             pool=self.config.pool if res.pooled else "sample",
-            episode_agreement=float("nan") if res.episode_agreement is None else res.episode_agreement,
+            homogeneity=float("nan") if res.homogeneity is None else res.homogeneity,
             restarts_total=len(res.restarts),
             restarts_accepted=sum(r.accepted for r in res.restarts),
             selected_restart=res.selected,

@@ -4,7 +4,7 @@ string run_id                             # identifier of the scorer run
 DemonstratorExpertise[] demonstrators     # one entry per demonstrator
 string e_step                             # EM E-step used: hard | soft | posterior | hybrid
 string pool                               # sample | episode: whether f was pooled over each episode
-float64 episode_agreement                 # pooled: share of samples whose own label is their episode's (NaN if not)
+float64 homogeneity                       # nats/sample: skill constant per episode vs per sample; < 0: use pool sample; NaN: no episodes
 uint32 restarts_total                     # EM restarts run
 uint32 restarts_accepted                  # restarts that passed the acceptance checks
 uint32 selected_restart                   # index of the restart whose model was kept
