@@ -45,6 +45,7 @@ VARIANTS = {
     # ours: the paper's settings with f pooled over each episode in the E-step and the labels
     "episode": Stage1Config(e_step="hard", pool="episode"),
     "episode-soft": Stage1Config(e_step="soft", pool="episode"),
+    "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
 }
 # The paper's figures (its -v4 tasks), printed beside ours. Table 3: mean abs α error, 6 demonstrators.
 PAPER_ERROR = {

@@ -18,7 +18,7 @@ def _add_stage1_args(p: argparse.ArgumentParser) -> None:
     from hetero_il_ros.core.pooling import POOLS
 
     d = Stage1Config()
-    g = p.add_argument_group("Stage 1 (defaults: the paper's Table 13)")
+    g = p.add_argument_group("Stage 1 (defaults: the paper's Table 13, except --pool)")
     g.add_argument("--e-step", choices=E_STEPS, default=d.e_step, help="expertise update rule (default %(default)s)")
     g.add_argument(
         "--pool",

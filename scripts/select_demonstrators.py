@@ -33,8 +33,10 @@ def main() -> None:
     for entry in finalists:
         policy = DemonstratorPolicy.load(args.run / f"step_{entry['step']:07d}.safetensors")
         reeval[entry["step"]] = evaluate(policy, entry["env_id"], args.episodes, seed=50_000)
-        print(f"finalist step {entry['step']:>7}: re-evaluated {reeval[entry['step']].mean():8.1f} ± "
-              f"{reeval[entry['step']].std():6.1f}")
+        print(
+            f"finalist step {entry['step']:>7}: re-evaluated {reeval[entry['step']].mean():8.1f} ± "
+            f"{reeval[entry['step']].std():6.1f}"
+        )
     best = max(finalists, key=lambda e: reeval[e["step"]].mean())
     low, high = (f * reeval[best["step"]].mean() for f in args.sub_range)
     candidates = [e for e in log if low <= e["return_mean"] <= high and e["step"] < best["step"]]
