@@ -141,6 +141,7 @@ METHODS: dict[str, Stage2Config] = {
     "scoring": Stage2Config(),  # ours: Algorithm 2
     "scoring_no_relabel": Stage2Config(relabel=False),  # D_opt stays {f > 0.5} of Stage 1 (Sec. 4.5)
     "scoring_no_early_stop": Stage2Config(early_stop=False),  # D_opt relabelled every iteration (Sec. 4.5)
+    "scoring_per_sample": Stage2Config(pool="sample"),  # D_opt ranks f sample by sample (the paper's)
     "scoring_opt_known_oracle": Stage2Config(demos="oracle_optimal"),  # App. C.2 "Scoring opt. known"
     "gail": Stage2Config(reward_model="gail", demos="all"),
     "gail_os_oracle": Stage2Config(reward_model="gail", demos="oracle_optimal"),  # Sec. 4.2 "GAIL o.s."
