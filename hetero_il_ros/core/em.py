@@ -12,9 +12,11 @@ Three E-steps are offered:
   hybrid    — hard until the last `posterior_steps` E-steps, then posterior: hard finds the basin
               (posterior alone drifts outwards from a random start), posterior removes hard's bias.
 
-Pooling (`pool="episode"`, see core/pooling.py): the E-step and the per-sample labels use f's
-log-odds averaged over each sample's episode, when the fleet records episodes; f itself stays a
-per-sample model (Stage 2 scores single pairs with it).
+Pooling (`pool="episode"`, see core/pooling.py): the last `pool_steps` E-steps and the per-sample
+labels use f's log-odds averaged over each sample's episode, when the fleet records episodes; f
+itself stays a per-sample model (Stage 2 scores single pairs with it). Earlier E-steps label
+samples alone: pooling from the start, while f is barely trained, drove every α̂ of the low-expertise
+fleets to 0 (all restarts refused, BENCHMARKS.md).
 
 Beyond the paper's dispersion criterion, each restart must show on held-out samples that f
 predicts the demonstrator better than the priors mu do (a t-test on the per-sample log-likelihood
@@ -64,6 +66,7 @@ class Stage1Config:
     e_step: str = "hard"  # hard | soft | posterior | hybrid (hard, then posterior for the last E-steps)
     posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule
     pool: str = "episode"  # sample (the paper's) | episode: pool f's log-odds over each episode
+    pool_steps: int = 2  # episode: how many final E-steps pool (pooling a barely trained f collapses alpha)
     holdout: float = 0.1  # fraction of each demonstrator held out to test that f predicts anything
     min_heldout_t: float = 2.0  # a restart must beat the priors on held-out data by this many std errors
     n_queries: int = 5  # alignment queries asked of the expert
@@ -75,8 +78,8 @@ class Stage1Config:
             raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
         if self.pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
-        if self.restarts < 1 or self.epochs < 1 or self.e_step_every < 1 or self.batch_size < 1:
-            raise ValueError("restarts, epochs, e_step_every and batch_size must all be >= 1")
+        if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:
+            raise ValueError("restarts, epochs, e_step_every, batch_size and pool_steps must all be >= 1")
         if not 0.0 <= self.holdout < 0.5:
             raise ValueError(f"holdout must lie in [0, 0.5), got {self.holdout}")
         if not 0.0 < self.alpha_prime < 1.0:
@@ -390,10 +393,14 @@ def _run_restart(
     for epoch in range(1, config.epochs + 1):
         losses.append(m_step_epoch(model, opt, x_t, z_t, alpha_t, mu, config, gen))
         if epoch % config.e_step_every == 0:
+            k = epoch // config.e_step_every  # this E-step's number, from 1
             mode = config.e_step
             if mode == "hybrid":
-                mode = "posterior" if epoch // config.e_step_every > n_e_steps - config.posterior_steps else "hard"
-            alpha = e_step(_pooled(_split(model.score(x), dataset), dataset, config), alpha, mode, config.alpha_prime)
+                mode = "posterior" if k > n_e_steps - config.posterior_steps else "hard"
+            scores = _split(model.score(x), dataset)
+            if k > n_e_steps - config.pool_steps:
+                scores = _pooled(scores, dataset, config)
+            alpha = e_step(scores, alpha, mode, config.alpha_prime)
             alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
             trajectory.append(alpha.tolist())
         on_epoch(epoch, losses[-1], alpha.copy())
