@@ -28,7 +28,7 @@ def policies():
 
 
 @pytest.mark.parametrize("name", ["optimal", "suboptimal"])
-@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"])
 def test_shipped_checkpoints_reach_their_tabulated_return(task, name):
     folder = POLICIES.parent / task
     policy = DemonstratorPolicy.load(folder / f"{name}.safetensors")
@@ -39,7 +39,7 @@ def test_shipped_checkpoints_reach_their_tabulated_return(task, name):
     )
 
 
-@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"])
 def test_suboptimal_is_clearly_worse_but_purposeful(task):
     table = json.loads((POLICIES.parent / task / "selection.json").read_text())
     ratio = table["suboptimal"]["reeval_return_mean"] / table["optimal"]["reeval_return_mean"]
