@@ -150,13 +150,16 @@ class FleetAssembler:
                 out[d] = f"{demo.received()} samples of {total}, gaps {demo.gaps()}"
         return out
 
+    def _ordered(self, demonstrator_id: str) -> list[Chunk]:
+        blocks = self._demos[demonstrator_id].blocks
+        return [blocks[k] for k in sorted(blocks)]
+
     def arrays(self, demonstrator_id: str) -> tuple[np.ndarray, np.ndarray]:
-        blocks = [self._demos[demonstrator_id].blocks[k] for k in sorted(self._demos[demonstrator_id].blocks)]
+        blocks = self._ordered(demonstrator_id)
         return np.concatenate([b.states for b in blocks]), np.concatenate([b.actions for b in blocks])
 
     def episodes(self, demonstrator_id: str) -> np.ndarray:
-        blocks = self._demos[demonstrator_id].blocks
-        return np.concatenate([blocks[k].episodes for k in sorted(blocks)])
+        return np.concatenate([b.episodes for b in self._ordered(demonstrator_id)])
 
     def dataset(self, ids: Sequence[str] | None = None) -> FleetDataset:
         """These demonstrators in this order, or every complete one sorted by id (so runs are reproducible)."""

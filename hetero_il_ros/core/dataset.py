@@ -158,6 +158,11 @@ class FleetDataset:
             h.update(np.concatenate([np.asarray(d.episodes, np.int64) for d in self.demonstrations]).tobytes())
         return h.hexdigest()
 
+    def split(self, values: np.ndarray) -> list[np.ndarray]:
+        """Per-row values in `features()` order, cut into one array per demonstrator."""
+        offsets = self.offsets()
+        return [values[offsets[i] : offsets[i + 1]] for i in range(len(self))]
+
     def offsets(self) -> np.ndarray:
         """Row offset of each demonstrator in `features()` (length m + 1)."""
         return np.concatenate([[0], np.cumsum(self.sizes)])

@@ -43,7 +43,7 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, Query
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.pooling import POOLS, homogeneity_evidence, pool_scores
+from hetero_il_ros.core.pooling import POOLS, homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 
@@ -338,8 +338,8 @@ def fit_stage1(
     model.load_state_dict(best.state_dict)
     model.eval()
     alpha = best.alpha.copy()
-    raw = _split(model.score(x), dataset)
-    scores = _pooled(raw, dataset, config)
+    raw = dataset.split(model.score(x))
+    scores = pool_fleet(raw, dataset, config.pool)
     pooled = config.pool != "sample" and dataset.has_episodes
 
     result = Stage1Result(
@@ -397,9 +397,9 @@ def _run_restart(
             mode = config.e_step
             if mode == "hybrid":
                 mode = "posterior" if k > n_e_steps - config.posterior_steps else "hard"
-            scores = _split(model.score(x), dataset)
+            scores = dataset.split(model.score(x))
             if k > n_e_steps - config.pool_steps:
-                scores = _pooled(scores, dataset, config)
+                scores = pool_fleet(scores, dataset, config.pool)
             alpha = e_step(scores, alpha, mode, config.alpha_prime)
             alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
             trajectory.append(alpha.tolist())
@@ -463,15 +463,6 @@ def _holdout_mask(dataset: FleetDataset, config: Stage1Config) -> np.ndarray:
         k = min(n - 1, max(1, int(config.holdout * n)))
         mask[start + rng.choice(n, size=k, replace=False)] = True
     return mask
-
-
-def _split(scores: np.ndarray, dataset: FleetDataset) -> list[np.ndarray]:
-    offsets = dataset.offsets()
-    return [scores[offsets[i] : offsets[i + 1]] for i in range(len(dataset))]
-
-
-def _pooled(scores: list[np.ndarray], dataset: FleetDataset, config: Stage1Config) -> list[np.ndarray]:
-    return [pool_scores(s, d.episodes, config.pool) for s, d in zip(scores, dataset, strict=True)]
 
 
 def _fingerprint(dataset: FleetDataset, config: Stage1Config) -> str:

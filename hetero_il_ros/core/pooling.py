@@ -11,7 +11,12 @@ from f itself which of the two descriptions of the fleet explains the recordings
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.dataset import FleetDataset
 
 POOLS = ("sample", "episode")
 _EPS = 1e-6  # scores are clipped to [eps, 1 - eps] before taking log-odds
@@ -33,6 +38,11 @@ def pool_scores(scores: np.ndarray, episodes: np.ndarray | None, pool: str) -> n
     z = logit(scores)
     mean = np.bincount(group, weights=z) / np.bincount(group)
     return (1.0 / (1.0 + np.exp(-mean[group]))).astype(np.float32)
+
+
+def pool_fleet(scores: list[np.ndarray], dataset: FleetDataset, pool: str) -> list[np.ndarray]:
+    """`pool_scores` for every demonstrator of the fleet, each over its own episodes."""
+    return [pool_scores(s, d.episodes, pool) for s, d in zip(scores, dataset, strict=True)]
 
 
 def homogeneity_evidence(

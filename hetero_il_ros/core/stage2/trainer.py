@@ -34,7 +34,7 @@ from stable_baselines3 import SAC
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
 from hetero_il_ros.core.em import Stage1Result
-from hetero_il_ros.core.pooling import pool_scores
+from hetero_il_ros.core.pooling import pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2.actor import actor_log_prob, behaviour_cloning
 from hetero_il_ros.core.stage2.checkpoint import (
@@ -274,13 +274,7 @@ class Stage2Trainer:
 
     def _demo_scores(self, scores: np.ndarray) -> np.ndarray:
         """f on the demonstrations as D_opt ranks it: pooled over each episode when configured and known."""
-        offsets = self.dataset.offsets()
-        return np.concatenate(
-            [
-                pool_scores(scores[offsets[i] : offsets[i + 1]], d.episodes, self.config.pool)
-                for i, d in enumerate(self.dataset)
-            ]
-        )
+        return np.concatenate(pool_fleet(self.dataset.split(scores), self.dataset, self.config.pool))
 
     def _relabel(self, scores: np.ndarray) -> dict:
         """Algorithm 2, lines 7-8: D_opt = top-k unless frozen; count Δ_t and apply the early-stop rule."""
