@@ -64,12 +64,19 @@ class NodeProcess:
             self.proc.send_signal(signal.SIGTERM)
 
     def wait(self, timeout: float = 20.0) -> int:
-        """The exit code; SIGKILL if it has not exited within `timeout` (of a SIGTERM)."""
+        """The exit code; SIGKILL if it has not exited within `timeout` (of a SIGTERM).
+
+        Before the kill, SIGUSR1 makes the node write every thread's stack to its log, so the
+        place where it hung is on record."""
         try:
             return self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
+            self.proc.send_signal(signal.SIGUSR1)
+            try:
+                return self.proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                return self.proc.wait()
 
 
 def isolate_ros() -> str:
@@ -189,7 +196,7 @@ class Pipeline:
             if code == -signal.SIGTERM:
                 self.say(f"{n.name} was stopped while still starting up")
             elif code != 0:
-                bad.append(f"{n.name} exited with code {code} (log {n.log})")
+                bad.append(f"{n.name} exited with code {code} (log {n.log}); its last lines:\n{n.tail(40)}")
         self.executor.shutdown()
         self.node.destroy_node()
         self.context.try_shutdown()

@@ -53,6 +53,8 @@ class NodeProcess:
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
+                self.proc.send_signal(signal.SIGUSR1)  # the node's stacks go to its log first
+                time.sleep(2.0)
                 self.proc.kill()
                 self.proc.wait()
         self._fh.close()

@@ -14,6 +14,7 @@ from hetero_il_ros.core.em import Stage1Config, train_scoring_model
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator
 from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
+from hetero_il_ros.core.stage2.actor import scaled_actions
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
@@ -32,7 +33,8 @@ TINY = {
 
 
 def tiny(name: str = "scoring", **changes) -> Stage2Config:
-    return dataclasses.replace(METHODS[name], **{**TINY, **changes})
+    bc_init = {"bc_init_steps": 100} if METHODS[name].bc_init_steps else {}
+    return dataclasses.replace(METHODS[name], **{**TINY, **bc_init, **changes})
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +161,8 @@ def test_every_method_runs_an_iteration(fleet, name):
         assert record.f_agent < record.f_agent_before
     else:
         assert record.env_steps == 0 and np.isfinite(record.bc_loss)
+    if METHODS[name].selects_d_opt:  # the positives are Stage 1's pick, not all of D
+        assert 0 < record.d_opt_size < fleet[0].num_samples
     if METHODS[name].uses_ground_truth:
         assert record.d_opt_size == int(np.concatenate(fleet[1].aligned(fleet[0])).sum())
     if name == "wgail":
@@ -171,3 +175,16 @@ def test_ground_truth_is_refused_outside_oracle_configurations(fleet):
         Stage2Trainer("Hopper-v5", dataset, tiny(), model=model, alpha=ALPHAS, truth=truth)
     with pytest.raises(ValueError, match="oracle"):
         Stage2Trainer("Hopper-v5", dataset, tiny("gail_os_oracle"))
+
+
+def test_bc_init_clones_d_opt_before_sac_starts(fleet):
+    t = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=300))
+    states, actions = t._split(t.x[t.positives])
+    obs, target = torch.as_tensor(states), torch.as_tensor(scaled_actions(t.sac, actions))
+    with torch.no_grad():
+        untrained = torch.nn.functional.mse_loss(t.sac.actor(obs, deterministic=True), target).item()
+    [record] = t.run(1)
+    assert record.bc_loss < 0.5 * untrained  # the clone fitted D_opt's actions, then SAC went on
+    assert record.env_steps == TINY["sac"].learning_starts + TINY["env_steps"]
+    with pytest.raises(ValueError, match="bc_init_steps is for RL"):
+        dataclasses.replace(METHODS["bc"], bc_init_steps=10)

@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import array
+import faulthandler
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from hetero_il_ros.fleet_transport import Chunk
 
@@ -87,25 +92,47 @@ def chunk_from_msg(msg) -> Chunk:
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Spin until SIGINT/SIGTERM, then destroy the node and shut rclpy down; exit code 0 on a clean stop."""
-    rclpy.init(args=args if args is not None else sys.argv)
+    """Spin until SIGINT/SIGTERM, then close and destroy the node and shut rclpy down; 0 on a clean stop.
+
+    The stop signals are handled here, not by rclpy: rclpy's handler wakes `spin` through a guard
+    condition, and once in about 150 stops a SIGTERM was lost that way (the node then waited in
+    `spin` until it was killed; seen in CI and in a stress loop of ingest + scorer stops). Our
+    handler only sets a flag, and the executor waits at most `POLL_S` at a time, so a stop is acted
+    on within `POLL_S` whatever the middleware does. A signal that arrives while the node is being
+    built stops it as soon as it is built."""
+    # a supervisor that finds this process hung sends SIGUSR1 first: every thread's stack goes to the log
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = make_node()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM arrived while the node was being built (rclpy then invalidates the
-        # context under it): that is a requested stop, not a failure
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=POLL_S)
+        executor.shutdown()
     finally:
+        steps = []
         if node is not None:
             close = getattr(node, "close", None)
             if close:
-                close()
-            node.destroy_node()
+                steps.append(_timed("close", close))
+            steps.append(_timed("destroy_node", node.destroy_node))
         if rclpy.ok():
-            rclpy.shutdown()
+            steps.append(_timed("rclpy.shutdown", rclpy.shutdown))
+        if sum(dt for _, dt in steps) > SLOW_STOP_S:
+            print("slow stop: " + ", ".join(f"{name} {dt:.1f} s" for name, dt in steps), file=sys.stderr, flush=True)
     return 0
+
+
+POLL_S = 0.2  # longest a stop request waits for the executor to notice it
+SLOW_STOP_S = 2.0  # a stop slower than this is reported, step by step, so a hang can be located
+
+
+def _timed(name: str, step: Callable[[], object]) -> tuple[str, float]:
+    t0 = time.monotonic()
+    step()
+    return name, time.monotonic() - t0

@@ -61,7 +61,9 @@ class Stage2Config:
                   none:    behaviour cloning of the positive set; no reward, no env steps to learn.
     demos         the positive set: d_opt (top-k of f, Algorithm 2), all of D, or oracle_optimal
                   (the truly optimal samples: reads ground truth, for oracle baselines only).
-    relabel, early_stop   Algorithm 2 lines 7-8; they act only on demos = d_opt.
+    relabel, early_stop   Algorithm 2 lines 7-8; they act only on demos = d_opt with a reward.
+    bc_init_steps  SAC's actor starts from behaviour cloning on the positive set, so the policy
+                  begins near the demonstrators' best behaviour instead of at random.
     """
 
     reward_model: str = "scoring"
@@ -88,6 +90,7 @@ class Stage2Config:
     wgail_weight_iterations: int = 5  # WGAIL's early stop: weights re-estimated only this many times
     bc_steps: int = 1000  # behaviour cloning: actor updates per iteration
     bc_batch: int = 256
+    bc_init_steps: int = 0  # RL methods: actor updates of behaviour cloning on the positive set before SAC starts
     eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
     sac: SACConfig = field(default_factory=SACConfig)
     seed: int = 0
@@ -101,9 +104,11 @@ class Stage2Config:
         check(self.demos in DEMO_SETS, f"demos must be one of {DEMO_SETS}")
         check(self.demo_weights in DEMO_WEIGHTS, f"demo_weights must be one of {DEMO_WEIGHTS}")
         check(
-            self.demos != "d_opt" or self.reward_model == "scoring",
-            "demos='d_opt' needs reward_model='scoring': D_opt is selected by the scoring model",
+            self.demos != "d_opt" or self.reward_model in ("scoring", "none"),
+            "demos='d_opt' needs reward_model='scoring' or 'none': D_opt is selected by the Stage 1 model",
         )
+        check(self.bc_init_steps >= 0, "bc_init_steps must be >= 0")
+        check(self.bc_init_steps == 0 or self.learns_from_reward, "bc_init_steps is for RL methods (BC is all BC)")
         check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
@@ -147,4 +152,6 @@ METHODS: dict[str, Stage2Config] = {
     "gail_os_oracle": Stage2Config(reward_model="gail", demos="oracle_optimal"),  # Sec. 4.2 "GAIL o.s."
     "wgail": Stage2Config(reward_model="gail", demos="all", demo_weights="wgail"),
     "bc": Stage2Config(reward_model="none", demos="all"),
+    "bc_d_opt": Stage2Config(reward_model="none"),  # BC on Stage 1's D_opt (never relabelled: f is not refined)
+    "scoring_bc_init": Stage2Config(bc_init_steps=5000),  # ours, the actor first cloned on D_opt
 }

@@ -107,8 +107,9 @@ class Stage2Trainer:
         truth: GroundTruth | None = None,
         checkpoint_dir: str | Path | None = None,
     ):
-        if config.reward_model == "scoring" and (model is None or alpha is None):
-            raise ValueError("reward_model='scoring' refines the Stage 1 model: pass model= and alpha=")
+        uses_stage1 = config.reward_model == "scoring" or config.selects_d_opt
+        if uses_stage1 and (model is None or alpha is None):
+            raise ValueError("scoring and D_opt start from the Stage 1 fit: pass model= and alpha=")
         if config.uses_ground_truth != (truth is not None):
             raise ValueError(
                 "ground truth is read only by oracle configurations (demos='oracle_optimal'), and they need it"
@@ -118,7 +119,7 @@ class Stage2Trainer:
             f = ScoringModel(dataset.state_dim, dataset.action_dim, config.f_hidden)
             f.set_normalisation(dataset.features()[0])
         else:
-            f = copy.deepcopy(model).cpu().eval() if config.reward_model == "scoring" else None
+            f = copy.deepcopy(model).cpu().eval() if uses_stage1 else None
         self._setup(env_id, dataset, config, f, alpha, checkpoint_dir)
         if config.uses_ground_truth:
             self.positives = np.flatnonzero(np.concatenate(truth.aligned(dataset)))
@@ -186,7 +187,8 @@ class Stage2Trainer:
         else:
             self.sac = SAC.load(sac_zip, env=env, device="cpu")
         mu = dataset.sizes / dataset.num_samples
-        self.refiner = None if f is None else Refiner(f, self.x, z, self.alpha, mu, config)
+        refines = f is not None and config.learns_from_reward  # BC on D_opt only ranks with f
+        self.refiner = Refiner(f, self.x, z, self.alpha, mu, config) if refines else None
 
     def _reward(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         return log_score(self.f, states, actions, self.config.log_f_floor, self.config.shift_reward)
@@ -208,8 +210,7 @@ class Stage2Trainer:
             measured = self._reward_iteration(timing)
         else:
             t0 = time.monotonic()
-            states, actions = self._split(self.x[self.positives])
-            measured = {"bc_loss": behaviour_cloning(self.sac, states, actions, cfg.bc_steps, cfg.bc_batch, self.rng)}
+            measured = {"bc_loss": self._clone(cfg.bc_steps)}
             timing["bc_s"] = time.monotonic() - t0
         t0 = time.monotonic()
         returns = evaluate(self.policy(), self.env_id, cfg.eval_episodes, seed=EVAL_SEED + cfg.seed)
@@ -235,8 +236,12 @@ class Stage2Trainer:
 
     def _reward_iteration(self, timing: dict[str, float]) -> dict:
         """Steps 1-5 of the module docstring; returns the measured fields of the iteration's record."""
-        cfg = self.config
+        cfg, measured = self.config, {}
         if self.sac.num_timesteps == 0:
+            if cfg.bc_init_steps:
+                t0 = time.monotonic()
+                measured["bc_loss"] = self._clone(cfg.bc_init_steps)
+                timing["bc_s"] = time.monotonic() - t0
             self._learn(cfg.sac.learning_starts, warm_up=True)  # SB3 takes no gradient step before learning_starts
         t0 = time.monotonic()
         agent_x = np.concatenate(buffer_transitions(self.sac, cfg.agent_window or cfg.env_steps), axis=1)
@@ -244,7 +249,7 @@ class Stage2Trainer:
         before_agent, before_pos = _mean(self.f.score(agent_x)), _mean(self.f.score(self.x[self.positives]))
         losses = self.refiner.update(agent_x, self.positives, self.weights, self.rng)
         scores = self.f.score(self.x)
-        measured = {
+        measured |= {
             "loss_f": losses.total,
             "loss_demo": losses.demo,
             "loss_agent": losses.agent,
@@ -297,6 +302,11 @@ class Stage2Trainer:
         self.sac.env.seed(self.config.seed * TRAIN_SEED + 2 * self.iteration + int(warm_up))
         self.sac._last_obs = None  # SB3 then resets the (just reseeded) env first: see the module docstring
         self.sac.learn(steps, reset_num_timesteps=False, progress_bar=False)
+
+    def _clone(self, steps: int) -> float:
+        """`steps` updates of behaviour cloning of the actor on the positive set; the mean loss."""
+        states, actions = self._split(self.x[self.positives])
+        return behaviour_cloning(self.sac, states, actions, steps, self.config.bc_batch, self.rng)
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return x[:, : self.dataset.state_dim], x[:, self.dataset.state_dim :]
