@@ -177,14 +177,30 @@ def test_ground_truth_is_refused_outside_oracle_configurations(fleet):
         Stage2Trainer("Hopper-v5", dataset, tiny("gail_os_oracle"))
 
 
-def test_bc_init_clones_d_opt_before_sac_starts(fleet):
-    t = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=300))
+def clone_error(t: Stage2Trainer) -> float:
+    """MSE of the deterministic actor against the positives' actions, in SAC's [-1, 1] units."""
     states, actions = t._split(t.x[t.positives])
     obs, target = torch.as_tensor(states), torch.as_tensor(scaled_actions(t.sac, actions))
     with torch.no_grad():
-        untrained = torch.nn.functional.mse_loss(t.sac.actor(obs, deterministic=True), target).item()
+        return torch.nn.functional.mse_loss(t.sac.actor(obs, deterministic=True), target).item()
+
+
+def test_bc_init_clones_d_opt_before_sac_starts(fleet):
+    t = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=300))
+    untrained = clone_error(t)
     [record] = t.run(1)
     assert record.bc_loss < 0.5 * untrained  # the clone fitted D_opt's actions, then SAC went on
     assert record.env_steps == TINY["sac"].learning_starts + TINY["env_steps"]
-    with pytest.raises(ValueError, match="bc_init_steps is for RL"):
+    with pytest.raises(ValueError, match="are for RL methods"):
         dataclasses.replace(METHODS["bc"], bc_init_steps=10)
+
+
+def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet):
+    errors = {}
+    for weight in (0.0, 0.4):
+        t = trainer(fleet, tiny("scoring_bc", bc_init_steps=300, bc_weight=weight))
+        records = t.run(2)
+        errors[weight] = clone_error(t)
+        if weight:  # the cloning term's MSE is logged per iteration
+            assert all(np.isfinite(r.bc_loss) for r in records)
+    assert errors[0.4] < 0.5 * errors[0.0]

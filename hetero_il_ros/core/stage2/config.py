@@ -64,6 +64,9 @@ class Stage2Config:
     relabel, early_stop   Algorithm 2 lines 7-8; they act only on demos = d_opt with a reward.
     bc_init_steps  SAC's actor starts from behaviour cloning on the positive set, so the policy
                   begins near the demonstrators' best behaviour instead of at random.
+    bc_weight     and keeps cloning them inside SAC's actor loss, TD3+BC's way: + w · mean|Q| · MSE
+                  (w = 0.4 is TD3+BC's α = 2.5). Without it SAC's untrained critic pulls a cloned
+                  actor back to random within the first iteration (BENCHMARKS.md, session 4).
     """
 
     reward_model: str = "scoring"
@@ -91,6 +94,7 @@ class Stage2Config:
     bc_steps: int = 1000  # behaviour cloning: actor updates per iteration
     bc_batch: int = 256
     bc_init_steps: int = 0  # RL methods: actor updates of behaviour cloning on the positive set before SAC starts
+    bc_weight: float = 0.0  # RL methods: + bc_weight · mean|Q| · MSE on the positives in SAC's actor loss (actor.py)
     eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
     sac: SACConfig = field(default_factory=SACConfig)
     seed: int = 0
@@ -107,8 +111,11 @@ class Stage2Config:
             self.demos != "d_opt" or self.reward_model in ("scoring", "none"),
             "demos='d_opt' needs reward_model='scoring' or 'none': D_opt is selected by the Stage 1 model",
         )
-        check(self.bc_init_steps >= 0, "bc_init_steps must be >= 0")
-        check(self.bc_init_steps == 0 or self.learns_from_reward, "bc_init_steps is for RL methods (BC is all BC)")
+        check(self.bc_init_steps >= 0 and self.bc_weight >= 0, "bc_init_steps and bc_weight must be >= 0")
+        check(
+            (self.bc_init_steps == 0 and self.bc_weight == 0) or self.learns_from_reward,
+            "bc_init_steps and bc_weight are for RL methods (BC is all BC)",
+        )
         check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
@@ -153,5 +160,6 @@ METHODS: dict[str, Stage2Config] = {
     "wgail": Stage2Config(reward_model="gail", demos="all", demo_weights="wgail"),
     "bc": Stage2Config(reward_model="none", demos="all"),
     "bc_d_opt": Stage2Config(reward_model="none"),  # BC on Stage 1's D_opt (never relabelled: f is not refined)
-    "scoring_bc_init": Stage2Config(bc_init_steps=5000),  # ours, the actor first cloned on D_opt
+    "scoring_bc_init": Stage2Config(bc_init_steps=5000),  # the actor first cloned on D_opt, then plain SAC
+    "scoring_bc": Stage2Config(bc_init_steps=5000, bc_weight=0.4),  # ours + D_opt cloned throughout (TD3+BC)
 }

@@ -36,7 +36,7 @@ from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, polic
 from hetero_il_ros.core.em import Stage1Result
 from hetero_il_ros.core.pooling import pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
-from hetero_il_ros.core.stage2.actor import actor_log_prob, behaviour_cloning
+from hetero_il_ros.core.stage2.actor import CloningActorOptimizer, actor_log_prob, behaviour_cloning, scaled_actions
 from hetero_il_ros.core.stage2.checkpoint import (
     capture_rng,
     checkpoint_name,
@@ -186,9 +186,23 @@ class Stage2Trainer:
             self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.kwargs())
         else:
             self.sac = SAC.load(sac_zip, env=env, device="cpu")
+        if config.bc_weight:
+            self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None
+            cloning = CloningActorOptimizer(
+                self.sac, self._cloning_targets, config.bc_weight, config.bc_batch, self.rng
+            )
+            self.sac.actor.optimizer = cloning
         mu = dataset.sizes / dataset.num_samples
         refines = f is not None and config.learns_from_reward  # BC on D_opt only ranks with f
         self.refiner = Refiner(f, self.x, z, self.alpha, mu, config) if refines else None
+
+    def _cloning_targets(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The positives' states and [-1, 1] actions as tensors, rebuilt only when D_opt changes."""
+        if self._cloned is None or self._cloned[0] is not self.positives:
+            states, actions = self._split(self.x[self.positives])
+            tensors = torch.as_tensor(states), torch.as_tensor(scaled_actions(self.sac, actions))
+            self._cloned = (self.positives, tensors)
+        return self._cloned[1]
 
     def _reward(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         return log_score(self.f, states, actions, self.config.log_f_floor, self.config.shift_reward)
@@ -274,6 +288,8 @@ class Stage2Trainer:
         self._learn(cfg.env_steps)
         timing["sac_s"] = time.monotonic() - t0
         timing["sac_steps_per_s"] = cfg.env_steps / timing["sac_s"]
+        if cfg.bc_weight:
+            measured["bc_loss"] = self.sac.actor.optimizer.take_losses()
         measured["surrogate_reward"] = _mean(self._reward(*buffer_transitions(self.sac, cfg.env_steps)))
         return measured
 
