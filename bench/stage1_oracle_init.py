@@ -40,11 +40,15 @@ def main() -> None:
     parser.add_argument("--test", default="low", choices=["general", "low"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--unseen-episodes", type=float, nargs="+", default=[0.0, 0.1])
+    parser.add_argument(
+        "--set", nargs="*", default=[], metavar="FIELD=VALUE", help="Stage1Config changes, e.g. epochs=20 lr=3e-4"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
+    changes = {k: _parse(v) for k, v in (item.split("=", 1) for item in args.set)}
     optimal, sub = load_policies(args.policies)
     env_id = optimal.metadata["env_id"]
-    print(f"{env_id}, {args.test} test, 6 x 5000")
+    print(f"{env_id}, {args.test} test, 6 x 5000, Stage1Config changes: {changes or 'none'}")
     print(
         "| seed | unseen episodes | restart | start | α̂ | held-out gain (t) | unseen-episode gain (t) | accepted | "
         "labelled optimal | precision | picked |"
@@ -56,7 +60,7 @@ def main() -> None:
         label = np.concatenate(truth.aligned(dataset))
         x, _ = dataset.features()
         for fraction in args.unseen_episodes:
-            config = Stage1Config(seed=seed, unseen_episodes=fraction)
+            config = Stage1Config(seed=seed, unseen_episodes=fraction, **changes)
             heldout, mu = _holdout_masks(dataset, config), _priors(dataset, config)
             # the oracle start: alpha ~ U(a, a) for the true a (numpy draws elementwise), all else the same
             oracle = dataclasses.replace(config, alpha_init=(true_alpha, true_alpha))
@@ -89,6 +93,16 @@ def record(env_id: str, optimal, sub, test: str, seed: int):
         fleet = record_fleet(env_id, optimal, [sub], table6_alphas(6, test), 5000, Path(tmp) / "fleet", seed=seed)
         dataset, recordings, _ = load_fleet(fleet)
         return dataset, load_ground_truth(fleet, recordings)
+
+
+def _parse(value: str):
+    """A --set value: an int, a float, a tuple of ints (hidden=64,64) or a string."""
+    for kind in (int, float):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    return tuple(int(v) for v in value.split(",")) if "," in value else value
 
 
 def _quiet(*_) -> None:
