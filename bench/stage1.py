@@ -35,19 +35,15 @@ from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
 
-# The per-sample variants hold out rows only, as every fit did before the unseen-episode test
-_ROWS = {"pool": "sample", "unseen_episodes": 0.0}
 VARIANTS = {
-    "paper": Stage1Config(e_step="hard", **_ROWS),  # Table 13 as written
-    "soft": Stage1Config(e_step="soft", **_ROWS),
-    "hard-lr1e-3": Stage1Config(e_step="hard", lr=1e-3, **_ROWS),
-    "hybrid-lr1e-3": Stage1Config(e_step="hybrid", lr=1e-3, **_ROWS),
-    "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3, **_ROWS),
-    "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3, **_ROWS),
-    # ours: the paper's settings with f pooled over each episode in the E-step and the labels, and
-    # a tenth of the episodes held out whole to refuse fits that memorise episodes (the default)
+    "paper": Stage1Config(e_step="hard", pool="sample"),  # Table 13 as written
+    "soft": Stage1Config(e_step="soft", pool="sample"),
+    "hard-lr1e-3": Stage1Config(e_step="hard", lr=1e-3, pool="sample"),
+    "hybrid-lr1e-3": Stage1Config(e_step="hybrid", lr=1e-3, pool="sample"),
+    "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3, pool="sample"),
+    "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3, pool="sample"),
+    # ours: the paper's settings with f pooled over each episode in the E-step and the labels
     "episode": Stage1Config(e_step="hard", pool="episode"),
-    "episode-rows": Stage1Config(e_step="hard", pool="episode", unseen_episodes=0.0),  # session 3's default
     "episode-soft": Stage1Config(e_step="soft", pool="episode"),
     "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
 }

@@ -218,7 +218,6 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         selected_restart=meta["selected_restart"],
         dispersion_eps=config["dispersion_eps"],
         min_heldout_t=config["min_heldout_t"],
-        min_unseen_t=config.get("min_unseen_t", float("-inf")),  # models saved before the unseen-episode test
         alignment_status=meta["alignment"],
         queries=queries,
         answers=answers,

@@ -49,7 +49,6 @@ class ReportData:
     selected_restart: int
     dispersion_eps: float
     min_heldout_t: float
-    min_unseen_t: float
     alignment_status: str
     queries: Sequence[AlignmentQuery] = ()
     answers: Sequence[bool] | None = None  # per query: was the predicted label right
@@ -79,7 +78,6 @@ class ReportData:
             selected_restart=result.selected,
             dispersion_eps=result.config.dispersion_eps,
             min_heldout_t=result.config.min_heldout_t,
-            min_unseen_t=result.config.min_unseen_t,
             alignment_status=result.alignment.status,
             queries=result.alignment.queries,
             answers=result.alignment.label_correct or None,
@@ -248,22 +246,19 @@ def _episode_figure(data: ReportData) -> Figure:
 def _restart_table(data: ReportData) -> str:
     rows = [
         "<tr><th>restart</th><th>seed</th><th>Var(α̂)</th><th>held-out gain (nats)</th><th>held-out t</th>"
-        "<th>unseen-episode t</th><th>final loss</th><th>seconds</th><th>verdict</th></tr>"
+        "<th>final loss</th><th>seconds</th><th>verdict</th></tr>"
     ]
     for r in data.restarts:
         verdict = "selected" if r["restart"] == data.selected_restart else ("accepted" if r["accepted"] else "rejected")
         css = "ok" if r["accepted"] else "bad"
         rows.append(
             f"<tr><td>{r['restart']}</td><td>{r['seed']}</td><td>{r['dispersion']:.3g}</td>"
-            f"<td>{r['heldout_gain']:.3g}</td><td>{r['heldout_t']:.1f}</td>"
-            f"<td>{r.get('unseen_t', float('nan')):.1f}</td><td>{r['loss_curve'][-1]:.4f}</td>"
+            f"<td>{r['heldout_gain']:.3g}</td><td>{r['heldout_t']:.1f}</td><td>{r['loss_curve'][-1]:.4f}</td>"
             f"<td>{r['seconds']:.1f}</td><td class='text {css}' title='{html.escape(r['reason'])}'>{verdict}</td></tr>"
         )
     return (
         f"<p>A restart is accepted when Var(α̂) &gt; {data.dispersion_eps:g} and f beats the priors on held-out "
-        f"samples by t &gt; {data.min_heldout_t:g}, and does not lose to them on whole unseen episodes (t below "
-        f"{data.min_unseen_t:g} means f memorised episodes); the accepted one with the largest held-out gain is "
-        "selected.</p>"
+        f"samples by t &gt; {data.min_heldout_t:g}; the accepted one with the largest held-out gain is selected.</p>"
         "<table>" + "".join(rows) + "</table>"
     )
 

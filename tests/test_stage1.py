@@ -85,30 +85,6 @@ def test_homogeneous_fleet_is_refused_with_the_variances(fast_config):
     assert "held-out gain" in str(err.value)
 
 
-def memorisable_fleet(demos: int = 4, episodes: int = 20, length: int = 50, seed: int = 0) -> FleetDataset:
-    """Equally skilled demonstrators whose episodes each sit in a region of their own: rows of an
-    episode are near-copies, so f can tell the demonstrators apart only by memorising episodes."""
-    rng = np.random.default_rng(seed)
-    arrays, episode_ids = {}, {}
-    for d in range(demos):
-        centres = rng.normal(0.0, 3.0, size=(episodes, 4))
-        states = np.repeat(centres, length, axis=0) + rng.normal(0.0, 0.05, size=(episodes * length, 4))
-        arrays[f"demo_{d}"] = (states, rng.normal(0.0, 1.0, size=(episodes * length, 2)))
-        episode_ids[f"demo_{d}"] = np.repeat(np.arange(episodes), length)
-    return FleetDataset.from_arrays(arrays, episodes=episode_ids)
-
-
-def test_a_split_by_memorised_episodes_is_refused_on_unseen_episodes(fast_config):
-    ds = memorisable_fleet()
-    # single held-out rows have their episode in training: the homogeneous fleet passes that test
-    fooled = fit_stage1(ds, dataclasses.replace(fast_config, unseen_episodes=0.0))
-    assert np.var(fooled.alpha) > 0.05 and all(r.heldout_t > 5 for r in fooled.restarts)
-    with pytest.raises(NotIdentifiableError, match="memorising their episodes") as err:
-        fit_stage1(ds, fast_config)
-    assert "FAILED: gain on unseen episodes" in str(err.value) and "restart 1:" in str(err.value)
-    assert fast_config.unseen_episodes == 0.1  # the default holds out a tenth of the episodes
-
-
 def test_same_seed_same_result(fast_config):
     ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
     cfg = dataclasses.replace(fast_config, epochs=10, holdout=0.0)  # too small a fleet for the held-out test

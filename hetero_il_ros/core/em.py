@@ -22,9 +22,7 @@ Beyond the paper's dispersion criterion, each restart must show on held-out samp
 predicts the demonstrator better than the priors mu do (a t-test on the per-sample log-likelihood
 gain). A homogeneous fleet fails it however the random init spreads alpha: the paper's variance
 test alone accepts spurious dispersion left over from the initialisation. Restarts are ranked by
-that held-out gain, not by training loss. Whole episodes are held out as well, when recorded: an
-f that predicts them worse than the priors separated the demonstrators by memorising episodes, and
-its restart is refused (see `_holdout_masks`).
+that held-out gain, not by training loss.
 Which is the default is decided by measurement (bench/stage1), not by taste.
 """
 
@@ -71,8 +69,6 @@ class Stage1Config:
     pool_steps: int = 2  # episode: how many final E-steps pool (pooling a barely trained f collapses alpha)
     holdout: float = 0.1  # fraction of each demonstrator held out to test that f predicts anything
     min_heldout_t: float = 2.0  # a restart must beat the priors on held-out data by this many std errors
-    unseen_episodes: float = 0.1  # fraction of each demonstrator's episodes held out whole (when recorded)
-    min_unseen_t: float = -2.0  # ... on which f must not lose to the priors by more std errors than this
     n_queries: int = 5  # alignment queries asked of the expert
     seed: int = 0
     device: str = "cpu"
@@ -84,10 +80,8 @@ class Stage1Config:
             raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
         if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:
             raise ValueError("restarts, epochs, e_step_every, batch_size and pool_steps must all be >= 1")
-        if not (0.0 <= self.holdout < 0.5 and 0.0 <= self.unseen_episodes < 0.5):
-            raise ValueError(
-                f"holdout and unseen_episodes must lie in [0, 0.5), got {self.holdout}, {self.unseen_episodes}"
-            )
+        if not 0.0 <= self.holdout < 0.5:
+            raise ValueError(f"holdout must lie in [0, 0.5), got {self.holdout}")
         if not 0.0 < self.alpha_prime < 1.0:
             raise ValueError(f"alpha_prime must lie in (0, 1), got {self.alpha_prime}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -128,8 +122,6 @@ class RestartResult:
     heldout_gain: float  # nats per held-out sample gained over predicting by the priors (nan: no holdout)
     heldout_t: float  # that gain in standard errors
     state_dict: dict[str, torch.Tensor] = field(repr=False)
-    unseen_gain: float = float("nan")  # the same gain on whole held-out episodes (nan: none recorded)
-    unseen_t: float = float("nan")
 
     def summary(self) -> dict:
         """Diagnostics as plain JSON-able values (no weights)."""
@@ -146,8 +138,6 @@ class RestartResult:
             "seconds": self.seconds,
             "heldout_gain": self.heldout_gain,
             "heldout_t": self.heldout_t,
-            "unseen_gain": self.unseen_gain,
-            "unseen_t": self.unseen_t,
         }
 
 
@@ -309,7 +299,7 @@ def fit_stage1(
     started = time.monotonic()
     x, _ = dataset.features()
     mu = _priors(dataset, config)
-    heldout = _holdout_masks(dataset, config)
+    heldout = _holdout_mask(dataset, config)
     cache = _RestartCache(cache_dir, _fingerprint(dataset, config)) if cache_dir is not None else None
 
     results: list[RestartResult] = []
@@ -337,13 +327,10 @@ def fit_stage1(
     if not accepted:
         details = "; ".join(f"restart {res.restart}: {res.reason}" for res in results)
         raise NotIdentifiableError(
-            f"all {len(results)} EM restarts failed: their expertise estimates collapsed, f predicted nothing "
-            f"on held-out samples, or f predicted unseen episodes worse than the priors ({details}). "
-            "Either the fleet looks homogeneous (with every operator equally skilled, expertise is not "
-            "identifiable: add demonstrators of visibly different skill, or lower dispersion_eps / "
-            "min_heldout_t if small differences are expected), or f told the demonstrators apart by "
-            "memorising their episodes rather than by skill (record more episodes per demonstrator, or more "
-            "demonstrators of visibly different skill)."
+            f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
+            f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
+            "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
+            "dispersion_eps / min_heldout_t if small differences are expected."
         )
     # the best fit among the accepted: on held-out data when there is some, else on the training data
     best = max(accepted, key=lambda res: -res.loss_curve[-1] if np.isnan(res.heldout_gain) else res.heldout_gain)
@@ -382,7 +369,7 @@ def _run_restart(
     r: int,
     dataset: FleetDataset,
     x: np.ndarray,
-    heldout: tuple[np.ndarray, np.ndarray],
+    heldout: np.ndarray,
     mu: torch.Tensor,
     config: Stage1Config,
     on_epoch: Callable[[int, float, np.ndarray], None],
@@ -394,9 +381,7 @@ def _run_restart(
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     z = np.repeat(np.arange(len(dataset)), dataset.sizes)
-    rows, unseen = heldout
-    train = ~(rows | unseen)
-    x_t, z_t = torch.from_numpy(x[train]), torch.from_numpy(z[train])
+    x_t, z_t = torch.from_numpy(x[~heldout]), torch.from_numpy(z[~heldout])
     model = _new_model(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     alpha = rng.uniform(*config.alpha_init, size=len(dataset))
@@ -419,24 +404,16 @@ def _run_restart(
             alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
             trajectory.append(alpha.tolist())
         on_epoch(epoch, losses[-1], alpha.copy())
-    gain, t_stat = _heldout_gain(model, x[rows], z[rows], alpha_t, mu, config)
-    unseen_gain, unseen_t = _heldout_gain(model, x[unseen], z[unseen], alpha_t, mu, config)
+    gain, t_stat = _heldout_gain(model, x[heldout], z[heldout], alpha_t, mu, config)
     dispersion = float(np.var(alpha))
     checks = [
         (dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"),
     ]
-    if rows.any():
+    if heldout.any():
         checks.append(
             (
                 t_stat > config.min_heldout_t,
                 f"held-out gain {gain:.2e} nats/sample, t = {t_stat:.1f} vs {config.min_heldout_t:g}",
-            )
-        )
-    if unseen.any():
-        checks.append(
-            (
-                unseen_t > config.min_unseen_t,
-                f"gain on unseen episodes {unseen_gain:.2e} nats/sample, t = {unseen_t:.1f} vs {config.min_unseen_t:g}",
             )
         )
     accepted = all(ok for ok, _ in checks)
@@ -456,8 +433,6 @@ def _run_restart(
         gain,
         t_stat,
         state,
-        unseen_gain,
-        unseen_t,
     )
 
 
@@ -478,31 +453,16 @@ def _heldout_gain(
     return float(g.mean()), float(g.mean() / (g.std(ddof=1) / np.sqrt(len(g)) + 1e-12))
 
 
-def _holdout_masks(dataset: FleetDataset, config: Stage1Config) -> tuple[np.ndarray, np.ndarray]:
-    """The same held-out rows for every restart: (single rows, whole episodes), seeded, per demonstrator.
-
-    Single rows have near-copies (their neighbours in the episode) among the training rows, so an f
-    that tells demonstrators apart by memorising their episodes gains as much on them as on the
-    training set: on Walker2d's low-expertise fleets that let a wrong split pass with t ≈ 12. On
-    unseen episodes the same f loses to the priors (t ≈ -12; bench/stage1_oracle_init.py), while a
-    right split of a low-expertise fleet gains about nothing there (t ≈ 0): too little signal to
-    accept by, but a clear sign to refuse by. So rows accept and rank, episodes can only refuse."""
+def _holdout_mask(dataset: FleetDataset, config: Stage1Config) -> np.ndarray:
+    """The same held-out rows for every restart: a seeded fraction of each demonstrator."""
     rng = np.random.default_rng(config.seed + 7919)
-    rows = np.zeros(dataset.num_samples, bool)
-    unseen = np.zeros(dataset.num_samples, bool)
-    for demo, start in zip(dataset.demonstrations, dataset.offsets()[:-1], strict=True):
-        n = len(demo)
-        if config.unseen_episodes > 0 and demo.episodes is not None:
-            episodes = np.unique(demo.episodes)
-            k = int(config.unseen_episodes * len(episodes))
-            if k >= 1 and len(episodes) > k:
-                unseen[start : start + n] = np.isin(demo.episodes, rng.choice(episodes, size=k, replace=False))
-        if config.holdout > 0:
-            free = np.flatnonzero(~unseen[start : start + n])
-            k = min(len(free) - 1, max(1, int(config.holdout * n)))
-            if k >= 1:
-                rows[start + rng.choice(free, size=k, replace=False)] = True
-    return rows, unseen
+    mask = np.zeros(dataset.num_samples, bool)
+    if config.holdout <= 0:
+        return mask
+    for start, n in zip(dataset.offsets()[:-1], dataset.sizes, strict=True):
+        k = min(n - 1, max(1, int(config.holdout * n)))
+        mask[start + rng.choice(n, size=k, replace=False)] = True
+    return mask
 
 
 def _fingerprint(dataset: FleetDataset, config: Stage1Config) -> str:

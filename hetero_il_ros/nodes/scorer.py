@@ -72,10 +72,6 @@ class ScorerNode(Node):
             device=declare(self, "device", d.device, "torch device: cpu, or cuda where present"),
             holdout=declare(self, "holdout", d.holdout, "fraction held out for the identifiability test"),
             min_heldout_t=declare(self, "min_heldout_t", d.min_heldout_t, "held-out t a restart must exceed"),
-            unseen_episodes=declare(self, "unseen_episodes", d.unseen_episodes, "fraction of episodes held out whole"),
-            min_unseen_t=declare(
-                self, "min_unseen_t", d.min_unseen_t, "t on unseen episodes below which a restart is refused"
-            ),
             dispersion_eps=declare(self, "dispersion_eps", d.dispersion_eps, "Var(alpha) a restart must exceed"),
         )
         torch.set_num_threads(threads)
