@@ -186,7 +186,8 @@ class Pipeline:
         """SIGTERM every running node at once, then wait for each; those that did not exit cleanly.
 
         A node that exited before has been reported by `wait` already. One killed by the SIGTERM
-        itself (-15) had not yet installed rclpy's handler: it was still importing, with nothing to lose."""
+        itself (-15) had not yet installed its handler (nodes/common.run): it was still importing, with
+        nothing to lose."""
         running = [n for n in self.nodes if n.proc.poll() is None]
         for n in running:
             n.terminate()

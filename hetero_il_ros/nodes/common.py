@@ -106,15 +106,14 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node, executor = None, SingleThreadedExecutor()
     try:
         node = make_node()
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=POLL_S)
-        executor.shutdown()
     finally:
+        executor.shutdown()
         steps = []
         if node is not None:
             close = getattr(node, "close", None)
