@@ -26,6 +26,12 @@ def _add_stage1_args(p: argparse.ArgumentParser) -> None:
         default=d.pool,
         help="label each sample alone (the paper) or pool f over its episode (default %(default)s)",
     )
+    g.add_argument(
+        "--pool-steps",
+        type=int,
+        default=d.pool_steps,
+        help="with --pool episode: how many final E-steps pool (default %(default)s)",
+    )
     g.add_argument("--restarts", type=int, default=d.restarts, help="random EM restarts (default %(default)s)")
     g.add_argument("--epochs", type=int, default=d.epochs, help="M-step epochs per restart (default %(default)s)")
     g.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate of f (default %(default)s)")
@@ -41,6 +47,7 @@ def _stage1_config(args: argparse.Namespace):
     return Stage1Config(
         e_step=args.e_step,
         pool=args.pool,
+        pool_steps=args.pool_steps,
         restarts=args.restarts,
         epochs=args.epochs,
         lr=args.lr,

@@ -24,3 +24,13 @@ def test_bad_arguments_exit_2_with_a_message(capsys):
     assert done.value.code == 2 and "invalid choice" in capsys.readouterr().err
     assert main(["score", "--fleet", "/nonexistent/fleet"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_stage1_flags_reach_the_fit_configuration():
+    from hetero_il_ros.cli import _stage1_config, build_parser
+
+    flags = ["--pool", "episode", "--pool-steps", "3", "--restarts", "2"]
+    config = _stage1_config(build_parser().parse_args(["score", "--fleet", "f", *flags]))
+    assert (config.pool, config.pool_steps, config.restarts) == ("episode", 3, 2)
+    with pytest.raises(ValueError, match="pool_steps"):
+        _stage1_config(build_parser().parse_args(["score", "--fleet", "f", "--pool-steps", "0"]))

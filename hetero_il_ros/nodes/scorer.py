@@ -63,6 +63,7 @@ class ScorerNode(Node):
         self.config = Stage1Config(
             e_step=declare(self, "e_step", d.e_step, "E-step: hard (paper) | soft | posterior | hybrid"),
             pool=declare(self, "pool", d.pool, "sample (paper) | episode: pool f's log-odds over each episode"),
+            pool_steps=declare(self, "pool_steps", d.pool_steps, "pool = episode: how many final E-steps pool"),
             restarts=declare(self, "restarts", d.restarts, "random EM restarts R"),
             epochs=declare(self, "epochs", d.epochs, "M-step epochs per restart"),
             lr=declare(self, "lr", d.lr, "Adam learning rate of f"),
