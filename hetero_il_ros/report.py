@@ -32,6 +32,8 @@ ALIGNMENT_VERDICTS = {
     "verified": "the expert agreed with the predicted labels: f and α̂ are used as trained",
     "flipped": "a majority of the expert's answers said the labels were upside down: f and α̂ were flipped",
     "no_answer": "nobody answered the queries: the orientation of f is unverified",
+    "inconsistent": "the expert found one label mostly right and the other mostly wrong: f is neither right nor "
+    "upside down, so it was kept as trained; treat α̂ with suspicion and add demonstrators or episodes",
     "not_requested": "no expert was asked: the orientation of f is unverified (f and 1 − f fit the data equally)",
 }
 

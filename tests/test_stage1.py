@@ -75,6 +75,23 @@ def test_inverted_solution_is_flipped_by_the_oracle(fast_config):
     assert decide(again, oracle(again)).status == "verified"
 
 
+def test_answers_that_contradict_both_orientations_leave_f_as_it_is():
+    from hetero_il_ros.core.alignment import AlignmentQuery
+
+    def ask(*predicted: bool) -> list[AlignmentQuery]:
+        return [AlignmentQuery("d", i, np.zeros(1), np.zeros(1), 0.9 if p else 0.1, p) for i, p in enumerate(predicted)]
+
+    five = ask(True, True, True, False, False)
+    # a collapsed fit: its "optimal" samples are wrong, its "suboptimal" ones right
+    assert decide(five, [False, False, False, True, True]).status == "inconsistent"
+    assert not decide(five, [False, False, False, True, True]).flipped
+    assert decide(five, [False, False, False, False, False]).status == "flipped"  # inverted: both sides wrong
+    assert decide(five, [False, False, True, False, True]).status == "flipped"  # one noisy answer per side
+    assert decide(five, [True, True, True, True, True]).status == "verified"
+    assert decide(five, [True, True, False, False, True]).status == "verified"  # a tie on one side
+    assert decide(ask(True, True, True), [False, False, False]).status == "flipped"  # one side asked: majority
+
+
 def test_homogeneous_fleet_is_refused_with_the_variances(fast_config):
     # the paper's dispersion test alone accepts these restarts (spread left over from the random
     # init); the held-out test refuses them

@@ -33,7 +33,7 @@ QueryCallback = Callable[[Sequence[AlignmentQuery]], Sequence[bool] | None]
 
 @dataclass(frozen=True)
 class AlignmentOutcome:
-    status: str  # verified | flipped | no_answer | not_requested
+    status: str  # verified | flipped | inconsistent | no_answer | not_requested | timeout
     queries: tuple[AlignmentQuery, ...] = ()
     label_correct: tuple[bool, ...] = ()
 
@@ -79,7 +79,14 @@ def select_queries(
 
 
 def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) -> AlignmentOutcome:
-    """Flip on a strict majority of 'wrong' answers; a tie or silence leaves f as it is."""
+    """Flip on a strict majority of 'wrong' answers, unless the two labels' answers contradict it.
+
+    An inverted f gets most answers wrong both on the samples it calls optimal and on those it
+    calls suboptimal. When one side is mostly wrong and the other mostly right, f is neither right
+    nor inverted: on HalfCheetah's low test a fit collapsed to "all suboptimal but one π_sub
+    episode" drew 3 wrong answers on that episode and 2 right ones elsewhere, and flipping it
+    turned α̂ ≈ 0 into α̂ ≈ 1 (error 0.85; BENCHMARKS.md, session 4). Such answers give
+    "inconsistent" and leave f as it is. A tie or silence leaves f as it is too."""
     if answers is None:
         return AlignmentOutcome("no_answer", tuple(queries))
     answers = tuple(bool(a) for a in answers)
@@ -87,6 +94,12 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
     wrong = sum(not a for a in answers)
     status = "flipped" if wrong > len(answers) - wrong else "verified"
+    pairs = list(zip(queries, answers, strict=True))
+    sides = [[a for q, a in pairs if q.predicted_optimal == side] for side in (True, False)]
+    mostly_right = [sum(side) > len(side) - sum(side) for side in sides]
+    mostly_wrong = [sum(side) < len(side) - sum(side) for side in sides]
+    if all(sides) and any(mostly_right) and any(mostly_wrong):
+        status = "inconsistent"
     return AlignmentOutcome(status, tuple(queries), answers)
 
 
