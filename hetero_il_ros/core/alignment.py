@@ -83,10 +83,10 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
 
     An inverted f gets most answers wrong both on the samples it calls optimal and on those it
     calls suboptimal. When one side is mostly wrong and the other mostly right, f is neither right
-    nor inverted: on HalfCheetah's low test a fit collapsed to "all suboptimal but one π_sub
-    episode" drew 3 wrong answers on that episode and 2 right ones elsewhere, and flipping it
-    turned α̂ ≈ 0 into α̂ ≈ 1 (error 0.85; BENCHMARKS.md, session 4). Such answers give
-    "inconsistent" and leave f as it is. A tie or silence leaves f as it is too."""
+    nor inverted, and neither orientation can be trusted: on HalfCheetah's low test such answers
+    came from fits off by one whole episode, where flipping helped some and hurt others equally
+    (BENCHMARKS.md, session 4). They give "inconsistent", which the user sees, and f is left as
+    it is. A tie or silence leaves f as it is too."""
     if answers is None:
         return AlignmentOutcome("no_answer", tuple(queries))
     answers = tuple(bool(a) for a in answers)
