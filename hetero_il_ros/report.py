@@ -19,7 +19,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hetero_il_ros.core.alignment import AlignmentQuery
+from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentQuery
 from hetero_il_ros.core.atomic import atomic_write_text
 
 if TYPE_CHECKING:
@@ -32,8 +32,7 @@ ALIGNMENT_VERDICTS = {
     "verified": "the expert agreed with the predicted labels: f and α̂ are used as trained",
     "flipped": "a majority of the expert's answers said the labels were upside down: f and α̂ were flipped",
     "no_answer": "nobody answered the queries: the orientation of f is unverified",
-    "inconsistent": "the expert found one label mostly right and the other mostly wrong: f is neither right nor "
-    "upside down, so it was kept as trained; treat α̂ with suspicion and add demonstrators or episodes",
+    "inconsistent": INCONSISTENT_ADVICE,
     "not_requested": "no expert was asked: the orientation of f is unverified (f and 1 − f fit the data equally)",
 }
 

@@ -31,6 +31,13 @@ class AlignmentQuery:
 QueryCallback = Callable[[Sequence[AlignmentQuery]], Sequence[bool] | None]
 
 
+# What a user is told when the expert's answers fit neither orientation of f
+INCONSISTENT_ADVICE = (
+    "the expert found one label mostly right and the other mostly wrong: f is neither right nor upside "
+    "down, so it was kept as trained; do not trust α̂ yet — ask more queries, or add demonstrators or episodes"
+)
+
+
 @dataclass(frozen=True)
 class AlignmentOutcome:
     status: str  # verified | flipped | inconsistent | no_answer | not_requested | timeout
