@@ -217,7 +217,7 @@ def main() -> None:
                         print(f"{test}/{kind} m={m} seed={seed} {name}: REFUSED", file=sys.stderr, flush=True)
                         continue
                     err = np.abs(res.alpha - true_alpha)
-                    aligned = res.alignment.status in ("verified", "flipped", "inconsistent")
+                    aligned = res.alignment.answered
                     row.update(
                         alpha_hat=res.alpha.tolist(),
                         mean_abs_error=float(err.mean()),

@@ -29,9 +29,8 @@ from recorded_fleet import load_policies
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
-from hetero_il_ros.core.em import RestartResult, Stage1Config, _holdout_mask, _new_model, _priors, _run_restart
+from hetero_il_ros.core.em import RestartResult, Stage1Config, _holdout_mask, _priors, _run_restart, restart_scores
 from hetero_il_ros.core.fleet_sim import table6_alphas
-from hetero_il_ros.core.pooling import pool_fleet
 
 
 def main() -> None:
@@ -100,12 +99,8 @@ def _quiet(*_) -> None:
 
 
 def _labels(res: RestartResult, dataset, x: np.ndarray, config) -> np.ndarray:
-    """The restart's final labels as Stage 1 would give them (pooled as configured), flip-aligned."""
-    model = _new_model(dataset, x, config)
-    model.load_state_dict(res.state_dict)
-    model.eval()
-    scores = np.concatenate(pool_fleet(dataset.split(model.score(x)), dataset, config.pool))
-    return scores > 0.5
+    """The restart's final labels as Stage 1 would give them (pooled as configured), before alignment."""
+    return np.concatenate(restart_scores(res, dataset, x, config)[2]) > 0.5
 
 
 if __name__ == "__main__":

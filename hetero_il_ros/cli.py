@@ -77,7 +77,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     import torch
 
     from hetero_il_ros.bag_io.reader import BagReadError
-    from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, GroundTruthOracle
+    from hetero_il_ros.core.alignment import GroundTruthOracle
     from hetero_il_ros.core.em import fit_stage1
     from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
     from hetero_il_ros.run_output import save_run
@@ -113,8 +113,8 @@ def cmd_score(args: argparse.Namespace) -> int:
     advice = result.pooling_advice()
     if advice:
         print(f"warning: {advice}", file=sys.stderr)
-    if result.alignment.status == "inconsistent":
-        print(f"warning: {INCONSISTENT_ADVICE}", file=sys.stderr)
+    if result.alignment.advice:
+        print(f"warning: {result.alignment.advice}", file=sys.stderr)
     true_alpha = truth.realised_alphas(dataset) if truth is not None else None
     print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha))
     accepted = sum(r.accepted for r in result.restarts)

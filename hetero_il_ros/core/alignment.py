@@ -48,6 +48,16 @@ class AlignmentOutcome:
     def flipped(self) -> bool:
         return self.status == "flipped"
 
+    @property
+    def answered(self) -> bool:
+        """An expert gave a verdict (whatever it was)."""
+        return self.status in ("verified", "flipped", "inconsistent")
+
+    @property
+    def advice(self) -> str | None:
+        """What the user must be told about this verdict, if anything."""
+        return INCONSISTENT_ADVICE if self.status == "inconsistent" else None
+
 
 def select_queries(
     dataset: FleetDataset, scores: Sequence[np.ndarray], n: int, rng: np.random.Generator
@@ -99,15 +109,18 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
-    wrong = sum(not a for a in answers)
-    status = "flipped" if wrong > len(answers) - wrong else "verified"
     pairs = list(zip(queries, answers, strict=True))
-    sides = [[a for q, a in pairs if q.predicted_optimal == side] for side in (True, False)]
-    mostly_right = [sum(side) > len(side) - sum(side) for side in sides]
-    mostly_wrong = [sum(side) < len(side) - sum(side) for side in sides]
-    if all(sides) and any(mostly_right) and any(mostly_wrong):
+    leans = {_lean([a for q, a in pairs if q.predicted_optimal == side]) for side in (True, False)}
+    if {1, -1} <= leans:  # one label mostly right, the other mostly wrong
         status = "inconsistent"
+    else:
+        status = "flipped" if _lean(answers) < 0 else "verified"
     return AlignmentOutcome(status, tuple(queries), answers)
+
+
+def _lean(answers: Sequence[bool]) -> int:
+    """+1 if most answers say "right", -1 if most say "wrong", 0 on a tie (or none)."""
+    return int(np.sign(2 * sum(answers) - len(answers)))
 
 
 class GroundTruthOracle:

@@ -334,12 +334,8 @@ def fit_stage1(
         )
     # the best fit among the accepted: on held-out data when there is some, else on the training data
     best = max(accepted, key=lambda res: -res.loss_curve[-1] if np.isnan(res.heldout_gain) else res.heldout_gain)
-    model = _new_model(dataset, x, config)
-    model.load_state_dict(best.state_dict)
-    model.eval()
+    model, raw, scores = restart_scores(best, dataset, x, config)
     alpha = best.alpha.copy()
-    raw = dataset.split(model.score(x))
-    scores = pool_fleet(raw, dataset, config.pool)
     pooled = config.pool != "sample" and dataset.has_episodes
 
     result = Stage1Result(
@@ -363,6 +359,17 @@ def fit_stage1(
         result.timing["alignment_s"] = time.monotonic() - t_align
     result.timing["total_s"] = time.monotonic() - started
     return result
+
+
+def restart_scores(
+    result: RestartResult, dataset: FleetDataset, x: np.ndarray, config: Stage1Config
+) -> tuple[ScoringModel, list[np.ndarray], list[np.ndarray]]:
+    """A restart's f, its per-sample scores per demonstrator, and those scores as labelled (pooled as configured)."""
+    model = _new_model(dataset, x, config)
+    model.load_state_dict(result.state_dict)
+    model.eval()
+    raw = dataset.split(model.score(x))
+    return model, raw, pool_fleet(raw, dataset, config.pool)
 
 
 def _run_restart(

@@ -28,7 +28,7 @@ from hetero_il_msgs.msg import (
 from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict
 from rclpy.node import Node
 
-from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentOutcome, AlignmentQuery, decide
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, decide
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
@@ -263,8 +263,8 @@ class ScorerNode(Node):
         self.phase = "done"
         self.message = f"expert verdict: {outcome.status} ({sum(answers)}/{len(answers)} labels right)"
         self.get_logger().info(self.message)
-        if outcome.status == "inconsistent":
-            self.get_logger().warning(INCONSISTENT_ADVICE)
+        if outcome.advice:
+            self.get_logger().warning(outcome.advice)
         response.accepted, response.flipped, response.message = True, outcome.flipped, self.message
         return response
 

@@ -186,8 +186,8 @@ class Stage2Trainer:
             self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.kwargs())
         else:
             self.sac = SAC.load(sac_zip, env=env, device="cpu")
+        self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
         if config.bc_weight:
-            self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None
             cloning = CloningActorOptimizer(
                 self.sac, self._cloning_targets, config.bc_weight, config.bc_batch, self.rng
             )
