@@ -14,7 +14,7 @@ from hetero_il_ros.core.em import Stage1Config, train_scoring_model
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator
 from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
-from hetero_il_ros.core.stage2.actor import scaled_actions
+from hetero_il_ros.core.stage2.actor import StandardisedStates, cosine_lr, scaled_actions
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
@@ -117,10 +117,12 @@ def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
     np.testing.assert_array_equal(before, np.flatnonzero(pooled > 0.5))  # Stage 1's f, pooled over episodes
 
 
-def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path):
-    straight = trainer(fleet, tiny(), checkpoint_dir=tmp_path / "a")
+@pytest.mark.parametrize("name", ["scoring", "bc_d_opt"])
+def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, name):
+    config = tiny(name, bc_lr_horizon=75)  # BC: iteration 2 runs on the decaying half of the schedule
+    straight = trainer(fleet, config, checkpoint_dir=tmp_path / "a")
     straight.run(2)
-    first = trainer(fleet, tiny(), checkpoint_dir=tmp_path / "b")
+    first = trainer(fleet, config, checkpoint_dir=tmp_path / "b")
     first.run(1)
     assert comparable(first.log[0]) == comparable(straight.log[0])  # same seed, same numbers: deterministic
     resumed = Stage2Trainer.resume(tmp_path / "b", fleet[0])
@@ -139,6 +141,37 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path):
         "iter_0002.json",
         "iter_0002.safetensors",
     ]
+
+
+def test_bc_learning_rate_follows_the_cosine_over_the_whole_run(fleet):
+    t = trainer(fleet, tiny("bc_d_opt", bc_lr_horizon=100))  # two iterations of 50 updates
+    rates = []
+    for _ in range(2):
+        t.step()
+        rates.append(t.sac.actor.optimizer.param_groups[0]["lr"])
+    base = TINY["sac"].learning_rate
+    assert rates == [pytest.approx(cosine_lr(base, 49, 100)), pytest.approx(cosine_lr(base, 99, 100))]
+    assert rates[0] == pytest.approx(base / 2, rel=0.05) and rates[1] < 1e-3 * base
+    s = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=100))
+    s.step()  # RL methods keep SAC's own constant rate
+    assert s.sac.actor.optimizer.param_groups[0]["lr"] == base
+
+
+@pytest.mark.parametrize("standardise", [True, False])
+def test_the_snapshot_plays_what_the_actor_plays(fleet, standardise):
+    t = trainer(fleet, tiny("bc_d_opt", standardise_states=standardise))
+    t.step()
+    extractor = t.sac.actor.features_extractor
+    assert isinstance(extractor, StandardisedStates) == standardise
+    states = t._split(t.x)[0]
+    if standardise:  # D's statistics, fixed
+        np.testing.assert_allclose(extractor.mean.numpy(), states.mean(axis=0), rtol=1e-5, atol=1e-5)
+        assert t.sac.critic.features_extractor.std.shape == (states.shape[1],)
+    obs = states[::37]
+    with torch.no_grad():
+        played = t.sac.actor(torch.as_tensor(obs, dtype=torch.float32), deterministic=True).numpy()
+    snapshot = np.array([t.policy().act(o) for o in obs])
+    np.testing.assert_allclose(snapshot, t.sac.policy.unscale_action(played), atol=1e-5)
 
 
 def test_resume_refuses_a_different_fleet(fleet, tmp_path):
@@ -199,7 +232,7 @@ def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet):
     errors = {}
     for weight in (0.0, 0.4):
         t = trainer(fleet, tiny("scoring_bc", bc_init_steps=300, bc_weight=weight))
-        records = t.run(2)
+        records = t.run(3)
         errors[weight] = clone_error(t)
         if weight:  # the cloning term's MSE is logged per iteration
             assert all(np.isfinite(r.bc_loss) for r in records)

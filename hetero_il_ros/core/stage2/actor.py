@@ -4,15 +4,23 @@ BC trains the same actor network SAC would (one policy architecture for every me
 deterministic action tanh(mean), which is what evaluation plays, is regressed (MSE) onto the
 demonstrated action scaled to SAC's [-1, 1]. MSE rather than maximum likelihood: likelihood of a
 tanh-squashed Gaussian needs atanh of actions at the bounds and drives log σ to its clamp.
+
+The actor and the critics see states standardised by fixed statistics of the demonstrations
+(`StandardisedStates`). Hopper's velocities are ~10x its joint angles; unscaled, a clone of 3000
+π* samples overfits and its return falls as its loss falls (BENCHMARKS.md, session 5). The
+snapshot `policy_from_sb3` folds the standardisation into the first layer, so a trained actor is
+still the plain MLP that core.demonstrators plays.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 
 def scaled_actions(model, actions: np.ndarray) -> np.ndarray:
@@ -20,17 +28,55 @@ def scaled_actions(model, actions: np.ndarray) -> np.ndarray:
     return np.clip(model.policy.scale_action(np.asarray(actions, np.float32)), -1.0, 1.0).astype(np.float32)
 
 
+class StandardisedStates(BaseFeaturesExtractor):
+    """(s - mean) / std with fixed statistics: an SB3 features extractor, saved in the policy's state_dict."""
+
+    def __init__(self, observation_space, mean: list[float], std: list[float]):
+        super().__init__(observation_space, len(mean))
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32))
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return (observations - self.mean) / self.std
+
+
+def standardisation_kwargs(states: np.ndarray) -> dict:
+    """SB3 policy_kwargs that standardise states by these samples' mean and std (floored: constant dims)."""
+    std = np.maximum(states.std(axis=0), 1e-3)
+    return {
+        "features_extractor_class": StandardisedStates,
+        "features_extractor_kwargs": {"mean": states.mean(axis=0).tolist(), "std": std.tolist()},
+    }
+
+
+def cosine_lr(base: float, update: int, horizon: int) -> float:
+    """Cosine decay from `base` at update 0 to 0 at `horizon` (and 0 after)."""
+    return 0.5 * base * (1.0 + math.cos(math.pi * min(update, horizon) / horizon))
+
+
 def behaviour_cloning(
-    model, states: np.ndarray, actions: np.ndarray, steps: int, batch: int, rng: np.random.Generator
+    model,
+    states: np.ndarray,
+    actions: np.ndarray,
+    steps: int,
+    batch: int,
+    rng: np.random.Generator,
+    lr: Callable[[int], float] | None = None,
 ) -> float:
-    """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss."""
+    """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss.
+
+    `lr(i)`, if given, sets the learning rate of the i-th update of this call; else the optimiser's is kept.
+    """
     actor = model.actor
     optimizer = getattr(actor.optimizer, "inner", actor.optimizer)  # plain Adam, also under CloningActorOptimizer
     obs = torch.as_tensor(states, dtype=torch.float32)
     target = torch.as_tensor(scaled_actions(model, actions))
     total = 0.0
     actor.set_training_mode(True)
-    for _ in range(steps):
+    for i in range(steps):
+        if lr is not None:
+            for group in optimizer.param_groups:
+                group["lr"] = lr(i)
         idx = torch.from_numpy(rng.integers(0, len(obs), size=batch))
         loss = F.mse_loss(actor(obs[idx], deterministic=True), target[idx])
         optimizer.zero_grad(set_to_none=True)

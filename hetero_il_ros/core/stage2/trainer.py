@@ -36,7 +36,14 @@ from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, polic
 from hetero_il_ros.core.em import Stage1Result
 from hetero_il_ros.core.pooling import pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
-from hetero_il_ros.core.stage2.actor import CloningActorOptimizer, actor_log_prob, behaviour_cloning, scaled_actions
+from hetero_il_ros.core.stage2.actor import (
+    CloningActorOptimizer,
+    actor_log_prob,
+    behaviour_cloning,
+    cosine_lr,
+    scaled_actions,
+    standardisation_kwargs,
+)
 from hetero_il_ros.core.stage2.checkpoint import (
     capture_rng,
     checkpoint_name,
@@ -183,7 +190,10 @@ class Stage2Trainer:
         if config.learns_from_reward:
             env = LogScoreReward(env, self._reward)
         if sac_zip is None:
-            self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.kwargs())
+            kwargs = config.sac.kwargs()
+            if config.standardise_states:
+                kwargs["policy_kwargs"].update(standardisation_kwargs(self._split(self.x)[0]))
+            self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
         else:
             self.sac = SAC.load(sac_zip, env=env, device="cpu")
         self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
@@ -320,9 +330,20 @@ class Stage2Trainer:
         self.sac.learn(steps, reset_num_timesteps=False, progress_bar=False)
 
     def _clone(self, steps: int) -> float:
-        """`steps` updates of behaviour cloning of the actor on the positive set; the mean loss."""
+        """`steps` updates of behaviour cloning of the actor on the positive set; the mean loss.
+
+        BC methods decay the rate over their whole run (update u of iteration t is (t-1)·bc_steps + u,
+        so a resumed run continues the schedule); SAC's own schedule resets it for RL methods.
+        """
+        cfg = self.config
         states, actions = self._split(self.x[self.positives])
-        return behaviour_cloning(self.sac, states, actions, steps, self.config.bc_batch, self.rng)
+        first = (self.iteration - 1) * cfg.bc_steps
+
+        def lr(i: int) -> float:
+            return cosine_lr(cfg.sac.learning_rate, first + i, cfg.bc_lr_horizon)
+
+        scheduled = not cfg.learns_from_reward and cfg.bc_lr_horizon is not None
+        return behaviour_cloning(self.sac, states, actions, steps, cfg.bc_batch, self.rng, lr if scheduled else None)
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return x[:, : self.dataset.state_dim], x[:, self.dataset.state_dim :]
