@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from overrides import parse_overrides
 from recorded_fleet import load_policies
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
@@ -43,7 +44,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    changes = {k: _parse(v) for k, v in (item.split("=", 1) for item in args.set)}
+    changes = parse_overrides(args.set, Stage1Config)
     optimal, sub = load_policies(args.policies)
     env_id = optimal.metadata["env_id"]
     print(f"{env_id}, {args.test} test, 6 x 5000, Stage1Config changes: {changes or 'none'}")
@@ -82,16 +83,6 @@ def record(env_id: str, optimal, sub, test: str, seed: int):
         fleet = record_fleet(env_id, optimal, [sub], table6_alphas(6, test), 5000, Path(tmp) / "fleet", seed=seed)
         dataset, recordings, _ = load_fleet(fleet)
         return dataset, load_ground_truth(fleet, recordings)
-
-
-def _parse(value: str):
-    """A --set value: an int, a float, a tuple of ints (hidden=64,64) or a string."""
-    for kind in (int, float):
-        try:
-            return kind(value)
-        except ValueError:
-            pass
-    return tuple(int(v) for v in value.split(",")) if "," in value else value
 
 
 def _quiet(*_) -> None:

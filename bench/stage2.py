@@ -31,13 +31,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from overrides import parse_overrides
 from recorded_fleet import load_policies, record_and_fit
 from run_meta import run_meta
 
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import evaluate, policy_from_sb3
 from hetero_il_ros.core.scoring_model import ScoringModel
-from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Trainer
+from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
 from hetero_il_ros.core.stage2.reward import log_score, relabel_replay_buffer
 from hetero_il_ros.core.stage2.trainer import EVAL_SEED
 
@@ -70,6 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-shift-reward", action="store_true", help="the paper's log f as is, never positive (see stage2/reward.py)"
     )
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="Stage2Config changes for every method, e.g. standardise_states=false bc_lr_horizon=none",
+    )
     parser.add_argument("--checkpoints", type=Path, help="checkpoint every iteration here; resume what is there")
     parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
     parser.add_argument("--relabel-cost", action="store_true", help="measure relabelling costs and exit")
@@ -87,7 +95,11 @@ def run(args: argparse.Namespace) -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     buffer = min(SACConfig().buffer_size, SACConfig().learning_starts + args.iterations * args.env_steps)
+    changes = parse_overrides(args.set, Stage2Config)
+    if taken := sorted(set(changes) & {"seed", "shift_reward", "env_steps", "f_steps", "eval_episodes", "sac"}):
+        raise SystemExit(f"--set {', '.join(taken)}: these have their own options (--seeds, --env-steps, ...)")
     budget = {
+        **changes,
         "env_steps": args.env_steps,
         "f_steps": args.f_steps,
         "eval_episodes": args.eval_episodes,
