@@ -45,23 +45,33 @@ def ros_param(value) -> str:
 
 
 class NodeProcess:
-    """One node of the suite in its own process, its output in a log file."""
+    """One node of the suite in its own process, its output in a log file (the pipeline's and the tests')."""
 
-    def __init__(self, name: str, params: dict, log_dir: Path) -> None:
-        self.name = name
-        self.log = log_dir / f"{name}.log"
+    def __init__(self, name: str, params: dict, log_dir: Path, node_name: str | None = None) -> None:
+        self.name = node_name or name
+        self.log = log_dir / f"{self.name}.log"
         args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
         for key, value in params.items():
             args += ["-p", f"{key}:={ros_param(value)}"]
+        if node_name:
+            args += ["-r", f"__node:={node_name}"]
         with open(self.log, "w") as fh:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
-    def tail(self, lines: int = 15) -> str:
-        return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
 
-    def terminate(self) -> None:
+    def tail(self, lines: int = 15) -> str:
+        return "\n".join(self.output().splitlines()[-lines:])
+
+    def terminate(self, sig: int = signal.SIGTERM) -> None:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+            self.proc.send_signal(sig)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        """`terminate` with `sig`, then `wait`: the exit code."""
+        self.terminate(sig)
+        return self.wait(timeout)
 
     def wait(self, timeout: float = 20.0) -> int:
         """The exit code; SIGKILL if it has not exited within `timeout` (of a SIGTERM).

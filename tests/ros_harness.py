@@ -9,17 +9,11 @@ from __future__ import annotations
 
 import os
 import random
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import rclpy
 from rclpy.node import Node
-
-from hetero_il_ros.pipeline import ros_param
 
 TIMEOUT = 60.0
 
@@ -28,37 +22,6 @@ def isolate_ros() -> None:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     # random, not pid-based: two concurrent runs (a developer's and CI's) must not share a domain
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randrange(1, 101)))
-
-
-class NodeProcess:
-    """`python -m hetero_il_ros.nodes.<name> --ros-args -p k:=v ...`, logging to a file."""
-
-    def __init__(self, name: str, params: dict, log_dir: Path, node_name: str | None = None):
-        args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
-        for k, v in params.items():
-            args += ["-p", f"{k}:={ros_param(v)}"]
-        if node_name:
-            args += ["-r", f"__node:={node_name}"]
-        self.log = log_dir / f"{node_name or name}.log"
-        self._fh = open(self.log, "w")
-        self.proc = subprocess.Popen(args, stdout=self._fh, stderr=subprocess.STDOUT, env=os.environ.copy())
-
-    def output(self) -> str:
-        self._fh.flush()
-        return self.log.read_text()
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.send_signal(signal.SIGUSR1)  # the node's stacks go to its log first
-                time.sleep(2.0)
-                self.proc.kill()
-                self.proc.wait()
-        self._fh.close()
-        return self.proc.returncode
 
 
 class Client:

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import signal
 
-from ros_harness import Client, NodeProcess, isolate_ros
+from ros_harness import Client, isolate_ros
 from test_nodes import FAST, Watch, write_fleet
+
+from hetero_il_ros.pipeline import NodeProcess
 
 isolate_ros()
 

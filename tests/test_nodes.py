@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_harness import Client, NodeProcess, isolate_ros
+from ros_harness import Client, isolate_ros
+
+from hetero_il_ros.pipeline import NodeProcess
 
 isolate_ros()
 

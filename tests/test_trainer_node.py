@@ -19,7 +19,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from ros_harness import Client, NodeProcess, isolate_ros
+from ros_harness import Client, isolate_ros
+
+from hetero_il_ros.pipeline import NodeProcess
 
 isolate_ros()
 
