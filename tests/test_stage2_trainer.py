@@ -222,7 +222,7 @@ def test_bc_init_clones_d_opt_before_sac_starts(fleet):
     t = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=300))
     untrained = clone_error(t)
     [record] = t.run(1)
-    assert record.bc_loss < 0.5 * untrained  # the clone fitted D_opt's actions, then SAC went on
+    assert record.bc_init_loss < 0.5 * untrained and record.bc_loss is None  # the clone fitted D_opt's actions, then SAC went on
     assert record.env_steps == TINY["sac"].learning_starts + TINY["env_steps"]
     with pytest.raises(ValueError, match="are for RL methods"):
         dataclasses.replace(METHODS["bc"], bc_init_steps=10)
@@ -234,6 +234,6 @@ def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet):
         t = trainer(fleet, tiny("scoring_bc", bc_init_steps=300, bc_weight=weight))
         records = t.run(3)
         errors[weight] = clone_error(t)
-        if weight:  # the cloning term's MSE is logged per iteration
-            assert all(np.isfinite(r.bc_loss) for r in records)
+        if weight:  # the cloning term's MSE is logged per iteration, the clone's apart from it
+            assert all(np.isfinite(r.bc_loss) for r in records) and np.isfinite(records[0].bc_init_loss)
     assert errors[0.4] < 0.5 * errors[0.0]

@@ -88,8 +88,9 @@ class IterationRecord:
     d_opt_changes: int | None  # Δ_t; None when D_opt was not relabelled
     stable_streak: int | None  # consecutive iterations with Δ_t < δ
     d_opt_frozen: bool | None
-    bc_loss: float | None
+    bc_loss: float | None  # BC: mean MSE of this iteration's updates; bc_weight: of the cloning term in SAC
     timing: dict[str, float] = field(default_factory=dict)  # seconds per phase, SAC env steps/s
+    bc_init_loss: float | None = None  # bc_init_steps: mean MSE of the clone SAC starts from (iteration 1)
 
 
 Progress = Callable[[IterationRecord], None]
@@ -264,7 +265,7 @@ class Stage2Trainer:
         if self.sac.num_timesteps == 0:
             if cfg.bc_init_steps:
                 t0 = time.monotonic()
-                measured["bc_loss"] = self._clone(cfg.bc_init_steps)
+                measured["bc_init_loss"] = self._clone(cfg.bc_init_steps)
                 timing["bc_s"] = time.monotonic() - t0
             self._learn(cfg.sac.learning_starts, warm_up=True)  # SB3 takes no gradient step before learning_starts
         t0 = time.monotonic()
