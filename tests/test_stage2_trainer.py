@@ -222,7 +222,7 @@ def test_bc_init_clones_d_opt_before_sac_starts(fleet):
     t = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=300))
     untrained = clone_error(t)
     [record] = t.run(1)
-    assert record.bc_init_loss < 0.5 * untrained and record.bc_loss is None  # the clone fitted D_opt's actions, then SAC went on
+    assert record.bc_init_loss < 0.5 * untrained and record.bc_loss is None  # the clone fitted D_opt, then SAC
     assert record.env_steps == TINY["sac"].learning_starts + TINY["env_steps"]
     with pytest.raises(ValueError, match="are for RL methods"):
         dataclasses.replace(METHODS["bc"], bc_init_steps=10)
