@@ -14,7 +14,7 @@ from hetero_il_ros.core.em import Stage1Config, train_scoring_model
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator
 from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
-from hetero_il_ros.core.stage2.actor import StandardisedStates, cosine_lr, scaled_actions
+from hetero_il_ros.core.stage2.actor import StandardisedStates, scaled_actions
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
@@ -119,7 +119,7 @@ def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
 
 @pytest.mark.parametrize("name", ["scoring", "bc_d_opt"])
 def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, name):
-    config = tiny(name, bc_lr_horizon=75)  # BC: iteration 2 runs on the decaying half of the schedule
+    config = tiny(name)
     straight = trainer(fleet, config, checkpoint_dir=tmp_path / "a")
     straight.run(2)
     first = trainer(fleet, config, checkpoint_dir=tmp_path / "b")
@@ -141,20 +141,6 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, n
         "iter_0002.json",
         "iter_0002.safetensors",
     ]
-
-
-def test_bc_learning_rate_follows_the_cosine_over_the_whole_run(fleet):
-    t = trainer(fleet, tiny("bc_d_opt", bc_lr_horizon=100))  # two iterations of 50 updates
-    rates = []
-    for _ in range(2):
-        t.step()
-        rates.append(t.sac.actor.optimizer.param_groups[0]["lr"])
-    base = TINY["sac"].learning_rate
-    assert rates == [pytest.approx(cosine_lr(base, 49, 100)), pytest.approx(cosine_lr(base, 99, 100))]
-    assert rates[0] == pytest.approx(base / 2, rel=0.05) and rates[1] < 1e-3 * base
-    s = trainer(fleet, tiny("scoring_bc_init", bc_init_steps=100))
-    s.step()  # RL methods keep SAC's own constant rate
-    assert s.sac.actor.optimizer.param_groups[0]["lr"] == base
 
 
 @pytest.mark.parametrize("standardise", [True, False])

@@ -14,7 +14,6 @@ still the plain MLP that core.demonstrators plays.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -49,11 +48,6 @@ def standardisation_kwargs(states: np.ndarray) -> dict:
     }
 
 
-def cosine_lr(base: float, update: int, horizon: int) -> float:
-    """Cosine decay from `base` at update 0 to 0 at `horizon` (and 0 after)."""
-    return 0.5 * base * (1.0 + math.cos(math.pi * min(update, horizon) / horizon))
-
-
 def behaviour_cloning(
     model,
     states: np.ndarray,
@@ -61,22 +55,15 @@ def behaviour_cloning(
     steps: int,
     batch: int,
     rng: np.random.Generator,
-    lr: Callable[[int], float] | None = None,
 ) -> float:
-    """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss.
-
-    `lr(i)`, if given, sets the learning rate of the i-th update of this call; else the optimiser's is kept.
-    """
+    """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss."""
     actor = model.actor
     optimizer = getattr(actor.optimizer, "inner", actor.optimizer)  # plain Adam, also under CloningActorOptimizer
     obs = torch.as_tensor(states, dtype=torch.float32)
     target = torch.as_tensor(scaled_actions(model, actions))
     total = 0.0
     actor.set_training_mode(True)
-    for i in range(steps):
-        if lr is not None:
-            for group in optimizer.param_groups:
-                group["lr"] = lr(i)
+    for _ in range(steps):
         idx = torch.from_numpy(rng.integers(0, len(obs), size=batch))
         loss = F.mse_loss(actor(obs[idx], deterministic=True), target[idx])
         optimizer.zero_grad(set_to_none=True)

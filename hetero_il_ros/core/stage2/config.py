@@ -64,9 +64,6 @@ class Stage2Config:
     relabel, early_stop   Algorithm 2 lines 7-8; they act only on demos = d_opt with a reward.
     standardise_states  the actor and critics see states standardised by D's mean and std (fixed
                   at the start, no labels read), for every method alike (actor.py says why).
-    bc_lr_horizon  BC's learning rate decays from SAC's along a cosine to 0 at this many updates
-                  (30 iterations of bc_steps); None keeps it constant. A clone trained at a constant
-                  rate swings by ±1000 in return between iterations (BENCHMARKS.md, session 5).
     bc_init_steps  SAC's actor starts from behaviour cloning on the positive set, so the policy
                   begins near the demonstrators' best behaviour instead of at random.
     bc_weight     and keeps cloning them inside SAC's actor loss, TD3+BC's way: + w · mean|Q| · MSE
@@ -98,7 +95,6 @@ class Stage2Config:
     wgail_weight_iterations: int = 5  # WGAIL's early stop: weights re-estimated only this many times
     bc_steps: int = 1000  # behaviour cloning: actor updates per iteration
     bc_batch: int = 256
-    bc_lr_horizon: int | None = 30_000
     bc_init_steps: int = 0  # RL methods: actor updates of behaviour cloning on the positive set before SAC starts
     bc_weight: float = 0.0  # RL methods: + bc_weight · mean|Q| · MSE on the positives in SAC's actor loss (actor.py)
     standardise_states: bool = True
@@ -126,7 +122,6 @@ class Stage2Config:
         check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
-        check(self.bc_lr_horizon is None or self.bc_lr_horizon >= 1, "bc_lr_horizon must be >= 1 or None")
         budgets = (self.env_steps, self.f_steps, self.f_batch, self.bc_steps, self.bc_batch, self.eval_episodes)
         check(min(budgets) >= 1, "budgets and batch sizes must be >= 1")
         check(self.delta >= 0 and self.patience >= 1, "delta must be >= 0 and patience >= 1")

@@ -40,7 +40,6 @@ from hetero_il_ros.core.stage2.actor import (
     CloningActorOptimizer,
     actor_log_prob,
     behaviour_cloning,
-    cosine_lr,
     scaled_actions,
     standardisation_kwargs,
 )
@@ -331,20 +330,9 @@ class Stage2Trainer:
         self.sac.learn(steps, reset_num_timesteps=False, progress_bar=False)
 
     def _clone(self, steps: int) -> float:
-        """`steps` updates of behaviour cloning of the actor on the positive set; the mean loss.
-
-        BC methods decay the rate over their whole run (update u of iteration t is (t-1)·bc_steps + u,
-        so a resumed run continues the schedule); SAC's own schedule resets it for RL methods.
-        """
-        cfg = self.config
+        """`steps` updates of behaviour cloning of the actor on the positive set; the mean loss."""
         states, actions = self._split(self.x[self.positives])
-        first = (self.iteration - 1) * cfg.bc_steps
-
-        def lr(i: int) -> float:
-            return cosine_lr(cfg.sac.learning_rate, first + i, cfg.bc_lr_horizon)
-
-        scheduled = not cfg.learns_from_reward and cfg.bc_lr_horizon is not None
-        return behaviour_cloning(self.sac, states, actions, steps, cfg.bc_batch, self.rng, lr if scheduled else None)
+        return behaviour_cloning(self.sac, states, actions, steps, self.config.bc_batch, self.rng)
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return x[:, : self.dataset.state_dim], x[:, self.dataset.state_dim :]
