@@ -217,7 +217,9 @@ def test_bc_init_clones_d_opt_before_sac_starts(fleet):
 def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet):
     errors = {}
     for weight in (0.0, 0.4):
-        t = trainer(fleet, tiny("scoring_bc", bc_init_steps=300, bc_weight=weight))
+        # an actor step per env step, so that 3 tiny iterations move an uncloned actor far enough to compare
+        sac = dataclasses.replace(TINY["sac"], train_freq=1)
+        t = trainer(fleet, tiny("scoring_bc", bc_init_steps=300, bc_weight=weight, sac=sac))
         records = t.run(3)
         errors[weight] = clone_error(t)
         if weight:  # the cloning term's MSE is logged per iteration, the clone's apart from it

@@ -12,6 +12,10 @@ Table 13 where that does not fit (each departure says why):
     ratio and costs ~3 s (a few % of an iteration).
   SAC batch 256, lr 3e-4 (SB3 defaults; Table 13: 1024, 2e-3, which runs at ~25 steps/s here,
     a third of the defaults' speed; see /work/shared/notes/rl-on-this-machine.md).
+  train_freq 2 (SB3: 1): one gradient step per two env steps. Plain SAC on Hopper ran 1.9x the
+    env steps/s, reached a return of 1000 in 18 min where SB3's setting stayed below 500 in 25,
+    and matched its return per env step (BENCHMARKS.md, session 5; one seed). Stage 2 tables
+    before session 5 ran at train_freq 1.
   learning_starts 1000 (Table 13: 100): the random warm-up is also the first D_π the agent-
     matching penalty sees, and 100 samples is a thin first agent set.
 """
@@ -35,7 +39,7 @@ class SACConfig:
     batch_size: int = 256
     buffer_size: int = 1_000_000  # Table 13; nothing is evicted within this project's budgets
     learning_starts: int = 1000  # uniformly random warm-up steps, collected before iteration 1's f update
-    train_freq: int = 1
+    train_freq: int = 2  # one gradient step per 2 env steps (SB3: 1); BENCHMARKS.md, SAC settings screens
     gradient_steps: int = 1
     gamma: float = 0.99
     net_arch: tuple[int, int] = (256, 256)  # two layers: the snapshot format of core.demonstrators
