@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="*",
         default=[],
         metavar="FIELD=VALUE",
-        help="Stage2Config changes for every method, e.g. standardise_states=false bc_lr_horizon=none",
+        help="Stage2Config changes for every method, e.g. standardise_states=false bc_steps=500",
     )
     parser.add_argument("--checkpoints", type=Path, help="checkpoint every iteration here; resume what is there")
     parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
@@ -95,16 +95,16 @@ def run(args: argparse.Namespace) -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     buffer = min(SACConfig().buffer_size, SACConfig().learning_starts + args.iterations * args.env_steps)
-    changes = parse_overrides(args.set, Stage2Config)
-    if taken := sorted(set(changes) & {"seed", "shift_reward", "env_steps", "f_steps", "eval_episodes", "sac"}):
-        raise SystemExit(f"--set {', '.join(taken)}: these have their own options (--seeds, --env-steps, ...)")
     budget = {
-        **changes,
         "env_steps": args.env_steps,
         "f_steps": args.f_steps,
         "eval_episodes": args.eval_episodes,
         "sac": dataclasses.replace(SACConfig(), buffer_size=buffer),  # nothing is ever evicted either way
     }
+    changes = parse_overrides(args.set, Stage2Config)
+    if taken := sorted(set(changes) & {*budget, "seed", "shift_reward"}):
+        raise SystemExit(f"--set {', '.join(taken)}: these have their own options (--seeds, --env-steps, ...)")
+    budget = {**changes, **budget}
     meta = run_meta(
         env_id=env_id,
         budget={**budget, "sac": dataclasses.asdict(budget["sac"]), "iterations": args.iterations},

@@ -79,13 +79,15 @@ class DemonstratorPolicy:
 
 
 def policy_from_sb3(model, metadata: dict) -> DemonstratorPolicy:
-    """Snapshot the actor of an SB3 SAC model; a state standardisation is folded into the first layer."""
-    state = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in model.policy.actor.state_dict().items()}
+    """Snapshot the actor of an SB3 SAC model; an affine features extractor is folded into the first layer."""
+    actor = model.policy.actor
+    state = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in actor.state_dict().items()}
     weights = {k: v for k, v in state.items() if k.split(".")[0] in ("latent_pi", "mu", "log_std")}
-    if "features_extractor.mean" in state:  # W (s - m) / d + b = (W / d) s + (b - (W / d) m)
-        w = weights["latent_pi.0.weight"] / state["features_extractor.std"]
-        weights["latent_pi.0.weight"] = w
-        weights["latent_pi.0.bias"] = weights["latent_pi.0.bias"] - w @ state["features_extractor.mean"]
+    fold = getattr(actor.features_extractor, "fold_into", None)  # stage2.actor.StandardisedStates
+    if fold is not None:
+        weights["latent_pi.0.weight"], weights["latent_pi.0.bias"] = fold(
+            weights["latent_pi.0.weight"], weights["latent_pi.0.bias"]
+        )
     space = model.action_space
     return DemonstratorPolicy(
         weights=weights,

@@ -8,7 +8,7 @@ tanh-squashed Gaussian needs atanh of actions at the bounds and drives log σ to
 The actor and the critics see states standardised by fixed statistics of the demonstrations
 (`StandardisedStates`). Hopper's velocities are ~10x its joint angles; unscaled, a clone of 3000
 π* samples overfits and its return falls as its loss falls (BENCHMARKS.md, session 5). The
-snapshot `policy_from_sb3` folds the standardisation into the first layer, so a trained actor is
+snapshot `policy_from_sb3` folds the standardisation into the first layer (`fold_into`), so a trained actor is
 still the plain MLP that core.demonstrators plays.
 """
 
@@ -38,6 +38,11 @@ class StandardisedStates(BaseFeaturesExtractor):
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         return (observations - self.mean) / self.std
 
+    def fold_into(self, weight: np.ndarray, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next linear layer on raw states: W (s - m) / d + b = (W / d) s + (b - (W / d) m)."""
+        w = weight / self.std.numpy().astype(np.float64)
+        return w, bias - w @ self.mean.numpy().astype(np.float64)
+
 
 def standardisation_kwargs(states: np.ndarray) -> dict:
     """SB3 policy_kwargs that standardise states by these samples' mean and std (floored: constant dims)."""
@@ -49,12 +54,7 @@ def standardisation_kwargs(states: np.ndarray) -> dict:
 
 
 def behaviour_cloning(
-    model,
-    states: np.ndarray,
-    actions: np.ndarray,
-    steps: int,
-    batch: int,
-    rng: np.random.Generator,
+    model, states: np.ndarray, actions: np.ndarray, steps: int, batch: int, rng: np.random.Generator
 ) -> float:
     """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss."""
     actor = model.actor

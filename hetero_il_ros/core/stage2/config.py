@@ -14,7 +14,7 @@ Table 13 where that does not fit (each departure says why):
     a third of the defaults' speed; see /work/shared/notes/rl-on-this-machine.md).
   train_freq 2 (SB3: 1): one gradient step per two env steps. Plain SAC on Hopper ran 1.9x the
     env steps/s, reached a return of 1000 in 18 min where SB3's setting stayed below 500 in 25,
-    and matched its return per env step (BENCHMARKS.md, session 5; one seed). Stage 2 tables
+    with a similar return per env step (BENCHMARKS.md, session 5; one seed). Stage 2 tables
     before session 5 ran at train_freq 1.
   learning_starts 1000 (Table 13: 100): the random warm-up is also the first D_π the agent-
     matching penalty sees, and 100 samples is a thin first agent set.
