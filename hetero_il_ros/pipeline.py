@@ -123,7 +123,7 @@ class Pipeline:
         from hetero_il_msgs.msg import FleetExpertise, IngestSummary, ScorerStatus, TrainerProgress
         from rclpy.signals import SignalHandlerOptions
 
-        from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS
+        from hetero_il_ros.nodes.common import LATCHED, LATCHED_FROM_MANY, REPLAYED_STREAM, STATUS
         from hetero_il_ros.nodes.ingest import SUMMARY
         from hetero_il_ros.nodes.scorer import EXPERTISE_TOPIC, STATUS_TOPIC
         from hetero_il_ros.nodes.trainer import PROGRESS_TOPIC
@@ -140,7 +140,7 @@ class Pipeline:
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         sub = self.node.create_subscription
-        sub(IngestSummary, SUMMARY, self._on_summary, LATCHED)
+        sub(IngestSummary, SUMMARY, self._on_summary, LATCHED_FROM_MANY)
         sub(ScorerStatus, STATUS_TOPIC, self._on_status, STATUS)
         sub(FleetExpertise, EXPERTISE_TOPIC, self._on_expertise, LATCHED)
         sub(TrainerProgress, PROGRESS_TOPIC, self._on_progress, REPLAYED_STREAM)

@@ -21,7 +21,7 @@ from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerd
 from hetero_il_ros.bag_io.writer import DemoBagWriter  # noqa: E402
 from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks  # noqa: E402
-from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS  # noqa: E402
+from hetero_il_ros.nodes.common import LATCHED, LATCHED_FROM_MANY, REPLAYED_STREAM, STATUS  # noqa: E402
 
 ALPHAS = [0.15, 0.5, 0.85]
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag2-samples"
@@ -63,6 +63,7 @@ def procs(tmp_path):
     yield start
     for p in started:
         p.stop()
+        print(f"--- {p.name} (exit {p.proc.returncode}), last lines of {p.log} ---\n{p.tail(30)}")  # shown on failure
 
 
 @pytest.fixture
@@ -97,7 +98,7 @@ class Watch:
 
 def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, procs, client):
     dataset, _ = write_fleet(tmp_path / "fleet")
-    summary = Watch(client, IngestSummary, "/fleet/ingest_summary", LATCHED)
+    summary = Watch(client, IngestSummary, "/fleet/ingest_summary", LATCHED_FROM_MANY)
     # two ingest nodes with overlapping demonstrators: demo_1 arrives twice and must count once
     procs(
         "ingest",
@@ -241,7 +242,7 @@ def test_bad_bags_are_reported_and_the_rest_flow(tmp_path, procs, client):
     shutil.copytree(SAMPLES / "mcap" / "talker", fleet / "no_such_topic")  # written by rosbag2 itself
     before = {p: p.read_bytes() for p in fleet.rglob("*") if p.is_file()}
     ingest = procs("ingest", {"fleet": fleet})
-    summary = Watch(client, IngestSummary, "/fleet/ingest_summary", LATCHED)
+    summary = Watch(client, IngestSummary, "/fleet/ingest_summary", LATCHED_FROM_MANY)
     client.spin_until(lambda: summary.last is not None and summary.last.finished, what="ingest to finish")
     reports = {r.demonstrator_id: r for r in summary.last.reports}
     assert reports["demo_0"].status == "partial" and reports["demo_0"].accepted == 19_997

@@ -23,6 +23,12 @@ from hetero_il_ros.fleet_transport import Chunk
 # Results a late subscriber must still get (expertise, summaries, the model location): the last
 # one is kept by the publisher and replayed to anyone who joins later.
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The reader's side of a latched topic that several nodes publish (/fleet/ingest_summary, one ingest
+# per shard of the fleet): a depth-1 reader holds one message for all writers together, so one
+# writer's last message (its `finished`) can be overwritten by another's before it is taken.
+LATCHED_FROM_MANY = QoSProfile(
+    history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
 # Bulk data every sample of which matters (demonstration and score chunks): nothing dropped, and the
 # whole history replayed to a subscriber that starts after the publisher has finished.
 REPLAYED_STREAM = QoSProfile(
