@@ -33,7 +33,7 @@ from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
+from hetero_il_ros.core.fleet_sim import MIXTURES, suboptimal_policies, table6_alphas
 
 VARIANTS = {
     "paper": Stage1Config(e_step="hard", pool="sample"),  # Table 13 as written
@@ -47,6 +47,7 @@ VARIANTS = {
     "episode-soft": Stage1Config(e_step="soft", pool="episode"),
     "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
 }
+MIXTURE_NOTE = {"per_step": ", switching per step", "drawn": ", pairs drawn"}  # "separate" is the unmarked default
 # The paper's figures (its -v4 tasks), printed beside ours. Table 3: mean abs α error, 6 demonstrators.
 PAPER_ERROR = {
     "general": {
@@ -146,7 +147,7 @@ def main() -> None:
         "--mixture",
         nargs="+",
         default=["separate"],
-        choices=["separate", "per_step"],
+        choices=MIXTURES,
         help="whole episodes of π* or π_sub (the paper's), and/or switching policy at random steps",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -268,7 +269,7 @@ def summarise(rows: list[dict]) -> str:
     ]
 
     def key(r: dict) -> tuple:
-        kind = r.get("suboptimal", "shared") + (", switching per step" if r.get("mixture") == "per_step" else "")
+        kind = r.get("suboptimal", "shared") + MIXTURE_NOTE.get(r.get("mixture", "separate"), "")
         return r["env"], r["test"], kind, r["demonstrators"], r["variant"]
 
     for k in sorted({key(r) for r in rows}, key=str):

@@ -244,6 +244,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hetero_il_ros.core.fleet_sim import MIXTURES
+
     parser = argparse.ArgumentParser(
         prog="hetero-il", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -289,9 +291,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--mixture",
-        choices=("separate", "per_step"),
+        choices=MIXTURES,
         default="separate",
-        help="optimal/suboptimal pairs from separate rollouts (the paper's) or switched per step",
+        help="whole episodes of π* or π_sub, pairs drawn at random from their rollouts (the paper's), "
+        "or switched per step",
     )
     p.add_argument(
         "--stochastic",

@@ -17,9 +17,12 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=10_000, help="snapshot + evaluation period in steps")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--train-freq", type=int, default=1, help="env steps per SAC gradient step (SB3's default 1)")
     parser.add_argument("--out", required=True, help="folder for snapshots and log.json")
     args = parser.parse_args()
-    train_demonstrator(args.env_id, args.out, args.steps, args.eval_every, args.eval_episodes, args.seed)
+    train_demonstrator(
+        args.env_id, args.out, args.steps, args.eval_every, args.eval_episodes, args.seed, train_freq=args.train_freq
+    )
 
 
 if __name__ == "__main__":

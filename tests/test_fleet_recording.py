@@ -14,7 +14,7 @@ from hetero_il_ros.cli import main as cli
 from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
-from hetero_il_ros.core.fleet_sim import LaggedPolicy, mixture_demonstrator
+from hetero_il_ros.core.fleet_sim import DRAW_POOL, LaggedPolicy, draw, mixture_demonstrator, rollouts
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
 DEFAULT_FLEET = Path(__file__).resolve().parents[1] / "bags" / "default_fleet"
@@ -68,6 +68,27 @@ def test_recorder_round_trip(tmp_path, policies):
     assert "alpha" not in json.dumps(manifest) and (out / GROUND_TRUTH).is_file()
     with pytest.raises(BagExistsError):
         record_fleet("Hopper-v5", optimal, [sub], [0.5, 0.6], 10, out)
+
+
+def test_drawn_pairs_come_from_many_rollouts_and_keep_their_episode_and_step(policies):
+    import gymnasium as gym
+
+    optimal, sub = policies
+    env = gym.make("Hopper-v5")
+    n, alpha = 400, 0.5
+    whole = mixture_demonstrator(env, optimal, sub, alpha, n, np.random.default_rng(0), seed=9)
+    drawn = mixture_demonstrator(env, optimal, sub, alpha, n, np.random.default_rng(0), seed=9, mode="drawn")
+    assert len(drawn.states) == n and drawn.optimal.sum() == whole.optimal.sum() == round(alpha * n)
+    # π*'s 200 pairs: one episode whole, several when drawn from 10x as many steps
+    assert len(np.unique(whole.episodes[whole.optimal])) == 1
+    assert len(np.unique(drawn.episodes[drawn.optimal])) > 1
+    source = rollouts(env, optimal, DRAW_POOL * 200, np.random.default_rng(5), False, seed=9)
+    picked = draw(source, 200, np.random.default_rng(5))
+    assert sum(len(e["states"]) for e in picked) == 200
+    by_return = {e["return"]: e for e in source}
+    for e in picked:  # each drawn pair is its source episode's own row at the recorded step
+        assert np.all(np.diff(e["steps"].astype(int)) > 0)
+        np.testing.assert_array_equal(e["states"], by_return[e["return"]]["states"][e["steps"]])
 
 
 def test_recorded_mini_fleet_scored_end_to_end(tmp_path, policies):

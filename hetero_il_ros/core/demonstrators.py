@@ -122,8 +122,12 @@ def train_demonstrator(
     eval_episodes: int = 10,
     seed: int = 0,
     progress: bool = True,
+    train_freq: int = 1,
 ) -> list[dict]:
-    """Train SAC (SB3 defaults) on the true reward; snapshot and evaluate the actor every `eval_every`.
+    """Train SAC (SB3 defaults but `train_freq`) on the true reward; snapshot and evaluate the actor every `eval_every`.
+
+    `train_freq` 2 (one gradient step per 2 env steps) ran 1.9x as many env steps/s here with a
+    similar return per env step (BENCHMARKS.md, SAC settings screen, session 5).
 
     Every snapshot is kept (`step_<n>.safetensors` + `.json`) so optimal and suboptimal checkpoints
     can be chosen afterwards from measured returns; `log.json` lists them all.
@@ -160,6 +164,6 @@ def train_demonstrator(
                 )
             return True
 
-    model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0)
+    model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, train_freq=train_freq)
     model.learn(total_timesteps=total_steps, callback=Snapshot(), progress_bar=progress)
     return log

@@ -8,6 +8,11 @@ optimal component has π*'s own state distribution, shared by every demonstrator
 step would give each demonstrator its own state distribution. `mode="per_step"` offers the
 switching variant for robustness studies.
 
+`mode="drawn"` draws each policy's pairs at random from DRAW_POOL times as many steps of its
+rollouts (keeping their episode and step numbers), as the papers this benchmark follows build their
+mixtures of pairs. With whole episodes, a demonstrator of a task whose episodes never end early
+(HalfCheetah: 1000 steps) holds only five of them, and its small optimal share is part of one.
+
 Real operators are not all bad in the same way, so each demonstrator may have its own suboptimal
 policy: an early checkpoint, or π* with a persistent action bias or a reaction lag.
 
@@ -25,6 +30,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+
+MIXTURES = ("separate", "drawn", "per_step")
+DRAW_POOL = 10  # mode "drawn": pairs are drawn from this many times their number of rollout steps
 
 
 class Policy(Protocol):
@@ -86,10 +94,30 @@ def rollouts(env, policy: Policy, n: int, rng: np.random.Generator, stochastic: 
             obs, reward, terminated, truncated, _ = env.step(action)
             ret += float(reward)
             done = terminated or truncated
-        episodes.append({"states": np.array(states), "actions": np.array(actions), "return": ret, "complete": done})
+        episodes.append(
+            {
+                "states": np.array(states),
+                "actions": np.array(actions),
+                "steps": np.arange(len(states), dtype=np.uint32),
+                "return": ret,
+                "complete": done,
+            }
+        )
         total += len(states)
         k += 1
     return episodes
+
+
+def draw(episodes: list[dict], n: int, rng: np.random.Generator) -> list[dict]:
+    """n of the episodes' steps drawn uniformly without replacement, each episode keeping its drawn steps in order."""
+    sizes = [len(e["states"]) for e in episodes]
+    picked = np.zeros(sum(sizes), bool)
+    picked[rng.choice(len(picked), size=n, replace=False)] = True
+    out = []
+    for e, keep in zip(episodes, np.split(picked, np.cumsum(sizes)[:-1]), strict=True):
+        if keep.any():
+            out.append({**e, "states": e["states"][keep], "actions": e["actions"][keep], "steps": e["steps"][keep]})
+    return out
 
 
 def mixture_demonstrator(
@@ -104,23 +132,26 @@ def mixture_demonstrator(
     mode: str = "separate",
 ) -> Trajectories:
     """One demonstrator with expertise alpha and n samples (see the module docstring)."""
-    if mode == "separate":
-        n_opt = round(alpha * n)
-        eps = [(e, True) for e in rollouts(env, optimal, n_opt, rng, stochastic, seed)] if n_opt else []
-        if n - n_opt:
-            eps += [(e, False) for e in rollouts(env, suboptimal, n - n_opt, rng, stochastic, seed + 100_000)]
+    if mode in ("separate", "drawn"):
+        n_opt, pool = round(alpha * n), DRAW_POOL if mode == "drawn" else 1
+        eps = []
+        sources = ((optimal, n_opt, True, seed), (suboptimal, n - n_opt, False, seed + 100_000))
+        for policy, count, opt, policy_seed in sources:
+            if count:
+                episodes = rollouts(env, policy, pool * count, rng, stochastic, policy_seed)
+                eps += [(e, opt) for e in (draw(episodes, count, rng) if pool > 1 else episodes)]
         order = rng.permutation(len(eps))
         parts = [eps[i] for i in order]
         return Trajectories(
             states=np.concatenate([e["states"] for e, _ in parts]).astype(np.float32),
             actions=np.concatenate([e["actions"] for e, _ in parts]).astype(np.float32),
             episodes=np.concatenate([np.full(len(e["states"]), k, np.uint32) for k, (e, _) in enumerate(parts)]),
-            steps=np.concatenate([np.arange(len(e["states"]), dtype=np.uint32) for e, _ in parts]),
+            steps=np.concatenate([e["steps"] for e, _ in parts]),
             optimal=np.concatenate([np.full(len(e["states"]), opt) for e, opt in parts]),
             returns=[e["return"] for e, _ in parts if e["complete"]],
         )
     if mode != "per_step":
-        raise ValueError(f"mode must be 'separate' or 'per_step', got {mode!r}")
+        raise ValueError(f"mode must be one of {MIXTURES}, got {mode!r}")
     # per step: exactly round(alpha n) steps use π*, at random positions of one long recording
     use_opt = np.zeros(n, bool)
     use_opt[: round(alpha * n)] = True
