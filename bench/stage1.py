@@ -215,7 +215,9 @@ def main() -> None:
                     except NotIdentifiableError as err:
                         row.update(refused=str(err))
                         rows.append(row)
-                        print(f"{test}/{kind} m={m} seed={seed} {name}: REFUSED", file=sys.stderr, flush=True)
+                        label = f"{test}/{kind}/{mixture} m={m} seed={seed} {name}"
+                        print(f"{label}: REFUSED: {err}", file=sys.stderr, flush=True)
+                        atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
                         continue
                     err = np.abs(res.alpha - true_alpha)
                     aligned = res.alignment.answered
