@@ -142,11 +142,12 @@ def train_demonstrator(
     out_dir.mkdir(parents=True, exist_ok=True)
     log: list[dict] = []
     started = time.monotonic()
+    trainer = "sb3 SAC defaults" + (f", train_freq {train_freq}" if train_freq != 1 else "")
 
     class Snapshot(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % eval_every == 0:
-                meta = {"env_id": env_id, "step": self.num_timesteps, "seed": seed, "trainer": "sb3 SAC defaults"}
+                meta = {"env_id": env_id, "step": self.num_timesteps, "seed": seed, "trainer": trainer}
                 policy = policy_from_sb3(self.model, meta)
                 returns = evaluate(policy, env_id, eval_episodes, seed=10_000 + seed)
                 meta.update(
