@@ -148,7 +148,8 @@ def main() -> None:
         nargs="+",
         default=["separate"],
         choices=MIXTURES,
-        help="whole episodes of π* or π_sub (the paper's), and/or switching policy at random steps",
+        help="separate: whole episodes of π* or π_sub; drawn: pairs drawn from 10x as many rollout steps (the "
+        "paper's); per_step: switching policy at random steps",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
