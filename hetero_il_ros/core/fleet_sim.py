@@ -133,13 +133,13 @@ def mixture_demonstrator(
 ) -> Trajectories:
     """One demonstrator with expertise alpha and n samples (see the module docstring)."""
     if mode in ("separate", "drawn"):
-        n_opt, pool = round(alpha * n), DRAW_POOL if mode == "drawn" else 1
+        n_opt, drawn = round(alpha * n), mode == "drawn"
         eps = []
         sources = ((optimal, n_opt, True, seed), (suboptimal, n - n_opt, False, seed + 100_000))
         for policy, count, opt, policy_seed in sources:
             if count:
-                episodes = rollouts(env, policy, pool * count, rng, stochastic, policy_seed)
-                eps += [(e, opt) for e in (draw(episodes, count, rng) if pool > 1 else episodes)]
+                episodes = rollouts(env, policy, DRAW_POOL * count if drawn else count, rng, stochastic, policy_seed)
+                eps += [(e, opt) for e in (draw(episodes, count, rng) if drawn else episodes)]
         order = rng.permutation(len(eps))
         parts = [eps[i] for i in order]
         return Trajectories(
