@@ -33,7 +33,8 @@ from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.fleet_sim import MIXTURES, suboptimal_policies, table6_alphas
+from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, MIXTURES, SUBOPTIMAL, suboptimal_policies, table6_alphas
+from hetero_il_ros.core.operators import load_calibration
 
 VARIANTS = {
     "paper": Stage1Config(e_step="hard", pool="sample"),  # Table 13 as written
@@ -47,7 +48,11 @@ VARIANTS = {
     "episode-soft": Stage1Config(e_step="soft", pool="episode"),
     "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
 }
-MIXTURE_NOTE = {"per_step": ", switching per step", "drawn": ", pairs drawn"}  # "separate" is the unmarked default
+MIXTURE_NOTE = {
+    "per_step": ", switching per step",
+    "drawn": ", pairs drawn",
+    "lapses": ", lapses",
+}  # "separate" is the unmarked default
 # The paper's figures (its -v4 tasks), printed beside ours. Table 3: mean abs α error, 6 demonstrators.
 PAPER_ERROR = {
     "general": {
@@ -140,8 +145,9 @@ def main() -> None:
         "--suboptimal",
         nargs="+",
         default=["shared"],
-        choices=["shared", "per-operator"],
-        help="fleets with one shared π_sub, and/or each operator suboptimal in its own way",
+        choices=SUBOPTIMAL,
+        help="fleets with one shared π_sub, and/or each operator suboptimal in its own way (core/operators.py, "
+        "calibrated by the policies folder's operators.json)",
     )
     parser.add_argument(
         "--mixture",
@@ -149,7 +155,13 @@ def main() -> None:
         default=["separate"],
         choices=MIXTURES,
         help="separate: whole episodes of π* or π_sub; drawn: pairs drawn from 10x as many rollout steps (the "
-        "paper's); per_step: switching policy at random steps",
+        "paper's); per_step: switching policy at random steps; lapses: a good/bad Markov chain per operator",
+    )
+    parser.add_argument(
+        "--lapse-length",
+        type=float,
+        default=LAPSE_LENGTH,
+        help="--mixture lapses: mean good-run length in steps (default %(default)s)",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -173,6 +185,7 @@ def main() -> None:
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
     sub = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
     env_id = optimal.metadata["env_id"]
+    calibration = load_calibration(args.policies) if "per-operator" in args.suboptimal else None
     rows = []
     for test, kind, mixture in itertools.product(args.tests, args.suboptimal, args.mixture):
         for m in args.demonstrators:
@@ -180,7 +193,7 @@ def main() -> None:
             for seed in args.seeds:
                 with tempfile.TemporaryDirectory() as tmp:
                     t0 = time.monotonic()
-                    subs = suboptimal_policies(kind, optimal, sub, m, seed)
+                    subs = suboptimal_policies(kind, optimal, sub, m, seed, calibration)
                     record_fleet(
                         env_id,
                         optimal,
@@ -191,6 +204,7 @@ def main() -> None:
                         seed=seed,
                         stochastic=args.stochastic,
                         mode=mixture,
+                        lapse_length=args.lapse_length,
                     )
                     record_s = time.monotonic() - t0
                     dataset, recs, _ = load_fleet(Path(tmp) / "fleet")

@@ -162,6 +162,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from hetero_il_ros.bag_io.writer import BagExistsError
     from hetero_il_ros.core.demonstrators import DemonstratorPolicy
     from hetero_il_ros.core.fleet_sim import fleet_alphas, suboptimal_policies
+    from hetero_il_ros.core.operators import load_calibration
 
     try:
         optimal = DemonstratorPolicy.load(Path(args.policies) / "optimal.safetensors")
@@ -171,7 +172,8 @@ def cmd_record(args: argparse.Namespace) -> int:
             raise ValueError("the checkpoint does not name its task: pass --env")
         spec = [float(a) for a in args.alphas.split(",")] if args.alphas else args.preset
         alphas = fleet_alphas(spec, args.demonstrators)
-        subs = suboptimal_policies(args.suboptimal, optimal, checkpoint, len(alphas), args.seed)
+        calibration = load_calibration(args.policies) if args.suboptimal == "per-operator" else None
+        subs = suboptimal_policies(args.suboptimal, optimal, checkpoint, len(alphas), args.seed, calibration)
         with tqdm(total=len(alphas), desc="recording", unit="demonstrator", file=sys.stderr) as bar:
             out = record_fleet(
                 env_id,
@@ -184,6 +186,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 stochastic=args.stochastic,
                 mode=args.mixture,
+                lapse_length=args.lapse_length,
                 describe={
                     "preset": args.preset if not args.alphas else "custom",
                     "suboptimal": args.suboptimal,
@@ -244,7 +247,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hetero_il_ros.core.fleet_sim import MIXTURES
+    from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, MIXTURES, SUBOPTIMAL
 
     parser = argparse.ArgumentParser(
         prog="hetero-il", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -285,16 +288,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=5000, help="samples per demonstrator (default %(default)s)")
     p.add_argument(
         "--suboptimal",
-        choices=("shared", "per-operator"),
+        choices=SUBOPTIMAL,
         default="shared",
-        help="one early checkpoint for all, or each operator suboptimal in its own way",
+        help="one early checkpoint for all, or each operator suboptimal in its own way (calibrated by the "
+        "policies folder's operators.json)",
     )
     p.add_argument(
         "--mixture",
         choices=MIXTURES,
         default="separate",
         help="whole episodes of π* or π_sub, pairs drawn at random from their rollouts (the paper's), "
-        "or switched per step",
+        "switched per step, or lapses: a good/bad Markov chain per operator",
+    )
+    p.add_argument(
+        "--lapse-length",
+        type=float,
+        default=LAPSE_LENGTH,
+        help="--mixture lapses: mean length of a run of good steps (default %(default)s)",
     )
     p.add_argument(
         "--stochastic",

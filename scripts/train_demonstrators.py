@@ -18,10 +18,18 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-freq", type=int, default=1, help="env steps per SAC gradient step (SB3's default 1)")
+    parser.add_argument("--gamma", type=float, default=0.99, help="discount (SB3's default 0.99; Swimmer: 0.9999)")
     parser.add_argument("--out", required=True, help="folder for snapshots and log.json")
     args = parser.parse_args()
     train_demonstrator(
-        args.env_id, args.out, args.steps, args.eval_every, args.eval_episodes, args.seed, train_freq=args.train_freq
+        args.env_id,
+        args.out,
+        args.steps,
+        args.eval_every,
+        args.eval_episodes,
+        args.seed,
+        train_freq=args.train_freq,
+        gamma=args.gamma,
     )
 
 

@@ -14,7 +14,8 @@ from hetero_il_ros.cli import main as cli
 from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
-from hetero_il_ros.core.fleet_sim import DRAW_POOL, LaggedPolicy, draw, mixture_demonstrator, rollouts
+from hetero_il_ros.core.fleet_sim import DRAW_POOL, draw, mixture_demonstrator, rollouts
+from hetero_il_ros.core.operators import LaggedPolicy
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
 DEFAULT_FLEET = Path(__file__).resolve().parents[1] / "bags" / "default_fleet"
@@ -116,7 +117,7 @@ def test_cli_record_then_score(tmp_path, capsys):
                 "--alphas",
                 "0.2,0.8",
                 "--samples",
-                "300",
+                "600",
                 "--suboptimal",
                 "per-operator",
                 "--out",
@@ -156,3 +157,30 @@ def test_shipped_default_fleet_is_complete():
     assert failures == {} and len(dataset) == 6 and all(len(r.problems) == 0 for r in recordings.values())
     truth = load_ground_truth(DEFAULT_FLEET, recordings)
     np.testing.assert_allclose(truth.realised_alphas(dataset), np.linspace(0.1, 0.9, 6), atol=1e-3)
+
+
+def test_lapse_schedule_has_the_asked_stationary_share_and_run_length():
+    from hetero_il_ros.core.fleet_sim import lapse_schedule
+
+    good = lapse_schedule(200_000, 0.3, 20.0, np.random.default_rng(0))
+    assert abs(good.mean() - 0.3) < 0.01
+    edges = np.flatnonzero(np.diff(good.astype(np.int8)))  # last step of every run
+    runs = np.diff(edges)
+    starts_good = good[edges[:-1] + 1]
+    assert abs(runs[starts_good].mean() - 20.0) < 1.0  # good runs
+    assert abs(runs[~starts_good].mean() - 20.0 * 0.7 / 0.3) < 3.0  # bad runs: L (1 - a) / a
+
+
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"])
+def test_every_shipped_bad_operator_is_clearly_worse_than_optimal(task):
+    from hetero_il_ros.core.operators import OPERATOR_KINDS, load_calibration, make_operator
+
+    table = load_calibration(POLICIES.parent / task)
+    assert all(table["kinds"][k]["ok"] and table["kinds"][k]["ratio"] <= 0.5 for k in OPERATOR_KINDS)
+    # one kind re-measured on the table's own seeds: the recorded return is what the operator does
+    folder = POLICIES.parent / task
+    optimal = DemonstratorPolicy.load(folder / "optimal.safetensors")
+    row = table["kinds"]["lag"]
+    lagged = make_operator("lag", row["strength"], optimal, None, table["seed"])
+    returns = evaluate(lagged, task, episodes=table["episodes"], seed=60_000)
+    assert returns.mean() == pytest.approx(row["return"], rel=1e-6, abs=1e-6)

@@ -15,7 +15,8 @@ import yaml
 from hetero_il_ros.bag_io.fleet import MANIFEST
 from hetero_il_ros.bag_io.writer import BagExistsError, DemoBagWriter
 from hetero_il_ros.core.atomic import atomic_write_text
-from hetero_il_ros.core.fleet_sim import Policy, Trajectories, mixture_demonstrator
+from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, Trajectories, mixture_demonstrator
+from hetero_il_ros.core.operators import Policy
 
 GROUND_TRUTH = "ground_truth.yaml"
 
@@ -42,6 +43,7 @@ def record_fleet(
     seed: int = 0,
     stochastic: bool = False,
     mode: str = "separate",
+    lapse_length: float = LAPSE_LENGTH,
     describe: dict | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Path:
@@ -68,6 +70,7 @@ def record_fleet(
             seed=seed * 1_000_000 + i * 10_000,
             stochastic=stochastic,
             mode=mode,
+            lapse_length=lapse_length,
         )
         write_demonstrator_bag(out / demo_id, demo_id, traj, dt_ns, storage)
         bags[demo_id] = demo_id
@@ -88,6 +91,7 @@ def record_fleet(
         "seed": seed,
         "stochastic_actions": stochastic,
         "mixture": mode,
+        **({"lapse_length": lapse_length} if mode == "lapses" else {}),
         **(describe or {}),
     }
     atomic_write_text(out / MANIFEST, yaml.safe_dump({"demonstrators": bags, "recording": info}, sort_keys=False))

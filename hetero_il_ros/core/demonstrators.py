@@ -97,13 +97,15 @@ def policy_from_sb3(model, metadata: dict) -> DemonstratorPolicy:
     )
 
 
-def evaluate(policy: DemonstratorPolicy, env_id: str, episodes: int, seed: int) -> np.ndarray:
-    """Undiscounted true return of the deterministic policy over `episodes` episodes."""
+def evaluate(policy, env_id: str, episodes: int, seed: int) -> np.ndarray:
+    """Undiscounted true return of `policy` (anything with `act(obs)`, acting by its mean) over `episodes` episodes."""
     import gymnasium as gym
 
     env = gym.make(env_id)
     returns = np.zeros(episodes)
     for ep in range(episodes):
+        if hasattr(policy, "reset"):
+            policy.reset()
         obs, _ = env.reset(seed=seed + ep)
         done = False
         while not done:
@@ -123,11 +125,14 @@ def train_demonstrator(
     seed: int = 0,
     progress: bool = True,
     train_freq: int = 1,
+    gamma: float = 0.99,
 ) -> list[dict]:
     """Train SAC (SB3 defaults but `train_freq`) on the true reward; snapshot and evaluate the actor every `eval_every`.
 
     `train_freq` 2 (one gradient step per 2 env steps) ran 1.9x as many env steps/s here with a
-    similar return per env step (BENCHMARKS.md, SAC settings screen, session 5).
+    similar return per env step (BENCHMARKS.md, SAC settings screen).
+    `gamma` is SB3's discount; Swimmer needs one close to 1 (0.9999): its reward for forward
+    speed only pays off over hundreds of steps of a coordinated stroke.
 
     Every snapshot is kept (`step_<n>.safetensors` + `.json`) so optimal and suboptimal checkpoints
     can be chosen afterwards from measured returns; `log.json` lists them all.
@@ -143,6 +148,7 @@ def train_demonstrator(
     log: list[dict] = []
     started = time.monotonic()
     trainer = "sb3 SAC defaults" + (f", train_freq {train_freq}" if train_freq != 1 else "")
+    trainer += f", gamma {gamma}" if gamma != 0.99 else ""
 
     class Snapshot(BaseCallback):
         def _on_step(self) -> bool:
@@ -165,6 +171,6 @@ def train_demonstrator(
                 )
             return True
 
-    model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, train_freq=train_freq)
+    model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, train_freq=train_freq, gamma=gamma)
     model.learn(total_timesteps=total_steps, callback=Snapshot(), progress_bar=progress)
     return log

@@ -6,7 +6,9 @@ to the count), then its episodes are shuffled together. Pairs come from *separat
 from switching policy inside one rollout, because that is what the method assumes (Eq. 3: the
 optimal component has π*'s own state distribution, shared by every demonstrator); switching per
 step would give each demonstrator its own state distribution. `mode="per_step"` offers the
-switching variant for robustness studies.
+switching variant for robustness studies, and `mode="lapses"` the realistic one: skill that lapses
+inside an episode, a two-state Markov chain per operator (good = π*, bad = its own suboptimal
+behaviour) with a mean good-run length of tens of steps.
 
 `mode="drawn"` draws each policy's pairs at random from DRAW_POOL times as many steps of its
 rollouts (keeping their episode and step numbers), as the papers this benchmark follows build their
@@ -14,7 +16,8 @@ mixtures of pairs. With whole episodes, a demonstrator of a task whose episodes 
 (HalfCheetah: 1000 steps) holds only five of them, and its small optimal share is part of one.
 
 Real operators are not all bad in the same way, so each demonstrator may have its own suboptimal
-policy: an early checkpoint, or π* with a persistent action bias or a reaction lag.
+behaviour (core/operators.py: an early checkpoint, action noise, a lag, a bias, a random policy),
+each calibrated to be clearly worse than π*.
 
 Policies act by their Gaussian's mean by default (`stochastic=False`), as trained policies are
 usually run to demonstrate. Sampling instead (`stochastic=True`) spreads an early checkpoint's
@@ -24,47 +27,17 @@ error 0.02 deterministic against 0.25 stochastic).
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-MIXTURES = ("separate", "drawn", "per_step")
+from hetero_il_ros.core.operators import OPERATOR_KINDS, Policy, make_operator
+
+MIXTURES = ("separate", "drawn", "per_step", "lapses")
+SUBOPTIMAL = ("shared", "per-operator")
 DRAW_POOL = 10  # mode "drawn": pairs are drawn from this many times their number of rollout steps
-
-
-class Policy(Protocol):
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray: ...
-
-
-@dataclass
-class BiasedPolicy:
-    """π with a constant offset on every action (a miscalibrated operator), clipped to the limits."""
-
-    base: Policy
-    bias: np.ndarray
-    low: np.ndarray
-    high: np.ndarray
-
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        return np.clip(self.base.act(obs, rng) + self.bias, self.low, self.high)
-
-
-class LaggedPolicy:
-    """π acting on the observation from `lag` steps ago (a slow operator); reset every episode."""
-
-    def __init__(self, base: Policy, lag: int):
-        self.base, self.lag = base, lag
-        self._history: deque[np.ndarray] = deque(maxlen=lag + 1)
-
-    def reset(self) -> None:
-        self._history.clear()
-
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        self._history.append(np.asarray(obs))
-        return self.base.act(self._history[0], rng)
+LAPSE_LENGTH = 20.0  # mode "lapses": mean length in steps of a run of good (π*) steps
 
 
 @dataclass
@@ -130,8 +103,12 @@ def mixture_demonstrator(
     seed: int,
     stochastic: bool = False,
     mode: str = "separate",
+    lapse_length: float = LAPSE_LENGTH,
 ) -> Trajectories:
-    """One demonstrator with expertise alpha and n samples (see the module docstring)."""
+    """One demonstrator with expertise alpha and n samples (see the module docstring).
+
+    `lapse_length` (mode "lapses" only): the mean number of steps of a run of good steps.
+    """
     if mode in ("separate", "drawn"):
         n_opt, drawn = round(alpha * n), mode == "drawn"
         eps = []
@@ -150,17 +127,48 @@ def mixture_demonstrator(
             optimal=np.concatenate([np.full(len(e["states"]), opt) for e, opt in parts]),
             returns=[e["return"] for e, _ in parts if e["complete"]],
         )
-    if mode != "per_step":
+    if mode == "per_step":  # exactly round(alpha n) steps use π*, at random positions of one long recording
+        use_opt = np.zeros(n, bool)
+        use_opt[: round(alpha * n)] = True
+        rng.shuffle(use_opt)
+    elif mode == "lapses":
+        use_opt = lapse_schedule(n, alpha, lapse_length, rng)
+    else:
         raise ValueError(f"mode must be one of {MIXTURES}, got {mode!r}")
-    # per step: exactly round(alpha n) steps use π*, at random positions of one long recording
-    use_opt = np.zeros(n, bool)
-    use_opt[: round(alpha * n)] = True
-    rng.shuffle(use_opt)
+    return switching_rollout(env, optimal, suboptimal, use_opt, rng, seed, stochastic)
+
+
+def lapse_schedule(n: int, alpha: float, good_run: float, rng: np.random.Generator) -> np.ndarray:
+    """n steps of a two-state Markov chain (True = good): stationary P(good) = alpha, mean good run `good_run` steps.
+
+    Leaving the good state has probability 1/good_run per step; entering it, alpha / (good_run (1 - alpha)),
+    so bad runs last good_run (1 - alpha) / alpha steps on average. The chain starts from its
+    stationary law; the realised fraction of good steps (the truth) scatters around alpha.
+    """
+    if not 0.0 < alpha < 1.0:
+        return np.full(n, alpha >= 1.0)
+    if good_run < 1.0:
+        raise ValueError(f"the mean good-run length must be at least 1 step, got {good_run}")
+    leave = 1.0 / good_run
+    enter = min(1.0, alpha * leave / (1.0 - alpha))
+    u = rng.random(n)
+    out = np.empty(n, bool)
+    state = bool(u[0] < alpha)
+    for t in range(n):
+        out[t] = state
+        state = (u[t] >= leave) if state else (u[t] < enter)
+    return out
+
+
+def switching_rollout(
+    env, optimal: Policy, suboptimal: Policy, use_opt: np.ndarray, rng: np.random.Generator, seed: int, stochastic: bool
+) -> Trajectories:
+    """One long recording of len(use_opt) steps, acting with π* where use_opt is True, episodes back to back."""
     states, actions, episodes, steps, returns = [], [], [], [], []
     k, t = 0, 0
     obs, _ = env.reset(seed=seed)
     ret = 0.0
-    for i in range(n):
+    for i in range(len(use_opt)):
         for p in (optimal, suboptimal):
             if t == 0 and hasattr(p, "reset"):
                 p.reset()
@@ -179,7 +187,7 @@ def mixture_demonstrator(
         np.array(actions, np.float32),
         np.array(episodes, np.uint32),
         np.array(steps, np.uint32),
-        use_opt,
+        np.asarray(use_opt, bool),
         returns,
     )
 
@@ -196,24 +204,26 @@ def fleet_alphas(spec: str | Sequence[float], m: int = 6) -> np.ndarray:
     return np.asarray(spec, float)
 
 
-def suboptimal_policies(kind: str, optimal, checkpoint: Policy, m: int, seed: int) -> list[Policy]:
-    """shared: one early checkpoint for all. per-operator: by turns the checkpoint, π* with a
-    persistent action bias (half the action half-range, in a random direction per operator), and
-    π* lagging 2, 3, ... steps behind — each operator bad in its own way."""
+def suboptimal_policies(
+    kind: str, optimal, checkpoint: Policy, m: int, seed: int, calibration: Mapping | None = None
+) -> list[Policy]:
+    """shared: one early checkpoint for all. per-operator: each operator bad in its own way, the
+    kinds of core/operators.py dealt out in a seeded random order (so a kind is not tied to an
+    expertise level), each at the strength `calibration` (operators.calibrate) found clearly worse
+    than π*; kinds it found not bad enough are left out."""
     if kind == "shared":
         return [checkpoint]
     if kind != "per-operator":
-        raise ValueError(f"suboptimal kind must be 'shared' or 'per-operator', got {kind!r}")
+        raise ValueError(f"suboptimal kind must be one of {SUBOPTIMAL}, got {kind!r}")
+    if calibration is None:
+        raise ValueError(
+            "per-operator fleets need the task's operator calibration (operators.json beside the policies)"
+        )
+    usable = [k for k in OPERATOR_KINDS if calibration["kinds"][k]["ok"]]
     rng = np.random.default_rng(seed + 4242)
-    half_range = (optimal.action_high - optimal.action_low) / 2
-    policies: list[Policy] = []
-    for i in range(m):
-        if i % 3 == 0:
-            policies.append(checkpoint)
-        elif i % 3 == 1:
-            direction = rng.normal(size=optimal.act_dim)
-            bias = 0.5 * half_range * direction / np.linalg.norm(direction)
-            policies.append(BiasedPolicy(optimal, bias, optimal.action_low, optimal.action_high))
-        else:
-            policies.append(LaggedPolicy(optimal, lag=2 + i // 3))
-    return policies
+    deal = [usable[i % len(usable)] for i in range(m)]
+    order = rng.permutation(m)
+    return [
+        make_operator(deal[j], calibration["kinds"][deal[j]]["strength"], optimal, checkpoint, seed * 100 + i)
+        for i, j in enumerate(order)
+    ]
