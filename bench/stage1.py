@@ -47,6 +47,10 @@ VARIANTS = {
     "episode": Stage1Config(e_step="hard", pool="episode"),
     "episode-soft": Stage1Config(e_step="soft", pool="episode"),
     "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
+    # core/components.py: optimal, shared and per-operator suboptimal components
+    "components": Stage1Config(model="components", pool="episode"),
+    "components-sample": Stage1Config(model="components", pool="sample"),
+    "components-lr1e-3": Stage1Config(model="components", pool="episode", lr=1e-3),
 }
 MIXTURE_NOTE = {
     "per_step": ", switching per step",

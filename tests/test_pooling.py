@@ -51,3 +51,55 @@ def test_homogeneity_evidence_prefers_the_description_that_made_the_scores():
 
     assert homogeneity_evidence([scores(whole)], [episodes]) > 0.1
     assert homogeneity_evidence([scores(apart)], [episodes]) < -0.05
+
+
+def _brute_force_posterior(log_l, pi, rho):
+    """P(good at t | evidence) by summing over every good/bad sequence of one chain."""
+    import itertools
+
+    n = len(log_l)
+    post, total = np.zeros(n), 0.0
+    for seq in itertools.product([0, 1], repeat=n):
+        p = pi if seq[0] else 1 - pi
+        for a, b in itertools.pairwise(seq):
+            p *= rho * (a == b) + (1 - rho) * (pi if b else 1 - pi)
+        p *= np.exp(sum(ll for ll, g in zip(log_l, seq, strict=True) if g))
+        total += p
+        post += p * np.array(seq)
+    return post / total, np.log(total)
+
+
+def test_markov_pool_is_exact_forward_backward_over_chains_of_any_length():
+    from hetero_il_ros.core.pooling import _Chains
+
+    rng = np.random.default_rng(0)
+    episodes = np.array([3, 3, 3, 3, 1, 1, 7, 3, 1])  # rows of an episode need not be contiguous
+    log_l = rng.normal(scale=2.0, size=len(episodes))
+    chains = _Chains(episodes)
+    for pi, rho in ((0.3, 0.0), (0.3, 0.8), (0.7, 0.99)):
+        post = chains.smooth(log_l, pi, rho)
+        total = chains.forward(log_l, pi, rho)[1]
+        want_total = 0.0
+        for e in np.unique(episodes):
+            rows = np.flatnonzero(episodes == e)
+            want, log_z = _brute_force_posterior(log_l[rows], pi, rho)
+            np.testing.assert_allclose(post[rows], want, rtol=1e-9)
+            want_total += log_z
+        assert total == pytest.approx(want_total, rel=1e-9)
+
+
+def test_markov_pool_finds_lapses_inside_episodes_and_whole_episodes_alike():
+    from hetero_il_ros.core.fleet_sim import lapse_schedule
+    from hetero_il_ros.core.pooling import markov_pool
+
+    rng = np.random.default_rng(1)
+    good = lapse_schedule(4000, 0.4, 20.0, rng)
+    episodes = np.arange(4000) // 1000
+    noisy = 1 / (1 + np.exp(-(np.where(good, 1.0, -1.0) + rng.normal(scale=1.5, size=4000))))
+    (pooled,), rho = markov_pool([noisy], [episodes])
+    assert 0.9 <= rho < 0.999  # runs of tens of steps: neither sample-wise nor whole episodes
+    assert ((pooled > 0.5) == good).mean() > ((noisy > 0.5) == good).mean() + 0.1
+    whole = np.repeat(rng.random(20) < 0.5, 200)
+    noisy = 1 / (1 + np.exp(-(np.where(whole, 1.0, -1.0) + rng.normal(scale=1.5, size=4000))))
+    (pooled,), rho = markov_pool([noisy], [np.arange(4000) // 200])
+    assert rho >= 0.995 and ((pooled > 0.5) == whole).mean() > 0.99

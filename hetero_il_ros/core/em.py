@@ -41,13 +41,16 @@ from safetensors.torch import load_file, save_file
 
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, QueryCallback, decide, select_queries
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
+from hetero_il_ros.core.components import components_loss, log_posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.pooling import POOLS, homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
+from hetero_il_ros.core.workers import default_workers, run_jobs
 
 E_STEPS = ("hard", "soft", "posterior", "hybrid")
+MODELS = ("paper", "components", "consensus")  # the paper's T | core/components.py | core/consensus.py
 
 
 @dataclass(frozen=True)
@@ -63,7 +66,9 @@ class Stage1Config:
     alpha_init: tuple[float, float] = (0.1, 0.9)  # alpha ~ U(low, high) at each restart
     alpha_prime: float = 0.5  # a' of Eq. 5: expected expertise where f is deployed
     dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
-    e_step: str = "hard"  # hard | soft | posterior | hybrid (hard, then posterior for the last E-steps)
+    model: str = "paper"  # paper: Eq. 5's T | components: optimal, shared and per-operator suboptimal
+    occam: float = 0.1  # components: weight of the preference for components every operator shares
+    e_step: str = "hard"  # paper: hard | soft | posterior | hybrid (components: always the posterior mean)
     posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule
     pool: str = "episode"  # sample (the paper's) | episode: pool f's log-odds over each episode
     pool_steps: int = 2  # episode: how many final E-steps pool (pooling a barely trained f collapses alpha)
@@ -72,12 +77,19 @@ class Stage1Config:
     n_queries: int = 5  # alignment queries asked of the expert
     seed: int = 0
     device: str = "cpu"
+    workers: int = 0  # restarts run side by side in this many processes (0: one per core, 1: here, in turn)
 
     def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
+        if self.occam < 0:
+            raise ValueError(f"occam must be >= 0, got {self.occam}")
         if self.e_step not in E_STEPS:
             raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
         if self.pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0 (0: one per core), got {self.workers}")
         if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:
             raise ValueError("restarts, epochs, e_step_every, batch_size and pool_steps must all be >= 1")
         if not 0.0 <= self.holdout < 0.5:
@@ -90,7 +102,7 @@ class Stage1Config:
     def fingerprint_fields(self) -> dict:
         """What determines a restart's outcome (not how many restarts, where, or the queries)."""
         d = asdict(self)
-        for k in ("restarts", "device", "n_queries"):
+        for k in ("restarts", "device", "n_queries", "workers"):
             d.pop(k)
         return d
 
@@ -122,6 +134,11 @@ class RestartResult:
     heldout_gain: float  # nats per held-out sample gained over predicting by the priors (nan: no holdout)
     heldout_t: float  # that gain in standard errors
     state_dict: dict[str, torch.Tensor] = field(repr=False)
+    sigma: np.ndarray | None = None  # components: each demonstrator's share of the shared suboptimal component
+
+    def __post_init__(self) -> None:
+        self.alpha_init, self.alpha = np.asarray(self.alpha_init, float), np.asarray(self.alpha, float)
+        self.sigma = 1.0 - self.alpha if self.sigma is None else np.asarray(self.sigma, float)
 
     def summary(self) -> dict:
         """Diagnostics as plain JSON-able values (no weights)."""
@@ -130,6 +147,7 @@ class RestartResult:
             "seed": self.seed,
             "alpha_init": self.alpha_init.tolist(),
             "alpha": self.alpha.tolist(),
+            "sigma": self.sigma.tolist(),
             "loss_curve": self.loss_curve,
             "alpha_trajectory": self.alpha_trajectory,
             "dispersion": self.dispersion,
@@ -155,6 +173,14 @@ class Stage1Result:
     dropped: dict[str, int]
     pooled: bool = False  # scores and E-steps pooled f over episodes
     homogeneity: float | None = None  # nats/sample for whole-episode skill over per-sample (pooling.py)
+    sigma: np.ndarray | None = None  # the alternative's share per demonstrator (paper: 1 - alpha)
+    alt_scores: list[np.ndarray] | None = None  # each sample's posterior of that alternative
+
+    def __post_init__(self) -> None:
+        if self.sigma is None:
+            self.sigma = 1.0 - self.alpha
+        if self.alt_scores is None:
+            self.alt_scores = [1.0 - s for s in self.scores]
 
     def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
         """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
@@ -162,11 +188,15 @@ class Stage1Result:
         return select_queries(dataset, self.scores, n, np.random.default_rng(self.config.seed))
 
     def apply_alignment(self, outcome: AlignmentOutcome) -> None:
-        """Record the expert's verdict; on a majority inversion flip alpha, f and every score."""
+        """Record the expert's verdict; on a majority inversion what was called optimal trades places with
+        its alternative (the paper's model: alpha -> 1 - alpha, f -> 1 - f) in f, alpha and every score."""
+        if outcome.flipped and self.model.head == "consensus":
+            # π* is what the operators share: there is no alternative to call optimal instead
+            outcome = AlignmentOutcome("inconsistent", outcome.queries, outcome.label_correct)
         if outcome.flipped:
             self.model.flip()
-            self.alpha = 1.0 - self.alpha
-            self.scores = [1.0 - s for s in self.scores]
+            self.alpha, self.sigma = self.sigma, self.alpha
+            self.scores, self.alt_scores = self.alt_scores, self.scores
         self.alignment = outcome
 
     def pooling_advice(self) -> str | None:
@@ -195,6 +225,8 @@ class Stage1Result:
         return {
             "demonstrators": self.ids,
             "alpha": self.alpha.tolist(),
+            "model": self.config.model,
+            "alternative_share": self.sigma.tolist(),
             "alpha_prime": self.config.alpha_prime,
             "e_step": self.config.e_step,
             "pooled": self.pooled,
@@ -237,8 +269,11 @@ def m_step_epoch(
     mu: torch.Tensor,
     config: Stage1Config,
     gen: torch.Generator,
+    sigma: torch.Tensor | None = None,
 ) -> float:
-    """One pass of minibatch descent on the surrogate risk (Eq. 6); returns its mean.
+    """One pass of minibatch descent on the surrogate risk (Eq. 6, or the components model's); returns its mean.
+
+    `sigma`: the components model's shared-suboptimal shares (default 1 - alpha, the paper's case).
 
     Samples stay where they are (host memory, or a memmap) and only one minibatch at a time
     moves to the device, so the fleet's size is bounded by host memory, not the device's.
@@ -248,7 +283,11 @@ def m_step_epoch(
     total = 0.0
     for start in range(0, len(perm), config.batch_size):
         idx = perm[start : start + config.batch_size]
-        loss = surrogate_loss(model(x[idx].to(config.device)), z[idx].to(config.device), alpha, mu, config.alpha_prime)
+        xb, zb = x[idx].to(config.device), z[idx].to(config.device)
+        if config.model == "components":
+            loss = components_loss(model.raw(xb), zb, alpha, 1.0 - alpha if sigma is None else sigma, mu, config.occam)
+        else:
+            loss = surrogate_loss(model(xb), zb, alpha, mu, config.alpha_prime)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -274,7 +313,8 @@ def train_scoring_model(
 
 
 def _new_model(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
-    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden)
+    outputs = {"paper": 1, "components": len(dataset) + 2, "consensus": len(dataset)}[config.model]
+    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden, outputs, config.model)
     model.set_normalisation(x)
     return model.to(config.device)
 
@@ -297,46 +337,43 @@ def fit_stage1(
     settings loads it instead of training it again.
     """
     started = time.monotonic()
+    if config.model == "consensus":
+        from hetero_il_ros.core.stage1_consensus import fit_consensus  # it builds on this module
+
+        return _align(fit_consensus(dataset, config, progress, started), dataset, query, config, started)
     x, _ = dataset.features()
     mu = _priors(dataset, config)
     heldout = _holdout_mask(dataset, config)
     cache = _RestartCache(cache_dir, _fingerprint(dataset, config)) if cache_dir is not None else None
 
-    results: list[RestartResult] = []
-    for r in range(config.restarts):
-        cached = cache.load(r) if cache else None
-        if cached is not None:
-            results.append(cached)
-            continue
+    found = {r: cache.load(r) if cache else None for r in range(config.restarts)}
+    todo = [r for r, res in found.items() if res is None]
+    epochs_done = [0]
 
-        def on_epoch(epoch: int, loss: float, alpha: np.ndarray, r: int = r) -> None:
-            if progress is not None:
-                done = r + epoch / config.epochs
-                eta = (time.monotonic() - started) / done * (config.restarts - done)
-                progress(
-                    Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta)
-                )
+    def on_epoch(event: tuple[int, int, float, np.ndarray]) -> None:
+        r, epoch, loss, alpha = event
+        epochs_done[0] += 1
+        if progress is not None:
+            done = epochs_done[0] / config.epochs
+            eta = (time.monotonic() - started) / done * (len(todo) - done)
+            progress(Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta))
 
-        result = _run_restart(r, dataset, x, heldout, mu, config, on_epoch)
+    workers = config.workers or default_workers(len(todo))
+    jobs = [(r, dataset, x, heldout, mu, config) for r in todo]
+    for result in run_jobs(_restart_job, jobs, workers, on_epoch):
         if cache:
             cache.store(result)
-        results.append(result)
+        found[result.restart] = result
+    results = [found[r] for r in range(config.restarts)]
     train_s = time.monotonic() - started
 
-    accepted = [res for res in results if res.accepted]
-    if not accepted:
-        details = "; ".join(f"restart {res.restart}: {res.reason}" for res in results)
-        raise NotIdentifiableError(
-            f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
-            f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
-            "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
-            "dispersion_eps / min_heldout_t if small differences are expected."
-        )
+    accepted = accepted_restarts(results)
     # the best fit among the accepted: on held-out data when there is some, else on the training data
     best = max(accepted, key=lambda res: -res.loss_curve[-1] if np.isnan(res.heldout_gain) else res.heldout_gain)
-    model, raw, scores = restart_scores(best, dataset, x, config)
+    model, raw, scores, alt_scores = restart_scores(best, dataset, x, config)
     alpha = best.alpha.copy()
     pooled = config.pool != "sample" and dataset.has_episodes
+    priors = alpha if config.model == "components" else config.alpha_prime
 
     result = Stage1Result(
         dataset.ids,
@@ -350,8 +387,17 @@ def fit_stage1(
         {"train_s": train_s, "restart_s": [res.seconds for res in results]},
         dataset.dropped,
         pooled,
-        homogeneity_evidence(raw, [d.episodes for d in dataset], config.alpha_prime) if dataset.has_episodes else None,
+        homogeneity_evidence(raw, [d.episodes for d in dataset], priors) if dataset.has_episodes else None,
+        best.sigma.copy(),
+        alt_scores,
     )
+    return _align(result, dataset, query, config, started)
+
+
+def _align(
+    result: Stage1Result, dataset: FleetDataset, query: QueryCallback | None, config: Stage1Config, started: float
+) -> Stage1Result:
+    """Ask the expert (when there is one) and record the verdict and the total time."""
     if query is not None and config.n_queries > 0:
         t_align = time.monotonic()
         queries = result.alignment_queries(dataset, config.n_queries)
@@ -361,15 +407,85 @@ def fit_stage1(
     return result
 
 
+def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
+    """The restarts that passed both checks; NotIdentifiableError, with every restart's reason, when none did."""
+    accepted = [res for res in results if res.accepted]
+    if not accepted:
+        details = "; ".join(f"restart {res.restart}: {res.reason}" for res in results)
+        raise NotIdentifiableError(
+            f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
+            f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
+            "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
+            "dispersion_eps / min_heldout_t if small differences are expected."
+        )
+    return accepted
+
+
 def restart_scores(
     result: RestartResult, dataset: FleetDataset, x: np.ndarray, config: Stage1Config
-) -> tuple[ScoringModel, list[np.ndarray], list[np.ndarray]]:
-    """A restart's f, its per-sample scores per demonstrator, and those scores as labelled (pooled as configured)."""
+) -> tuple[ScoringModel, list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """A restart's f; its per-sample scores per demonstrator; those scores as labelled (pooled as
+    configured); and the labelled posteriors of the alternative to optimal (what a flip makes optimal)."""
     model = _new_model(dataset, x, config)
     model.load_state_dict(result.state_dict)
     model.eval()
-    raw = dataset.split(model.score(x))
-    return model, raw, pool_fleet(raw, dataset, config.pool)
+    mu = _priors(dataset, config)
+    opt, alt = posteriors(model, x, _labels(dataset), result.alpha, result.sigma, mu, config)
+    raw = dataset.split(opt)
+    calibration = (result.alpha, result.sigma) if config.model == "components" else (config.alpha_prime,) * 2
+    return (
+        model,
+        raw,
+        pool_fleet(raw, dataset, config.pool, calibration[0]),
+        pool_fleet(dataset.split(alt), dataset, config.pool, calibration[1]),
+    )
+
+
+def _labels(dataset: FleetDataset) -> np.ndarray:
+    return np.repeat(np.arange(len(dataset)), dataset.sizes)
+
+
+@torch.no_grad()
+def posteriors(
+    model: ScoringModel,
+    x: np.ndarray,
+    z: np.ndarray,
+    alpha: np.ndarray,
+    sigma: np.ndarray,
+    mu: torch.Tensor,
+    config: Stage1Config,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each sample's score and that of the alternative to optimal.
+
+    The paper's model scores (s, a) alone: f and 1 - f. The components model scores a sample given
+    who recorded it: the posteriors of `optimal` and `shared` (an own component is never optimal).
+    """
+    if config.model != "components":
+        f = model.score(x)
+        return f, 1.0 - f
+    a = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+    sg = torch.as_tensor(sigma, dtype=torch.float32, device=config.device)
+    opt, alt = np.empty(len(x), np.float32), np.empty(len(x), np.float32)
+    for start in range(0, len(x), 65_536):
+        xb = torch.as_tensor(x[start : start + 65_536], device=config.device)
+        zb = torch.as_tensor(z[start : start + 65_536], device=config.device)
+        _, log_opt, log_alt = log_posteriors(model.raw(xb), zb, a, sg, mu)
+        opt[start : start + len(xb)] = log_opt.exp().cpu().numpy()
+        alt[start : start + len(xb)] = log_alt.exp().cpu().numpy()
+    return opt, alt
+
+
+def _restart_job(
+    r: int,
+    dataset: FleetDataset,
+    x: np.ndarray,
+    heldout: np.ndarray,
+    mu: torch.Tensor,
+    config: Stage1Config,
+    report: Callable[[tuple[int, int, float, np.ndarray]], None],
+) -> RestartResult:
+    """One restart as a job of core/workers.py: its epochs are reported as (restart, epoch, loss, alpha)."""
+    return _run_restart(r, dataset, x, heldout, mu, config, lambda e, loss, a: report((r, e, loss, a)))
 
 
 def _run_restart(
@@ -387,31 +503,37 @@ def _run_restart(
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    z = np.repeat(np.arange(len(dataset)), dataset.sizes)
+    z = _labels(dataset)
     x_t, z_t = torch.from_numpy(x[~heldout]), torch.from_numpy(z[~heldout])
     model = _new_model(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     alpha = rng.uniform(*config.alpha_init, size=len(dataset))
     alpha_init = alpha.copy()
-    alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+    sigma = 1.0 - alpha  # components start as the paper's model: no operator-specific share yet
     losses: list[float] = []
     trajectory: list[list[float]] = [alpha.tolist()]
     n_e_steps = config.epochs // config.e_step_every
     for epoch in range(1, config.epochs + 1):
-        losses.append(m_step_epoch(model, opt, x_t, z_t, alpha_t, mu, config, gen))
+        alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+        sigma_t = torch.as_tensor(sigma, dtype=torch.float32, device=config.device)
+        losses.append(m_step_epoch(model, opt, x_t, z_t, alpha_t, mu, config, gen, sigma_t))
         if epoch % config.e_step_every == 0:
             k = epoch // config.e_step_every  # this E-step's number, from 1
-            mode = config.e_step
-            if mode == "hybrid":
-                mode = "posterior" if k > n_e_steps - config.posterior_steps else "hard"
-            scores = dataset.split(model.score(x))
-            if k > n_e_steps - config.pool_steps:
-                scores = pool_fleet(scores, dataset, config.pool)
-            alpha = e_step(scores, alpha, mode, config.alpha_prime)
-            alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+            pool = config.pool if k > n_e_steps - config.pool_steps else "sample"
+            if config.model == "components":
+                alpha, sigma = _components_e_step(model, x, z, alpha, sigma, mu, dataset, pool, config)
+            else:
+                mode = config.e_step
+                if mode == "hybrid":
+                    mode = "posterior" if k > n_e_steps - config.posterior_steps else "hard"
+                scores = pool_fleet(dataset.split(model.score(x)), dataset, pool, config.alpha_prime)
+                alpha = e_step(scores, alpha, mode, config.alpha_prime)
+                sigma = 1.0 - alpha
             trajectory.append(alpha.tolist())
         on_epoch(epoch, losses[-1], alpha.copy())
-    gain, t_stat = _heldout_gain(model, x[heldout], z[heldout], alpha_t, mu, config)
+    alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
+    sigma_t = torch.as_tensor(sigma, dtype=torch.float32, device=config.device)
+    gain, t_stat = _heldout_gain(model, x[heldout], z[heldout], alpha_t, sigma_t, mu, config)
     dispersion = float(np.var(alpha))
     checks = [
         (dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"),
@@ -440,21 +562,49 @@ def _run_restart(
         gain,
         t_stat,
         state,
+        sigma,
     )
+
+
+def _components_e_step(
+    model: ScoringModel,
+    x: np.ndarray,
+    z: np.ndarray,
+    alpha: np.ndarray,
+    sigma: np.ndarray,
+    mu: torch.Tensor,
+    dataset: FleetDataset,
+    pool: str,
+    config: Stage1Config,
+) -> tuple[np.ndarray, np.ndarray]:
+    """New (alpha, sigma): each demonstrator's mean posterior of `optimal` and of `shared`."""
+    opt, alt = posteriors(model, x, z, alpha, sigma, mu, config)
+    new_alpha = np.array([float(s.mean()) for s in pool_fleet(dataset.split(opt), dataset, pool, alpha)])
+    new_sigma = np.array([float(s.mean()) for s in pool_fleet(dataset.split(alt), dataset, pool, sigma)])
+    return new_alpha, np.minimum(new_sigma, 1.0 - new_alpha)
 
 
 @torch.no_grad()
 def _heldout_gain(
-    model: ScoringModel, x: np.ndarray, z: np.ndarray, alpha: torch.Tensor, mu: torch.Tensor, config: Stage1Config
+    model: ScoringModel,
+    x: np.ndarray,
+    z: np.ndarray,
+    alpha: torch.Tensor,
+    sigma: torch.Tensor,
+    mu: torch.Tensor,
+    config: Stage1Config,
 ) -> tuple[float, float]:
-    """Mean log-likelihood gain of T(f) over the priors on held-out samples, and its t statistic."""
+    """Mean log-likelihood gain of the model of z over the priors on held-out samples, and its t statistic."""
     if len(x) < 2:
         return float("nan"), float("nan")
     gains = []
     for start in range(0, len(x), 65_536):
         xb = torch.as_tensor(x[start : start + 65_536], device=config.device)
         zb = torch.as_tensor(z[start : start + 65_536], device=config.device)
-        logp = log_transition(model(xb), alpha, mu, config.alpha_prime).gather(1, zb.unsqueeze(1)).squeeze(1)
+        if config.model == "components":
+            logp = log_posteriors(model.raw(xb), zb, alpha, sigma, mu)[0]
+        else:
+            logp = log_transition(model(xb), alpha, mu, config.alpha_prime).gather(1, zb.unsqueeze(1)).squeeze(1)
         gains.append((logp - torch.log(mu[zb])).cpu().numpy())
     g = np.concatenate(gains).astype(np.float64)
     return float(g.mean()), float(g.mean() / (g.std(ddof=1) / np.sqrt(len(g)) + 1e-12))

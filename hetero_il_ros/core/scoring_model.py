@@ -25,15 +25,42 @@ SCORE_BATCH = 65_536  # rows per forward pass when scoring: bounds memory, not a
 CLIP = 10.0  # normalised inputs beyond this many robust scales are clipped
 
 
+HEADS = ("paper", "components", "consensus")
+
+
 class ScoringModel(nn.Module):
-    def __init__(self, state_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)):
+    """f(s, a) in [0, 1], however the model behind it is built, so every user of f (Stage 2's reward,
+    the scorer, the curation) reads it alike.
+
+    head "paper": one logit, f = sigmoid. "components" (core/components.py): `outputs` logits of the
+    latent components, f = P(optimal). "consensus" (core/consensus.py): `outputs` logits of who
+    recorded the sample, q = softmax(logits / temperature), f = min_i q_i / W_i with the fitted
+    shares W of π* (buffers, saved with the weights).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        hidden: Sequence[int] = (256, 256),
+        outputs: int = 1,
+        head: str = "paper",
+    ):
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {head!r}")
+        if (head == "paper") != (outputs == 1) or outputs < 1:
+            raise ValueError(f"head {head!r} cannot have {outputs} outputs (the paper's has 1, the others >= 2)")
         self.state_dim, self.action_dim, self.hidden = state_dim, action_dim, tuple(hidden)
+        self.outputs, self.head = outputs, head
         dims = [state_dim + action_dim, *self.hidden]
         layers: list[nn.Module] = []
         for d_in, d_out in itertools.pairwise(dims):
             layers += [nn.Linear(d_in, d_out), nn.ReLU()]
-        layers.append(nn.Linear(dims[-1], 1))
+        layers.append(nn.Linear(dims[-1], outputs))
+        if head == "consensus":
+            self.register_buffer("shared_weights", torch.full((outputs,), 1.0 / outputs))
+            self.register_buffer("temperature", torch.ones(1))
         self.net = nn.Sequential(*layers)
         self.register_buffer("center", torch.zeros(state_dim + action_dim))
         self.register_buffer("scale", torch.ones(state_dim + action_dim))
@@ -49,8 +76,19 @@ class ScoringModel(nn.Module):
         self.center.copy_(torch.as_tensor(center, dtype=torch.float32))
         self.scale.copy_(torch.as_tensor(np.maximum(scale, 1e-6), dtype=torch.float32))
 
+    def raw(self, x: torch.Tensor) -> torch.Tensor:
+        """The last layer's output: (B, 1) for the paper's f, (B, outputs) logits otherwise."""
+        return self.net(((x - self.center) / self.scale).clamp(-CLIP, CLIP))
+
     def logit(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(((x - self.center) / self.scale).clamp(-CLIP, CLIP)).squeeze(-1)
+        out = self.raw(x)
+        if self.head == "paper":
+            return out.squeeze(-1)
+        if self.head == "components":
+            return out[:, 0] - torch.logsumexp(out[:, 1:], dim=-1)
+        q = torch.softmax(out / self.temperature, dim=-1)
+        share = (q / self.shared_weights.clamp_min(1e-6)).min(dim=-1).values.clamp(1e-6, 1 - 1e-6)
+        return torch.log(share) - torch.log1p(-share)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.logit(x))
@@ -67,10 +105,22 @@ class ScoringModel(nn.Module):
 
     @torch.no_grad()
     def flip(self) -> None:
-        """f <- 1 - f exactly: sigmoid(-z) = 1 - sigmoid(z), so negate the output layer."""
+        """Swap what is called optimal with its alternative.
+
+        The paper's f: f <- 1 - f exactly (sigmoid(-z) = 1 - sigmoid(z): negate the output layer).
+        Components: the optimal and the shared suboptimal component trade places.
+        """
         last = self.net[-1]
-        last.weight.neg_()
-        last.bias.neg_()
+        if self.head == "paper":
+            last.weight.neg_()
+            last.bias.neg_()
+            return
+        if self.head == "consensus":
+            raise ValueError("a consensus f has no alternative to flip to: π* is what the operators share")
+        order = torch.arange(self.outputs)
+        order[0], order[1] = 1, 0
+        last.weight.copy_(last.weight[order])
+        last.bias.copy_(last.bias[order])
 
     def save(self, directory: str | Path, metadata: dict) -> Path:
         """Write `model.safetensors` and `model.json` into `directory`, each atomically."""
@@ -80,6 +130,8 @@ class ScoringModel(nn.Module):
             "state_dim": self.state_dim,
             "action_dim": self.action_dim,
             "hidden": list(self.hidden),
+            "outputs": self.outputs,
+            "head": self.head,
             "torch": torch.__version__,
             **metadata,
         }
@@ -96,6 +148,8 @@ class ScoringModel(nn.Module):
             if not p.is_file():
                 raise FileNotFoundError(f"no scoring model at {directory}: {p.name} is missing")
         meta = json.loads(meta_path.read_text())
-        model = cls(meta["state_dim"], meta["action_dim"], meta["hidden"])
+        model = cls(
+            meta["state_dim"], meta["action_dim"], meta["hidden"], meta.get("outputs", 1), meta.get("head", "paper")
+        )
         model.load_state_dict(load_file(str(weights_path)))
         return model.to(device).eval(), meta

@@ -1,0 +1,123 @@
+"""How far a Stage 1 result can be trusted: an interval for every α̂, and a verdict with its reasons.
+
+Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound of each:
+  - sampling: a bootstrap over whole episodes (single samples when there are none) of each
+    operator's own labelled scores — episodes, because samples within one are far from independent;
+  - the fit: the range of the α̂ that every accepted restart reached, each read in the selected
+    restart's orientation — restarts that agree on a wrong answer do not widen it, but restarts
+    that disagree show that the data do not settle the answer;
+  - the labelling: the fraction of samples labelled optimal (f > 0.5) and the mean posterior that
+    a sample is optimal are both consistent estimates of α when f is right; where f is unsure, they
+    part, and the truth has so far lain between or near them (a bias the bootstrap cannot see).
+A result is untrusted when any check in `assess` fails; the reasons say which, in words a user can
+act on. Untrusted results are still written and published, marked so everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.dataset import FleetDataset
+    from hetero_il_ros.core.em import Stage1Result
+
+LEVEL = 0.9  # nominal coverage of the intervals
+BOOTSTRAPS = 400
+MAX_WIDTH = 0.3  # an interval wider than this says the data do not pin α down
+MAX_RESTART_SPREAD = 0.15  # accepted restarts further apart than this on one operator disagree
+MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an α̂
+
+
+@dataclass(frozen=True)
+class Trust:
+    trusted: bool
+    reasons: tuple[str, ...]  # why not; empty when trusted
+    low: np.ndarray  # per operator, the interval's bounds
+    high: np.ndarray
+
+    def summary(self) -> dict:
+        return {
+            "trusted": self.trusted,
+            "reasons": list(self.reasons),
+            "level": LEVEL,
+            "low": self.low.tolist(),
+            "high": self.high.tolist(),
+        }
+
+
+def labelling_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
+    """Per operator, the lower and higher of the hard-label fraction and the mean posterior of being optimal."""
+    from hetero_il_ros.core.em import e_step
+
+    hard = np.array([float((s > 0.5).mean()) for s in result.scores])
+    if result.config.model == "paper":
+        soft = e_step(result.scores, result.alpha, "posterior", result.config.alpha_prime)
+    else:
+        soft = np.array([float(np.mean(s)) for s in result.scores])
+    return np.minimum(hard, soft), np.maximum(hard, soft)
+
+
+def per_sample_expertise(result: Stage1Result) -> list[np.ndarray]:
+    """Per sample, what each operator's α̂ is the mean of: the hard E-step's 0/1 labels, else the scores."""
+    if result.config.model == "paper" and result.config.e_step == "hard":
+        return [(s > 0.5).astype(np.float64) for s in result.scores]
+    return [np.asarray(s, np.float64) for s in result.scores]
+
+
+def bootstrap_intervals(
+    values: list[np.ndarray], groups: list[np.ndarray | None], level: float = LEVEL, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile intervals of each operator's mean of `values`, resampling its groups (episodes) whole."""
+    rng = np.random.default_rng(seed)
+    low, high = np.empty(len(values)), np.empty(len(values))
+    tail = (1 - level) / 2
+    for i, (v, g) in enumerate(zip(values, groups, strict=True)):
+        _, group = np.unique(np.arange(len(v)) if g is None else g, return_inverse=True)
+        sums, counts = np.bincount(group, weights=v), np.bincount(group).astype(np.float64)
+        draws = rng.integers(0, len(sums), size=(BOOTSTRAPS, len(sums)))
+        means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+        low[i], high[i] = np.quantile(means, [tail, 1 - tail])
+    return low, high
+
+
+def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
+    """Per operator, the lowest and highest α̂ of the accepted restarts, each in the selected one's orientation."""
+    estimates = []
+    for r in result.restarts:
+        if r.accepted:
+            options = (r.alpha, r.sigma)
+            estimates.append(min(options, key=lambda a: float(np.abs(a - result.alpha).sum())))
+    if not estimates:
+        return result.alpha.copy(), result.alpha.copy()
+    stacked = np.vstack(estimates)
+    return stacked.min(axis=0), stacked.max(axis=0)
+
+
+def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
+    """The intervals and the verdict (module docstring) for `result` on the fleet it was fitted to."""
+    values = per_sample_expertise(result)
+    boot_low, boot_high = bootstrap_intervals(values, [d.episodes for d in dataset], seed=result.config.seed)
+    fit_low, fit_high = restart_range(result)
+    label_low, label_high = labelling_range(result)
+    low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]), 0.0, 1.0)
+    high = np.clip(np.maximum.reduce([boot_high, fit_high, label_high]), 0.0, 1.0)
+    reasons = []
+    if result.alignment.status == "inconsistent":
+        reasons.append("the expert's answers contradict the labels: which samples are optimal is in doubt")
+    advice = result.pooling_advice()
+    if advice and result.pooled:
+        reasons.append(advice)
+    spread = fit_high - fit_low
+    for i in np.flatnonzero(spread > MAX_RESTART_SPREAD):
+        reasons.append(
+            f"restarts that passed every check disagree on {result.ids[i]!r} by {spread[i]:.2f}: "
+            "the recordings do not settle its expertise (more restarts, more data, or more alignment queries)"
+        )
+    for i in np.flatnonzero((high - low) > MAX_WIDTH):
+        reasons.append(f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on")
+    for i in np.flatnonzero(dataset.sizes < MIN_SAMPLES):
+        reasons.append(f"{result.ids[i]!r} has only {dataset.sizes[i]} samples (fewer than {MIN_SAMPLES})")
+    return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high)

@@ -1,0 +1,118 @@
+"""Stage 1's models for operators who each fail their own way (core/consensus.py, core/components.py),
+and restarts in worker processes."""
+
+import numpy as np
+import pytest
+import torch
+
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.synthetic import synthetic_fleet
+
+FAST = dict(lr=1e-3, epochs=20, restarts=2, batch_size=500, n_queries=0)
+
+
+def per_operator_fleet(alphas, samples=1500, seed=0, episode_length=50):
+    """s ~ N(0, I); π*: a = A s; operator i's own bad behaviour: a = B_i s + c_i (each distinct);
+    whole episodes of `episode_length` samples are π*'s or not."""
+    rng = np.random.default_rng(seed)
+    s_dim, a_dim, noise = 4, 2, 0.3
+    gain_opt = rng.normal(size=(a_dim, s_dim))
+    arrays, truth, episodes = {}, {}, {}
+    for i, alpha in enumerate(alphas):
+        gain_bad = gain_opt + rng.normal(size=(a_dim, s_dim))
+        offset_bad = rng.normal(size=a_dim)
+        n_episodes = samples // episode_length
+        good = np.zeros(n_episodes, bool)
+        good[: round(alpha * n_episodes)] = True
+        rng.shuffle(good)
+        optimal = np.repeat(good, episode_length)
+        episodes[f"op_{i}"] = np.repeat(np.arange(n_episodes), episode_length)
+        states = rng.normal(size=(samples, s_dim))
+        mean = np.where(optimal[:, None], states @ gain_opt.T, states @ gain_bad.T + offset_bad)
+        arrays[f"op_{i}"] = (states, mean + noise * rng.normal(size=(samples, a_dim)))
+        truth[f"op_{i}"] = optimal
+    return FleetDataset.from_arrays(arrays, episodes=episodes), truth
+
+
+def test_consensus_recovers_expertise_when_every_operator_fails_in_its_own_way():
+    alphas = [0.1, 0.3, 0.5, 0.7, 0.9]
+    dataset, truth = per_operator_fleet(alphas)
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    res = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
+    assert np.abs(res.alpha - realised).mean() < 0.08
+    assert list(np.argsort(res.alpha)) == list(np.argsort(realised))
+    # and each sample's score says which of its samples are π*'s
+    pred = np.concatenate(res.scores) > 0.5
+    assert (pred == np.concatenate([truth[i] for i in dataset.ids])).mean() > 0.9
+    # the paper's single π_sub cannot represent this fleet: it collapses onto one operator
+    paper = fit_stage1(dataset, Stage1Config(model="paper", **FAST))
+    assert np.abs(paper.alpha - realised).mean() > 0.2
+
+
+def test_a_consensus_f_scores_new_samples_as_saved_and_cannot_be_flipped(tmp_path):
+    dataset, _ = per_operator_fleet([0.2, 0.5, 0.8], samples=1000)
+    res = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
+    x, _ = dataset.features()
+    res.model.save(tmp_path / "m", res.metadata())
+    loaded, meta = ScoringModel.load(tmp_path / "m")
+    assert meta["head"] == "consensus" and meta["model"] == "consensus"
+    np.testing.assert_array_equal(loaded.score(x), res.model.score(x))
+    assert 0.0 <= loaded.score(x).min() and loaded.score(x).max() <= 1.0
+    with pytest.raises(ValueError, match="no alternative"):
+        loaded.flip()
+    # an expert who calls the confident π* samples wrong makes the verdict inconsistent: no flip
+    from hetero_il_ros.core.alignment import AlignmentOutcome
+
+    alpha = res.alpha.copy()
+    res.apply_alignment(AlignmentOutcome("flipped"))
+    assert res.alignment.status == "inconsistent"
+    np.testing.assert_array_equal(res.alpha, alpha)
+
+
+def test_a_flip_trades_optimal_and_shared_components_in_f_alpha_and_scores():
+    dataset, _ = per_operator_fleet([0.2, 0.8], samples=600)
+    res = fit_stage1(dataset, Stage1Config(model="components", **{**FAST, "restarts": 1, "epochs": 5}))
+    x, _ = dataset.features()
+    f_before, alpha, sigma = res.model.score(x), res.alpha.copy(), res.sigma.copy()
+    scores, alt = [s.copy() for s in res.scores], [s.copy() for s in res.alt_scores]
+    res.model.flip()
+    f_flipped = res.model.score(x)
+    res.model.flip()
+    np.testing.assert_allclose(res.model.score(x), f_before, atol=1e-6)  # a flip is its own inverse
+    assert not np.allclose(f_flipped, f_before)
+    from hetero_il_ros.core.alignment import AlignmentOutcome
+
+    res.apply_alignment(AlignmentOutcome("flipped"))
+    np.testing.assert_array_equal(res.alpha, sigma)
+    np.testing.assert_array_equal(res.sigma, alpha)
+    for a, b in zip(res.scores, alt, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert res.scores[0] is not scores[0]
+
+
+def test_component_model_saves_and_loads_with_its_components(tmp_path):
+    model = ScoringModel(4, 2, (16,), outputs=5, head="components")
+    model.save(tmp_path / "m", {"note": "x"})
+    loaded, meta = ScoringModel.load(tmp_path / "m")
+    assert meta["outputs"] == 5 and loaded.head == "components"
+    x = torch.randn(7, 6)
+    torch.testing.assert_close(loaded(x), model(x))
+    with pytest.raises(ValueError, match="outputs"):
+        ScoringModel(4, 2, outputs=2)
+
+
+@pytest.mark.parametrize("model", ["paper", "components"])
+def test_restarts_in_worker_processes_equal_the_sequential_run(model):
+    dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=800, seed=0)
+    cfg = dict(model=model, lr=1e-3, epochs=10, restarts=3, n_queries=0)
+    events = {1: [], 2: []}
+    runs = {w: fit_stage1(dataset, Stage1Config(**cfg, workers=w), progress=events[w].append) for w in (1, 2)}
+    np.testing.assert_array_equal(runs[1].alpha, runs[2].alpha)
+    for a, b in zip(runs[1].restarts, runs[2].restarts, strict=True):
+        assert a.state_dict.keys() == b.state_dict.keys()
+        assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)
+    # every epoch of every restart was reported, from the workers as from the sequential run
+    assert len(events[1]) == len(events[2]) == 3 * 10
+    assert sorted((e.restart, e.epoch) for e in events[2]) == sorted((e.restart, e.epoch) for e in events[1])

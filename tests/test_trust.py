@@ -1,0 +1,44 @@
+"""Intervals and the trust verdict of a Stage 1 result (core/trust.py)."""
+
+import numpy as np
+
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.synthetic import synthetic_fleet
+from hetero_il_ros.core.trust import MIN_SAMPLES, assess, bootstrap_intervals
+
+
+def test_bootstrap_intervals_cover_the_mean_at_their_nominal_rate():
+    rng = np.random.default_rng(0)
+    hits, trials = 0, 200
+    for _ in range(trials):
+        episodes = np.repeat(np.arange(40), 25)
+        skill = np.repeat(rng.random(40) < 0.3, 25).astype(float)  # whole episodes good or not
+        low, high = bootstrap_intervals([skill], [episodes], seed=int(rng.integers(1 << 30)))
+        hits += low[0] <= 0.3 <= high[0]
+    assert 0.82 <= hits / trials <= 0.97  # nominal 0.9
+
+
+def test_episodes_widen_the_interval_over_samples_alone():
+    episodes = np.repeat(np.arange(20), 50)
+    skill = np.repeat(np.arange(20) % 3 == 0, 50).astype(float)
+    by_episode = bootstrap_intervals([skill], [episodes])
+    by_sample = bootstrap_intervals([skill], [None])
+    assert by_episode[1][0] - by_episode[0][0] > 3 * (by_sample[1][0] - by_sample[0][0])
+
+
+def test_a_clear_fleet_is_trusted_and_its_intervals_hold_the_truth():
+    dataset, truth, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
+    res = fit_stage1(dataset, Stage1Config(lr=1e-3, epochs=20, restarts=3, n_queries=0, pool="sample"))
+    verdict = assess(res, dataset)
+    realised = truth.realised_alphas(dataset)
+    assert verdict.trusted, verdict.reasons
+    assert np.all(verdict.low <= realised) and np.all(realised <= verdict.high)
+    assert np.all(verdict.high - verdict.low < 0.1)
+
+
+def test_a_tiny_operator_makes_the_result_untrusted_and_says_who():
+    dataset, _, _ = synthetic_fleet([0.2, 0.8], samples=MIN_SAMPLES - 50, seed=3, separation=3.0)
+    res = fit_stage1(dataset, Stage1Config(lr=1e-3, epochs=10, restarts=2, n_queries=0, pool="sample"))
+    verdict = assess(res, dataset)
+    assert not verdict.trusted
+    assert any("'demo_0' has only 150 samples" in r for r in verdict.reasons)
