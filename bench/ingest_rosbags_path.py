@@ -6,15 +6,14 @@ deserialiser, as before issue 6. bench/ingest_speed.py runs it as the in-run bas
 
 from __future__ import annotations
 
-from hetero_il_ros.bag_io import generic, reader
+from hetero_il_ros.bag_io import bag_source, generic, reader
 
 
 def rosbags_only() -> None:
     """Route every read through rosbags (the fallback the fast paths keep for other storages)."""
     reader.single_mcap = lambda path: None
-    generic.single_mcap = lambda path: None
-    generic._joint_state = lambda raw, last: None
-    generic._multiarray = lambda raw, msgtype, rd: rd.deserialize(raw, msgtype).data
+    bag_source.single_mcap = lambda path: None
+    generic.FAST_DECODE = False
 
 
 if __name__ == "__main__":

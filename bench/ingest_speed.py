@@ -53,7 +53,7 @@ from ingest_rosbags_path import rosbags_only  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
 from rosbags.rosbag2 import Reader  # noqa: E402
 
-from hetero_il_ros.bag_io import generic, reader  # noqa: E402
+from hetero_il_ros.bag_io import bag_source, generic, reader  # noqa: E402
 from hetero_il_ros.bag_io.generic import read_generic_bag  # noqa: E402
 from hetero_il_ros.bag_io.reader import read_demo_bag  # noqa: E402
 from hetero_il_ros.bag_io.topics import SAMPLE_TOPIC  # noqa: E402
@@ -165,12 +165,12 @@ def anyreader_numpy(bag: Path) -> int:
 @contextmanager
 def rosbags_path():
     """bag_io with its fast paths off (what bench/ingest_rosbags_path.py does to the node)."""
-    saved = reader.single_mcap, generic.single_mcap, generic._joint_state, generic._multiarray
+    saved = reader.single_mcap, bag_source.single_mcap, generic.FAST_DECODE
     rosbags_only()
     try:
         yield
     finally:
-        reader.single_mcap, generic.single_mcap, generic._joint_state, generic._multiarray = saved
+        reader.single_mcap, bag_source.single_mcap, generic.FAST_DECODE = saved
 
 
 def read_demo_rosbags(bag: Path) -> int:

@@ -86,7 +86,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     try:
         config = _stage1_config(args)
-        dataset, truth = _load_fleet(args)
+        dataset, truth, read = _load_fleet(args)
     except (FleetError, FileNotFoundError, ValueError, BagReadError) as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -123,35 +123,45 @@ def cmd_score(args: argparse.Namespace) -> int:
         f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
     )
     if args.out:
-        save_run(result, args.out)
+        save_run(result, args.out, dataset=dataset, fleet=read.description() if read else None)
         print(f"wrote {args.out}/model, scores.npz, expertise.json", file=sys.stderr)
     return EXIT_OK
 
 
 def _load_fleet(args: argparse.Namespace):
-    """The fleet and, when it has one and --oracle asks for it, its ground truth."""
-    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
-    from hetero_il_ros.bag_io.reader import BagReadError
+    """(dataset, ground truth or None, FleetRead or None for a synthetic fleet)."""
     from hetero_il_ros.core.fleet_sim import table6_alphas
     from hetero_il_ros.core.synthetic import synthetic_fleet
 
     if args.synthetic:
         alphas = table6_alphas(6, args.synthetic)
         dataset, truth, _ = synthetic_fleet(alphas, samples=args.samples, separation=6.0, seed=args.seed)
-        return dataset, truth
-    dataset, recordings, failures = load_fleet(args.fleet)
-    for demo_id, reason in failures.items():
-        print(f"warning: demonstrator {demo_id!r} skipped: {reason}", file=sys.stderr)
-    for rec in recordings.values():
+        return dataset, truth, None
+    dataset, read, truth = read_fleet_for(args.fleet, args)
+    return dataset, (truth if args.oracle else None), read
+
+
+def read_fleet_for(fleet: str, args: argparse.Namespace):
+    """The fleet as `--fleet` and the fleet flags describe it: (dataset, FleetRead, ground truth or None).
+
+    Every skipped bag and every problem is printed first (on stderr, as warnings), so a refusal for
+    too few usable demonstrators comes after the reasons."""
+    from hetero_il_ros.bag_io.fleet import dataset_of, load_ground_truth, read_fleet
+    from hetero_il_ros.bag_io.fleet_options import given_in_args
+    from hetero_il_ros.bag_io.reader import BagReadError
+
+    read = read_fleet(fleet, given_in_args(args))
+    for skipped in read.skipped:
+        print(f"warning: {skipped.line()}", file=sys.stderr)
+    for rec in read.recordings.values():
         for problem in rec.problems:
             print(f"warning: {rec.path}: {problem}", file=sys.stderr)
-    truth = None
-    if args.oracle:
-        try:
-            truth = load_ground_truth(args.fleet, recordings)
-        except BagReadError:
-            truth = None  # a real fleet: no labels, no oracle
-    return dataset, truth
+    dataset = dataset_of(read)
+    try:
+        truth = load_ground_truth(read.fleet, read.recordings)
+    except BagReadError:
+        truth = None  # a real fleet: no labels
+    return dataset, read, truth
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -190,6 +200,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                     "policies": str(args.policies),
                 },
                 progress=lambda i: bar.update(1),
+                bag_format=args.bag_format,
             )
     except (FileNotFoundError, ValueError, BagExistsError) as err:
         print(f"hetero-il record: {err}", file=sys.stderr)
@@ -244,6 +255,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
+    from hetero_il_ros.bag_io.record import BAG_FORMATS
     from hetero_il_ros.core.fleet_sim import MIXTURES
 
     parser = argparse.ArgumentParser(
@@ -269,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="folder for the model, scores and expertise (written atomically)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    add_fleet_arguments(p)
     _add_stage1_args(p)
     p.set_defaults(func=cmd_score)
     p = sub.add_parser("record", help="record a simulated fleet into bags", description=cmd_record.__doc__)
@@ -304,6 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
         "trained policies are usually run to demonstrate); much harder to score: see BENCHMARKS.md",
     )
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument(
+        "--bag-format",
+        choices=BAG_FORMATS,
+        default="schema",
+        help="our DemoSample messages, or what a robot records: JointState states, Float64MultiArray commands, "
+        "episodes separated by a pause, truth in labels/<id>.npy (default %(default)s)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="new folder for the fleet (refused if it holds anything)")
     p.set_defaults(func=cmd_record)

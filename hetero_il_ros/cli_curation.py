@@ -66,14 +66,11 @@ def load_run(run_dir: str | Path) -> ScoringRun:
     return ScoringRun(run, meta, scores)
 
 
-def load_scored_fleet(fleet: str | Path, run: ScoringRun):
-    """The fleet's dataset, recordings and ground truth (None for a real fleet), checked against the run."""
-    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
-    from hetero_il_ros.bag_io.reader import BagReadError
+def load_scored_fleet(fleet: str | Path, run: ScoringRun, args: argparse.Namespace):
+    """The fleet's dataset, its FleetRead and ground truth (None for a real fleet), checked against the run."""
+    from hetero_il_ros.cli import read_fleet_for
 
-    dataset, recordings, failures = load_fleet(fleet)
-    for demo_id, reason in failures.items():
-        print(f"warning: demonstrator {demo_id!r} skipped: {reason}", file=sys.stderr)
+    dataset, read, truth = read_fleet_for(fleet, args)
     ids = run.meta["demonstrators"]
     if sorted(dataset.ids) != sorted(ids):
         raise InputError(
@@ -83,14 +80,11 @@ def load_scored_fleet(fleet: str | Path, run: ScoringRun):
         n = len(run.scores[demo.demonstrator_id])
         if n != len(demo):
             raise InputError(
-                f"{recordings[demo.demonstrator_id].path}: {len(demo)} usable samples, but run {run.path} scored "
-                f"{n} for {demo.demonstrator_id!r}: the bag changed since scoring; rescore"
+                f"{read.recordings[demo.demonstrator_id].path}: {len(demo)} usable samples, but run {run.path} "
+                f"scored {n} for {demo.demonstrator_id!r}: the bags or the fleet settings changed since scoring; "
+                "rescore"
             )
-    try:
-        truth = load_ground_truth(fleet, recordings)
-    except BagReadError:
-        truth = None  # a real fleet: no labels
-    return dataset, recordings, truth
+    return dataset, read, truth
 
 
 def scored_demonstrators(dataset, recordings, run: ScoringRun) -> list:
@@ -117,6 +111,18 @@ def scored_demonstrators(dataset, recordings, run: ScoringRun) -> list:
     return demos
 
 
+def _check_scored_bags_possible(read) -> None:
+    """Scored bags copy one DemoSample bag per demonstrator: say so before anything is written."""
+    if read.fleet.options.generic:
+        raise InputError(
+            "--scored-bags writes scores beside DemoSample messages; this fleet's bags hold generic topics "
+            "(state_topic/action_topic): use --top-k or --threshold, whose curated bags carry every score"
+        )
+    several = [k for k, r in read.recordings.items() if len(r.parts) > 1]
+    if several:
+        raise InputError(f"--scored-bags takes one bag per demonstrator; {', '.join(several)} have several")
+
+
 def _input_errors() -> tuple[type[Exception], ...]:
     """What bad paths and arguments raise here (InputError, FleetError are ValueErrors; missing files OSErrors)."""
     from hetero_il_ros.bag_io.reader import BagReadError
@@ -128,6 +134,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Curated subset (--top-k or --threshold) and/or scored bags (--scored-bags) of a scored fleet."""
     from tqdm import tqdm
 
+    from hetero_il_ros.bag_io.manifest import inside
     from hetero_il_ros.bag_io.scored import write_scored_bag
     from hetero_il_ros.curation import export_curated, select
 
@@ -141,8 +148,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         if out.exists():
             raise InputError(f"{out} already exists: refusing to write over an export; choose a new folder")
         run = load_run(args.run)
-        dataset, recordings, _ = load_scored_fleet(args.fleet, run)
-        demos = scored_demonstrators(dataset, recordings, run)
+        dataset, read, _ = load_scored_fleet(args.fleet, run, args)
+        if args.scored_bags:
+            _check_scored_bags_possible(read)
+        demos = scored_demonstrators(dataset, read.recordings, run)
         selection = select([d.scores for d in demos], rule, parameter) if rule else None
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
@@ -164,7 +173,7 @@ def cmd_export(args: argparse.Namespace) -> int:
                     keys = np.stack([d.episodes, d.steps], axis=1)
                     write_scored_bag(
                         d.source_bag,
-                        staging / SCORED_DIR / d.demonstrator_id,
+                        inside(staging / SCORED_DIR, d.demonstrator_id),
                         d.demonstrator_id,
                         d.scores,
                         keys,
@@ -189,8 +198,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     try:
         curves = load_learning_curves(args.learning_curves) if args.learning_curves else None
         run = load_run(args.run)
-        dataset, recordings, truth = load_scored_fleet(args.fleet, run)
-        data = report_data(dataset, recordings, truth, run, {"fleet": str(args.fleet), "run": str(args.run)})
+        dataset, read, truth = load_scored_fleet(args.fleet, run, args)
+        sources = {"fleet": str(args.fleet), "run": str(args.run)}
+        data = report_data(dataset, read.recordings, truth, run, sources, [s.as_dict() for s in read.skipped])
         path = write_report(args.out, data, learning_curves=curves)
     except _input_errors() as err:
         print(f"hetero-il report: {err}", file=sys.stderr)
@@ -199,7 +209,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str]):
+def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=()):
     """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below)."""
     from hetero_il_ros.report import ReportData
 
@@ -225,6 +235,7 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         true_alpha=truth.realised_alphas(dataset) if truth is not None else None,
         labels=truth.aligned(dataset) if truth is not None else None,
         sources=sources,
+        skipped=list(skipped),
     )
 
 
@@ -294,5 +305,8 @@ def add_curation_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_inputs(p: argparse.ArgumentParser) -> None:
+    from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
+
     p.add_argument("--fleet", required=True, help="folder with one bag per demonstrator, or a fleet.yaml manifest")
     p.add_argument("--run", required=True, help="the --out folder of hetero-il score (model/, scores.npz)")
+    add_fleet_arguments(p)

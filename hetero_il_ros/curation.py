@@ -103,6 +103,7 @@ def export_curated(
     `provenance` (model dir, run dir, fleet, command, ...) goes into the manifest as it is.
     `progress(n)` is called after each demonstrator's bag with the samples it holds.
     """
+    from hetero_il_ros.bag_io.manifest import MANIFEST, VERSION, inside
     from hetero_il_ros.bag_io.writer import DemoBagWriter
 
     out = Path(out_dir)
@@ -113,7 +114,7 @@ def export_curated(
     for demo, keep in zip(demos, selection.keep, strict=True):
         if not keep.any():
             continue
-        with DemoBagWriter(out / BAGS_DIR / demo.demonstrator_id, demo.demonstrator_id) as writer:
+        with DemoBagWriter(inside(out / BAGS_DIR, demo.demonstrator_id), demo.demonstrator_id) as writer:
             for i in np.flatnonzero(keep):
                 writer.write(
                     int(demo.episodes[i]), int(demo.steps[i]), int(demo.stamps_ns[i]), demo.states[i], demo.actions[i]
@@ -123,7 +124,8 @@ def export_curated(
             progress(int(keep.sum()))
     curation = {"rule": selection.rule, "parameter": selection.parameter}
     atomic_write_text(
-        out / BAGS_DIR / "fleet.yaml", yaml.safe_dump({"demonstrators": bags, "curation": curation}, sort_keys=False)
+        out / BAGS_DIR / MANIFEST,
+        yaml.safe_dump({"version": VERSION, "demonstrators": bags, "curation": curation}, sort_keys=False),
     )
     atomic_savez(out / CURATED_NPZ, _curated_arrays(demos, selection))
     manifest = {

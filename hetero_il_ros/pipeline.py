@@ -15,6 +15,7 @@ Exit codes: 0 done, 1 a node failed, exited early, or the run timed out (the rea
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import signal
@@ -215,12 +216,14 @@ class Pipeline:
 
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> None:
+        from hetero_il_ros.bag_io.fleet_options import given_in_args, ros_parameters
         from hetero_il_ros.nodes.trainer import DONE
 
         a = self.args
         deadline = time.monotonic() + a.timeout
         threads = {"torch_threads": a.threads}
-        self.start("ingest", {"fleet": a.fleet})
+        fleet_params = ros_parameters(given_in_args(a))
+        self.start("ingest", {"fleet": a.fleet, **fleet_params})
         self.start(
             "trainer",
             {
@@ -236,7 +239,7 @@ class Pipeline:
             },
         )
         if a.alignment == "oracle":
-            self.start("oracle", {"fleet": a.fleet})
+            self.start("oracle", {"fleet": a.fleet, **fleet_params})
         self.wait(lambda: self.summary is not None and self.summary.finished, "ingest to finish", deadline)
         accepted = [r.demonstrator_id for r in self.summary.reports if r.accepted]
         for r in self.summary.reports:
@@ -298,17 +301,16 @@ class Pipeline:
         )
 
 
-def _truth(fleet: str) -> dict[str, float] | None:
-    """Realised expertise per demonstrator from the fleet's labels; None for a fleet without them."""
-    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
-    from hetero_il_ros.bag_io.reader import BagReadError
+def _truth(args: argparse.Namespace, out: Path) -> dict[str, float] | None:
+    """Realised expertise per demonstrator from the fleet's labels (None for a fleet without them);
+    the fleet as read, with its skipped bags, goes to OUT/scorer/fleet.json."""
+    from hetero_il_ros.cli import read_fleet_for
+    from hetero_il_ros.core.atomic import atomic_write_text
+    from hetero_il_ros.run_output import FLEET_JSON
 
-    dataset, recordings, _ = load_fleet(fleet)
-    try:
-        truth = load_ground_truth(fleet, recordings)
-    except BagReadError:
-        return None
-    return dict(zip(dataset.ids, truth.realised_alphas(dataset).tolist(), strict=True))
+    dataset, read, truth = read_fleet_for(args.fleet, args)
+    atomic_write_text(out / "scorer" / FLEET_JSON, json.dumps(read.description(), indent=2))
+    return None if truth is None else dict(zip(dataset.ids, truth.realised_alphas(dataset).tolist(), strict=True))
 
 
 def _interrupt(signum: int, frame) -> None:
@@ -328,7 +330,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
             raise ValueError(f"{fleet} does not name its task (no recording.env_id in fleet.yaml): pass --env")
         if min(args.trainer_iterations, args.env_steps, args.eval_episodes) < 1:
             raise ValueError("--trainer-iterations, --env-steps and --eval-episodes must be >= 1")
-        truth = _truth(args.fleet)
+        out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
+        truth = _truth(args, out)
     except (FileNotFoundError, ValueError, FleetError, BagReadError, yaml.YAMLError) as err:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -340,7 +343,6 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
     (out / "logs").mkdir(parents=True, exist_ok=True)
     domain = isolate_ros()
     say(f"fleet {fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
@@ -371,6 +373,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
 
 def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
     """`hetero-il pipeline`, registered on hetero-il's subparsers."""
+    from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
+
     p = sub.add_parser(
         "pipeline",
         help="run the node suite (ingest, scorer, oracle, trainer) on a fleet, each node a process",
@@ -396,6 +400,7 @@ def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
         "--timeout", type=float, default=3600.0, help="longest the whole run may take, s (default %(default)s)"
     )
     p.add_argument("--threads", type=int, default=1, help="torch threads per node (default %(default)s)")
+    add_fleet_arguments(p)
     _add_stage1_args(p)
     g = p.add_argument_group("Stage 2 (the trainer node)")
     g.add_argument("--env", help="gymnasium task (default: the one the fleet's manifest names)")

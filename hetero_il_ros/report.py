@@ -57,6 +57,7 @@ class ReportData:
     true_alpha: np.ndarray | None = None
     labels: list[np.ndarray] | None = None  # ground truth per scored sample (simulated fleets)
     sources: dict[str, str] = field(default_factory=dict)  # shown at the top: fleet, run, ...
+    skipped: Sequence[dict[str, str]] = ()  # bags left out of the fleet: demonstrator, bag, reason
 
     @classmethod
     def from_result(
@@ -111,6 +112,8 @@ def write_report(
         _section("EM restarts", _restart_table(data), _figure(_restart_figure(data))),
         _section("Alignment", _alignment_html(data)),
     ]
+    if data.skipped:
+        sections.insert(0, _section("Skipped bags", _skipped_table(data)))
     if learning_curves:
         sections.append(
             _section(
@@ -145,6 +148,18 @@ img {{ max-width: 100%; }}
 {body}
 </body></html>
 """
+
+
+def _skipped_table(data: ReportData) -> str:
+    rows = "".join(
+        f"<tr><td>{html.escape(s['demonstrator'])}</td><td class='text'><code>{html.escape(s['bag'])}</code></td>"
+        f"<td class='text'>{html.escape(s['reason'])}</td></tr>"
+        for s in data.skipped
+    )
+    return (
+        f"<p class='bad'>{len(data.skipped)} bag(s) could not be used and are not in this run.</p>"
+        f"<table><tr><th>demonstrator</th><th>bag</th><th>reason</th></tr>{rows}</table>"
+    )
 
 
 def _section(title: str, *parts: str) -> str:

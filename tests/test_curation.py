@@ -188,7 +188,7 @@ def test_export_keeps_exactly_the_selected_samples(scored_run, tmp_path):
     fleet, run = scored_run
     out = tmp_path / "export"
     assert main(["export", "--fleet", str(fleet), "--run", str(run), "--out", str(out), "--top-k", "0.25"]) == 0
-    run_scores = dict(np.load(run / "scores.npz"))
+    run_scores = {k: v for k, v in np.load(run / "scores.npz").items() if k.startswith("scores/")}  # not episodes/
     n_total = sum(len(s) for s in run_scores.values())
     with np.load(out / "curated.npz") as npz:
         arrays = {k: npz[k] for k in npz.files}
@@ -229,7 +229,7 @@ def test_export_threshold_and_scored_bags(scored_run, tmp_path):
     out = tmp_path / "export"
     args = ["export", "--fleet", str(fleet), "--run", str(run), "--out", str(out), "--threshold", "0.5"]
     assert main([*args, "--scored-bags"]) == 0
-    run_scores = dict(np.load(run / "scores.npz"))
+    run_scores = {k: v for k, v in np.load(run / "scores.npz").items() if k.startswith("scores/")}  # not episodes/
     with np.load(out / "curated.npz") as npz:
         assert len(npz["scores"]) == sum(int((s > 0.5).sum()) for s in run_scores.values())
         assert (npz["scores"] > 0.5).all()

@@ -1,7 +1,14 @@
 """Record a simulated fleet into bags: one per demonstrator, plus a manifest and the ground truth.
 
-`fleet.yaml` (what ingest and the scorer read) names only the bags; the true expertise levels and
-policies go to `ground_truth.yaml`, and per-sample labels to each bag's evaluation topic.
+`fleet.yaml` (what ingest and the scorer read) names the bags and how to read them; the true
+expertise levels and policies go to `ground_truth.yaml`. Two bag formats:
+  - `schema`: our DemoSample messages, per-sample labels on each bag's evaluation topic;
+  - `generic`: what a robot records, for exercising the generic path with known truth. The state
+    is a sensor_msgs/JointState on STATE_TOPIC whose `position` is the whole observation vector
+    (joints named obs_0, obs_1, ...; velocity and effort empty), the action a
+    std_msgs/Float64MultiArray on COMMAND_TOPIC 1 ms after its state; episodes are separated by a
+    1 s pause in the stamps (found again by the default `gap` episode rule), and the per-sample
+    truth goes to `labels/<id>.npy`, named by fleet.yaml's `oracle_labels`.
 """
 
 from __future__ import annotations
@@ -12,12 +19,20 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from hetero_il_ros.bag_io.fleet import MANIFEST
+from hetero_il_ros.bag_io.labels import write_oracle_labels
+from hetero_il_ros.bag_io.manifest import MANIFEST, VERSION, inside
 from hetero_il_ros.bag_io.writer import BagExistsError, DemoBagWriter
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.fleet_sim import Policy, Trajectories, mixture_demonstrator
 
 GROUND_TRUTH = "ground_truth.yaml"
+BAG_FORMATS = ("schema", "generic")
+STATE_TOPIC = "/robot/joint_states"
+COMMAND_TOPIC = "/robot/command"
+LABELS_DIR = "labels"
+EPISODE_PAUSE_NS = 1_000_000_000
+COMMAND_DELAY_NS = 1_000_000
+JOINT_STATE, FLOAT64_ARRAY = "sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray"
 
 
 def write_demonstrator_bag(path: Path, demo_id: str, traj: Trajectories, dt_ns: int, storage: str) -> None:
@@ -28,6 +43,45 @@ def write_demonstrator_bag(path: Path, demo_id: str, traj: Trajectories, dt_ns: 
             writer.write(
                 int(traj.episodes[i]), int(traj.steps[i]), stamp, traj.states[i], traj.actions[i], bool(traj.optimal[i])
             )
+            stamp += dt_ns
+
+
+class GenericBagWriter(DemoBagWriter):
+    """A robot-style bag: JointState states and Float64MultiArray commands (staged and renamed like
+    every bag we write)."""
+
+    def __enter__(self) -> GenericBagWriter:
+        self._writer.open()
+        self._state = self._writer.add_connection(STATE_TOPIC, JOINT_STATE, typestore=self._store)
+        self._command = self._writer.add_connection(COMMAND_TOPIC, FLOAT64_ARRAY, typestore=self._store)
+        t = self._store.types
+        self._js, self._array = t[JOINT_STATE], t[FLOAT64_ARRAY]
+        self._layout = t["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+        return self
+
+    def write_step(self, stamp_ns: int, state: np.ndarray, action: np.ndarray) -> None:
+        header = self._header(
+            stamp=self._time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=self.frame_id
+        )
+        state = np.asarray(state, np.float64)
+        names = [f"obs_{i}" for i in range(len(state))]
+        msg = self._js(header=header, name=names, position=state, velocity=np.zeros(0), effort=np.zeros(0))
+        self._writer.write(self._state, stamp_ns, self._store.serialize_cdr(msg, JOINT_STATE))
+        command = self._array(layout=self._layout, data=np.asarray(action, np.float64))
+        self._writer.write(
+            self._command, stamp_ns + COMMAND_DELAY_NS, self._store.serialize_cdr(command, FLOAT64_ARRAY)
+        )
+        self.count += 1
+
+
+def write_generic_bag(path: Path, demo_id: str, traj: Trajectories, dt_ns: int, storage: str) -> None:
+    """Stamps one control period apart from t = 1 s, and a pause of EPISODE_PAUSE_NS before each new episode."""
+    stamp = 1_000_000_000
+    with GenericBagWriter(path, demo_id, storage=storage) as writer:
+        for i in range(len(traj.states)):
+            if i and traj.episodes[i] != traj.episodes[i - 1]:
+                stamp += EPISODE_PAUSE_NS
+            writer.write_step(stamp, traj.states[i], traj.actions[i])
             stamp += dt_ns
 
 
@@ -44,9 +98,13 @@ def record_fleet(
     mode: str = "separate",
     describe: dict | None = None,
     progress: Callable[[int], None] | None = None,
+    bag_format: str = "schema",
 ) -> Path:
     """Demonstrator i uses suboptimal[i % len(suboptimal)]; returns the fleet folder."""
     import gymnasium as gym
+
+    if bag_format not in BAG_FORMATS:
+        raise ValueError(f"bag_format must be one of {', '.join(BAG_FORMATS)}, got {bag_format!r}")
 
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
@@ -69,7 +127,11 @@ def record_fleet(
             stochastic=stochastic,
             mode=mode,
         )
-        write_demonstrator_bag(out / demo_id, demo_id, traj, dt_ns, storage)
+        if bag_format == "generic":
+            write_generic_bag(inside(out, demo_id), demo_id, traj, dt_ns, storage)
+            write_oracle_labels(out / LABELS_DIR, demo_id, traj.optimal)
+        else:
+            write_demonstrator_bag(inside(out, demo_id), demo_id, traj, dt_ns, storage)
         bags[demo_id] = demo_id
         truth[demo_id] = {
             "alpha": float(alpha),
@@ -88,8 +150,15 @@ def record_fleet(
         "seed": seed,
         "stochastic_actions": stochastic,
         "mixture": mode,
+        "bag_format": bag_format,
         **(describe or {}),
     }
-    atomic_write_text(out / MANIFEST, yaml.safe_dump({"demonstrators": bags, "recording": info}, sort_keys=False))
+    reading = (
+        {"state_topic": [STATE_TOPIC], "action_topic": COMMAND_TOPIC, "oracle_labels": LABELS_DIR}
+        if bag_format == "generic"
+        else {}
+    )
+    manifest = {"version": VERSION, "demonstrators": bags, **reading, "recording": info}
+    atomic_write_text(out / MANIFEST, yaml.safe_dump(manifest, sort_keys=False))
     atomic_write_text(out / GROUND_TRUTH, yaml.safe_dump({"demonstrators": truth, "recording": info}, sort_keys=False))
     return out

@@ -16,10 +16,8 @@ import numpy as np
 from hetero_il_msgs.msg import DemonstrationChunk, IngestReport, IngestSummary
 from rclpy.node import Node
 
-from hetero_il_ros.bag_io.fleet import find_fleet
-from hetero_il_ros.bag_io.generic import read_generic_bag
-from hetero_il_ros.bag_io.reader import BagReadError, DemoRecording, read_demo_bag
-from hetero_il_ros.bag_io.topics import SAMPLE_TOPIC
+from hetero_il_ros.bag_io.fleet import find_fleet, read_demonstrator
+from hetero_il_ros.bag_io.fleet_options import declare_fleet_parameters
 from hetero_il_ros.fleet_transport import make_chunks
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, chunk_to_msg, declare, run
 
@@ -34,8 +32,8 @@ class IngestNode(Node):
             self,
             "fleet",
             "",
-            "fleet location: a folder with one bag (or sub-folder) per "
-            "demonstrator, or a YAML manifest {demonstrators: {id: bag_path}}",
+            "fleet location: a folder with one bag (or sub-folder) per demonstrator, or a fleet.yaml "
+            "manifest; the other fleet settings (state_topic, ...) override the manifest's",
         )
         self.source_id = declare(
             self,
@@ -44,33 +42,7 @@ class IngestNode(Node):
             "name stamped on every chunk (tell several ingest nodes apart)",
         )
         self.chunk_size = declare(self, "chunk_size", 10_000, "samples per published chunk: bounds memory per message")
-        self.kind = declare(
-            self,
-            "input_kind",
-            "schema",
-            "schema: our DemoSample recording schema; generic: state and action on two topics",
-        )
-        self.sample_topic = declare(self, "sample_topic", SAMPLE_TOPIC, "schema input: topic of DemoSample")
-        self.state_topic = declare(
-            self,
-            "state_topic",
-            "/joint_states",
-            "generic input: JointState or Float32/64MultiArray topic with the state",
-        )
-        self.action_topic = declare(
-            self,
-            "action_topic",
-            "/command",
-            "generic input: Float32/64MultiArray, Twist or JointState topic with the action",
-        )
-        self.joint_names = declare(
-            self, "joint_names", [""], "generic input: joint order of the state (default: the first message's)"
-        )
-        self.with_velocity = declare(self, "with_velocity", False, "generic input: append joint velocities")
-        self.pairing = declare(
-            self, "pairing", "previous", "generic input: pair each action with the previous state or the nearest one"
-        )
-        self.tolerance_s = declare(self, "tolerance_s", 0.05, "generic input: largest state-action time gap, s")
+        self.given = declare_fleet_parameters(self)
         self.only = declare(self, "demonstrators", [""], "ingest only these demonstrator ids (default: all)")
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
@@ -81,27 +53,11 @@ class IngestNode(Node):
         self._worker = threading.Thread(target=self._ingest, name="ingest", daemon=True)
         self._worker.start()
 
-    def _read(self, demo_id: str, bag) -> DemoRecording:
-        if self.kind == "generic":
-            names = [n for n in self.joint_names if n]
-            return read_generic_bag(
-                bag,
-                self.state_topic,
-                self.action_topic,
-                demo_id,
-                names,
-                self.with_velocity,
-                self.pairing,
-                self.tolerance_s,
-            )
-        if self.kind != "schema":
-            raise BagReadError(f"input_kind must be 'schema' or 'generic', got {self.kind!r}")
-        return read_demo_bag(bag, self.sample_topic)
-
     def _ingest(self) -> None:
         t0 = time.monotonic()
         try:
-            bags = find_fleet(self.fleet).bags
+            fleet = find_fleet(self.fleet, self.given)
+            bags = fleet.bags
         except (FileNotFoundError, ValueError) as err:
             self.get_logger().error(f"cannot ingest: {err}")
             self._publish_summary(finished=True)
@@ -113,17 +69,18 @@ class IngestNode(Node):
                 return
             if wanted and demo_id not in wanted:
                 continue
-            report = IngestReport(demonstrator_id=demo_id, bag_path=str(bag))
-            try:
-                rec = self._read(demo_id, bag)
-            except (BagReadError, ValueError) as err:
-                report.status, report.reasons = "failed", [str(err)]
-                self.get_logger().error(f"{demo_id}: {err}")
+            report = IngestReport(demonstrator_id=demo_id, bag_path=", ".join(map(str, bag)))
+            rec, skipped = read_demonstrator(fleet, demo_id)
+            for s in skipped:
+                self.get_logger().error(s.line())
+            if rec is None:
+                report.status = "failed"
+                report.reasons = [s.reason if len(bag) == 1 else f"{s.bag}: {s.reason}" for s in skipped]
                 self.reports.append(report)
                 self._publish_summary(finished=False)
                 continue
             finite = np.isfinite(rec.states).all(axis=1) & np.isfinite(rec.actions).all(axis=1)
-            reasons = list(rec.problems)
+            reasons = [f"bag {s.bag} skipped: {s.reason}" for s in skipped] + list(rec.problems)
             if not finite.all():
                 bad = np.flatnonzero(~finite)
                 reasons.append(
@@ -138,7 +95,7 @@ class IngestNode(Node):
                 for chunk in make_chunks(
                     self.source_id,
                     demo_id,
-                    str(bag),
+                    str(rec.path),
                     rec.states[keep],
                     rec.actions[keep],
                     rec.episodes[keep],
@@ -148,7 +105,7 @@ class IngestNode(Node):
                     self._chunks.publish(chunk_to_msg(chunk))
                 total += len(keep)
             for reason in reasons:
-                self.get_logger().warning(f"{demo_id} ({bag}): {reason}")
+                self.get_logger().warning(f"{demo_id} ({rec.path}): {reason}")
             self.reports.append(report)
             self._publish_summary(finished=False)
             self.get_logger().info(

@@ -1,9 +1,12 @@
-"""oracle: answers the scorer's alignment queries from a simulated fleet's ground truth.
+"""oracle: answers the scorer's alignment queries from a fleet's ground truth.
 
 It plays the careful human expert so the pipeline runs unattended (demo, tests): when the scorer
-waits for a verdict it fetches the query, looks each sample up in the bags' evaluation topic, and
-says whether the predicted label is right. It checks that each queried state/action is the one
-in its bag, so a misindexed query is caught instead of answered.
+waits for a verdict it fetches the query, looks each sample up in the fleet's labels (the
+`oracle_labels` folder, or the evaluation topic of bags in our schema), and says whether the
+predicted label is right. It reads the fleet with the same settings as ingest (the same fleet
+parameters), and checks that each queried state/action is the one in its bag, so a misindexed
+query is caught instead of answered. A fleet without labels is logged as such; the node then
+answers nothing (the scorer's verdict timeout applies) instead of failing.
 """
 
 from __future__ import annotations
@@ -13,8 +16,11 @@ from hetero_il_msgs.msg import ScorerStatus
 from hetero_il_msgs.srv import GetAlignmentQuery, SubmitAlignmentVerdict
 from rclpy.node import Node
 
-from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.bag_io.fleet import dataset_of, load_ground_truth, read_fleet
+from hetero_il_ros.bag_io.fleet_options import declare_fleet_parameters
+from hetero_il_ros.bag_io.reader import BagReadError
 from hetero_il_ros.core.alignment import AlignmentQuery, GroundTruthOracle
+from hetero_il_ros.core.errors import FleetError
 from hetero_il_ros.nodes.common import STATUS, declare, run
 from hetero_il_ros.nodes.scorer import QUERY_SRV, STATUS_TOPIC, VERDICT_SRV
 
@@ -22,12 +28,18 @@ from hetero_il_ros.nodes.scorer import QUERY_SRV, STATUS_TOPIC, VERDICT_SRV
 class OracleNode(Node):
     def __init__(self) -> None:
         super().__init__("oracle")
-        fleet = declare(self, "fleet", "", "the simulated fleet (bags with the ground-truth evaluation topic)")
+        fleet = declare(self, "fleet", "", "the fleet with its labels (oracle_labels or the evaluation topic)")
         self.n = declare(self, "n", 0, "samples to ask for (0: the scorer's default)")
-        self.dataset, recordings, failures = load_fleet(fleet)
-        for demo_id, reason in failures.items():
-            self.get_logger().warning(f"{demo_id} has no usable bag: {reason}")
-        self.oracle = GroundTruthOracle(self.dataset, load_ground_truth(fleet, recordings))
+        given = declare_fleet_parameters(self)
+        self.oracle: GroundTruthOracle | None = None
+        try:
+            read = read_fleet(fleet, given)
+            for skipped in read.skipped:
+                self.get_logger().warning(skipped.line())
+            self.dataset = dataset_of(read)
+            self.oracle = GroundTruthOracle(self.dataset, load_ground_truth(read.fleet, read.recordings))
+        except (BagReadError, FleetError, ValueError, OSError) as err:
+            self.get_logger().error(f"no ground truth to answer alignment queries from, answering none: {err}")
         self.answered = 0
         self._busy = False
         self._query = self.create_client(GetAlignmentQuery, QUERY_SRV)
@@ -35,7 +47,9 @@ class OracleNode(Node):
         self.create_subscription(ScorerStatus, STATUS_TOPIC, self._on_status, STATUS)
 
     def _on_status(self, status: ScorerStatus) -> None:
-        if status.phase != "awaiting_verdict" or self._busy or not self._query.service_is_ready():
+        if self.oracle is None or status.phase != "awaiting_verdict" or self._busy:
+            return
+        if not self._query.service_is_ready():
             return
         self._busy = True
         self._query.call_async(GetAlignmentQuery.Request(n=self.n)).add_done_callback(self._on_query)

@@ -144,7 +144,7 @@ class ScorerNode(Node):
                 self._deadline = time.monotonic() + self.verdict_timeout_s
                 self.phase = "awaiting_verdict"
                 self.message = f"call {QUERY_SRV} and answer on {VERDICT_SRV} within {self.verdict_timeout_s:g} s"
-                save_run(result, self.output_dir, {"run_id": self.run_id})
+                save_run(result, self.output_dir, {"run_id": self.run_id}, dataset=self.dataset)
             else:
                 self._publish_results()
                 self.phase, self.message = "done", "orientation not verified by an expert"
@@ -160,7 +160,9 @@ class ScorerNode(Node):
         """Save and publish expertise and scores (caller holds the lock)."""
         res = self.result
         self.revision += 1
-        model_dir = save_run(res, self.output_dir, {"run_id": self.run_id, "revision": self.revision})
+        model_dir = save_run(
+            res, self.output_dir, {"run_id": self.run_id, "revision": self.revision}, dataset=self.dataset
+        )
         msg = FleetExpertise(
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,
