@@ -116,7 +116,7 @@ def _check_scored_bags_possible(read) -> None:
     if read.fleet.options.generic:
         raise InputError(
             "--scored-bags writes scores beside DemoSample messages; this fleet's bags hold generic topics "
-            "(state_topic/action_topic): use --top-k or --threshold, whose curated bags carry every score"
+            "(state_topic/action_topic): use --top-k or --threshold (curated.npz holds every kept sample's score)"
         )
     several = [k for k, r in read.recordings.items() if len(r.parts) > 1]
     if several:

@@ -65,7 +65,7 @@ class BagSource:
         if not self.topics:
             return "no topics"
         names = sorted(self.topics)
-        return f"{', '.join(names)} (types {', '.join(self.topics[t] for t in names)})"
+        return f"{', '.join(names)} (types {', '.join(dict.fromkeys(self.topics[t] for t in names))})"
 
     def require(self, topic: str) -> str:
         """The message type on `topic`, or BagReadError naming what the bag has instead."""

@@ -104,7 +104,7 @@ def read_demonstrator(fleet: Fleet, demo_id: str) -> tuple[FleetRecording | None
         try:
             parts.append((bag, read_bag_of(bag, fleet, demo_id)))
         except (BagReadError, ValueError) as err:
-            skipped.append(SkippedBag(demo_id, bag, str(err)))
+            skipped.append(SkippedBag(demo_id, bag, str(err).removeprefix(f"{bag}: ")))
     return (_join(demo_id, parts) if parts else None), skipped
 
 

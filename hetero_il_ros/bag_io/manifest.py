@@ -4,7 +4,8 @@ Layouts accepted:
   - a folder with `fleet.yaml`, or the YAML file itself: `demonstrators: {id: bag | folder of bags |
     [bag, ...]}` plus the settings of `FleetOptions`; bag paths are relative to the manifest and must
     lie inside its folder unless `allow_outside_paths` is given by the user (never by the file);
-  - a folder without one, whose sub-folders (or .mcap/.db3 files) are one demonstrator each.
+  - a folder without one, whose sub-folders (or .mcap/.db3 files) are one demonstrator each (a
+    sub-folder with no bag in it, such as a labels folder, is not a demonstrator).
 Demonstrator ids are plain names (letters, digits, `_`, `-`): they become file names of outputs.
 """
 
@@ -75,11 +76,11 @@ def find_fleet(location: str | Path, given: dict[str, Any] | None = None) -> Fle
     for child in sorted(location.iterdir()):
         if child.name.startswith(".") or not (child.is_dir() or child.suffix in BAG_SUFFIXES):
             continue
-        demo_id = check_id(child.stem if child.is_file() else child.name, str(child))
         try:
-            bags[demo_id] = bags_at(child, str(child))
-        except ManifestError:  # reading it says what is wrong, and the rest of the fleet still counts
-            bags[demo_id] = (child,)
+            found = bags_at(child, str(child))
+        except ManifestError:  # no bag in it (labels, notes): not a demonstrator
+            continue
+        bags[check_id(child.stem if child.is_file() else child.name, str(child))] = found
     if not bags:
         raise FileNotFoundError(
             f"{location}: no bags found (expected one sub-folder or .mcap/.db3 file per demonstrator)"
@@ -123,7 +124,7 @@ def _from_manifest(manifest: Path, given: dict[str, Any]) -> Fleet:
         for entry in entries:
             found += bags_at(_resolve(root, entry, f"demonstrators.{demo_id}", manifest, outside), where)
         bags[demo_id] = tuple(found)
-    return Fleet(bags, root, DEFAULTS.replace(**settings, **given), manifest, dict(doc.get("recording") or {}))
+    return Fleet(bags, root, DEFAULTS.replace(**{**settings, **given}), manifest, dict(doc.get("recording") or {}))
 
 
 def _resolve(root: Path, entry: str, key: str, manifest: Path, outside: bool) -> Path:
