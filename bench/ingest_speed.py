@@ -10,7 +10,8 @@ paths compare side by side (ratios); absolute speeds drift by tens of percent on
    finished" rate, the same node on rosbags' reader path (bench/ingest_rosbags_path.py), and the
    readers alone: rosbags Reader raw bytes, AnyReader + deserialize -> numpy, read_demo_bag.
 2. Generic bags: JointState (shuffled joint order, header stamps) + Float64MultiArray at 100 Hz with
-   jitter; read_generic_bag (previous, nearest) paired samples/s, pairing checked, vs raw read.
+   jitter; read_generic_bag (previous, nearest) paired samples/s, pairing checked, vs rosbags' raw-bytes
+   Reader on the same bags in the same run.
 3. Memory: the ingest node's VmHWM for fleets of 2, 6 and 12 bags of the same size.
 4. Scorer: /scorer/get_scores and /scorer/alignment_query latency while Stage 1 trains, and after.
 """
@@ -349,11 +350,20 @@ def bench_generic(shuffled: list[Path], fixed: list[Path], samples: int, repeats
             times[name].append(time.perf_counter() - t0)
     pairs = len(shuffled) * samples  # the fixed-order bags are as many and as long
     ref = float(np.median(times["read_generic_bag, previous"]))
+    raw = float(np.median(times["rosbags Reader, raw bytes only (both topics)"]))
     rows = []
     for name in methods:
         t = float(np.median(times[name]))
         rows.append(
-            {"path": name, "s": t, "pairs_per_s": pairs / t, "messages_per_s": 2 * pairs / t, "vs_previous": ref / t}
+            {
+                "path": name,
+                "s": t,
+                "pairs_per_s": pairs / t,
+                "messages_per_s": 2 * pairs / t,
+                "vs_previous": ref / t,
+                "vs_raw": raw / t,  # paired samples/s over the raw read's pairs/s: issue 13's measure
+                "vs_raw_messages": pairs / t / (2 * pairs / raw),  # paired samples/s over its messages/s
+            }
         )
     n_j = len(JOINTS)
     checks = {
@@ -480,16 +490,23 @@ def markdown(res: dict) -> str:
             "per message unless fixed, header stamps) + Float64MultiArray commands, 100 Hz, +-1 ms jitter; "
             f"median of {a['repeats']}.",
             "",
-            "| path | s | paired samples/s | messages/s | x previous | pairing right |",
-            "|---|---|---|---|---|---|",
+            "| path | s | paired samples/s | messages/s | x previous | x raw read | paired samples/s over raw "
+            "messages/s | pairing right |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in g["rows"]:
             ok = g["checks"].get(r["path"], "-")
             out.append(
                 f"| {r['path']} | {r['s']:.3f} | {r['pairs_per_s']:,.0f} | {r['messages_per_s']:,.0f} "
-                f"| {r['vs_previous']:.2f} | {ok} |"
+                f"| {r['vs_previous']:.2f} | {r['vs_raw']:.2f} | {r['vs_raw_messages']:.2f} | {ok} |"
             )
-        out.append("")
+        out += [
+            "",
+            "x raw read: the raw read's time over this path's, i.e. paired samples/s against the raw read's "
+            "column (issue 13's targets: >= 0.6 shuffled, >= 0.9 fixed order). The column after it divides by "
+            "the raw read's messages/s instead (two messages per pair).",
+            "",
+        ]
     if "memory" in res:
         out += [f"Ingest node memory, chunk size {a['memory_chunk_size']}, bags of {a['samples']} samples:", ""]
         out += [

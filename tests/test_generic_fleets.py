@@ -385,6 +385,38 @@ def test_paths_outside_the_manifest_folder_need_the_explicit_flag(tmp_path):
 
 
 # -- the node suite on generic bags ------------------------------------------------------------------
+def test_the_ingest_node_takes_the_fleet_settings_as_parameters(tmp_path):
+    from ros_harness import Client, isolate_ros
+
+    from hetero_il_ros.pipeline import NodeProcess
+
+    isolate_ros()
+    from hetero_il_msgs.msg import DemonstrationChunk, IngestSummary
+
+    from hetero_il_ros.nodes.common import LATCHED_FROM_MANY, REPLAYED_STREAM, chunk_from_msg
+
+    fleet = tmp_path / "fleet"
+    labelled_fleet(fleet, n=100)
+    shutil.copytree(SAMPLES / "sqlite3" / "talker", fleet / "talker")
+    client = Client()
+    summaries, chunks = [], []
+    client.node.create_subscription(IngestSummary, "/fleet/ingest_summary", summaries.append, LATCHED_FROM_MANY)
+    client.node.create_subscription(DemonstrationChunk, "/fleet/demonstrations", chunks.append, REPLAYED_STREAM)
+    params = {"fleet": fleet, "state_topic": ["/js"], "action_topic": "/cmd", "episode_gap_s": 0.5}
+    ingest = NodeProcess("ingest", params, tmp_path)
+    try:
+        client.spin_until(lambda: summaries and summaries[-1].finished, what="ingest to finish")
+        reports = {r.demonstrator_id: r for r in summaries[-1].reports}
+        assert {k: r.accepted for k, r in reports.items() if r.accepted} == {"op-0": 100, "op-1": 100, "op-2": 100}
+        assert reports["talker"].status == "failed" and "no topic /js; the bag has" in reports["talker"].reasons[0]
+        client.spin_until(lambda: len(chunks) >= 3, what="the chunks")
+        episodes = {c.demonstrator_id: chunk_from_msg(c).episodes for c in chunks}
+        np.testing.assert_array_equal(episodes["op-1"], np.repeat(np.arange(5), 20))  # 1 s pauses > 0.5 s
+    finally:
+        assert ingest.stop() == 0, ingest.output()
+        client.close()
+
+
 def test_the_oracle_node_stays_up_on_a_fleet_without_labels(tmp_path):
     from ros_harness import isolate_ros
 

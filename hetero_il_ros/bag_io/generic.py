@@ -253,33 +253,55 @@ def _joint_states_uniform(raws: list[bytes], wanted: tuple[str, ...], fields):
 
 def _match_names(buf: np.ndarray, start: int, end: int, count: int, wanted: tuple[str, ...]) -> np.ndarray | None:
     """For each message (row) and wanted joint, the index of that joint in the message, -1 if absent;
-    None when a row's name block does not end where the first row's does (another layout)."""
+    None when a row's name block does not end where the first row's does (another layout).
+
+    Each name slot is read for all rows at once: its u32 length, then as many bytes as the longest
+    wanted name with its NUL, zeroed past the string. Equal length and equal bytes is equal names;
+    a hash of the bytes finds the candidate name, and the bytes themselves confirm it."""
     n, length = buf.shape
-    offsets = np.full(n, start)
-    starts, lengths = [], []
-    for _ in range(count):  # each name: a u32 length (with its NUL), the bytes, padding to 4
-        if (offsets + 4 > length).any():
+    encoded = [w.encode() + b"\0" for w in wanted]
+    width = (max(map(len, encoded)) + 7) & ~7
+    targets = np.zeros((len(wanted), width), np.uint8)
+    for j, e in enumerate(encoded):
+        targets[j, : len(e)] = np.frombuffer(e, np.uint8)
+    sizes = np.array([len(e) for e in encoded], np.int64)
+    target_hash = _hash(targets.view("<u8"), sizes)
+    by_hash = np.argsort(target_hash)
+    sorted_hash = target_hash[by_hash]
+    offsets = np.full(n, start, np.int64)
+    columns = np.arange(width)
+    slots = np.full((n, len(wanted)), -1)
+    rows = np.arange(n)
+    for s in range(count):  # each name: a u32 length (with its NUL), the bytes, padding to 4
+        if (offsets + 4 + width > length).any():  # the window runs past a message: message by message
             return None
-        size = _gather(buf, offsets, 4).view("<u4").ravel().astype(np.int64)
-        starts.append(offsets + 4)
-        lengths.append(size)
+        piece = _gather(buf, offsets, 4 + width)
+        size = piece[:, :4].copy().view("<u4").ravel().astype(np.int64)
+        words = (piece[:, 4:] * (columns < size[:, None])).view("<u8")
+        h = _hash(words, size)
+        at = np.minimum(np.searchsorted(sorted_hash, h), len(wanted) - 1)
+        j = by_hash[at]
+        hit = (sorted_hash[at] == h) & (sizes[j] == size) & (words == targets.view("<u8")[j]).all(axis=1)
+        slots[rows[hit], j[hit]] = s
         offsets = (offsets + 7 + size) & ~3
     if not (offsets == end).all():
         return None
-    slots = np.full((n, len(wanted)), -1)
-    for j, name in enumerate(wanted):
-        target = np.frombuffer(name.encode() + b"\0", np.uint8)
-        for s in range(count):
-            rows = np.flatnonzero(lengths[s] == len(target))
-            if len(rows):
-                same = (_gather(buf[rows], starts[s][rows], len(target)) == target).all(axis=1)
-                slots[rows[same], j] = s
     return slots
 
 
+def _hash(words: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """One uint64 per row of 8-byte words (and the string's size): a multiplicative mix, wrapping."""
+    h = sizes.astype(np.uint64)
+    with np.errstate(over="ignore"):
+        for k in range(words.shape[1]):
+            h = (h * np.uint64(0x9E3779B97F4A7C15)) ^ words[:, k]
+    return h
+
+
 def _gather(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
-    """`width` bytes from each row of `buf`, starting at that row's offset."""
-    return buf[np.arange(len(buf))[:, None], offsets[:, None] + np.arange(width)]
+    """`width` bytes from each row of `buf`, starting at that row's offset (a copy; in-row offsets only)."""
+    windows = np.lib.stride_tricks.sliding_window_view(buf.ravel(), width)
+    return windows[np.arange(len(buf)) * buf.shape[1] + offsets]
 
 
 def _column(buf: np.ndarray, at: int, dtype: str) -> np.ndarray:
