@@ -489,3 +489,30 @@ def test_readme_generic_example_runs_the_node_suite(readme_run):
     assert all(abs(float(alpha) - native[demo]) < 0.15 for demo, _, alpha, _, _ in rows) and len(rows) == 3
     assert re.search(r"trainer: iteration 1, \d+ env steps", run.stdout)
     assert json.loads((tmp / "robots_pipeline" / "scorer" / "fleet.json").read_text())["skipped"] == []
+
+
+@pytest.mark.parametrize("renamed", [False, True])
+def test_joint_states_missing_a_joint_are_dropped_and_counted(tmp_path, monkeypatch, renamed):
+    """Renamed joint (same byte length: the whole-topic decoder) or a joint left out (message by message);
+    both give what rosbags' deserialiser gives."""
+    from hetero_il_ros.bag_io import generic
+
+    rng = np.random.default_rng(4)
+    t, values = times(), rng.normal(size=(N, 3))
+    msgs = joint_states(t, values, JOINTS, shuffle_seed=5)
+    for i in (7, 8, 30):
+        m = msgs[i][1]
+        if renamed:
+            m.name = [("kneX" if n == "knee" else n) for n in m.name]
+        else:
+            keep = [k for k, n in enumerate(m.name) if n != "knee"]
+            m.name, m.position = [m.name[k] for k in keep], m.position[keep]
+    write_bag(tmp_path / "bag", {"/js": msgs, "/cmd": float64_arrays(t + 1_000_000, values[:, :2])})
+    options = FleetOptions(state_topic=("/js",), action_topic="/cmd", joint_names=tuple(JOINTS))
+    rec = read_bag(tmp_path / "bag", options, "robot")
+    assert rec.problems[0] == "3 state messages lack the position of some of the joints ['hip', 'knee', 'ankle']"
+    monkeypatch.setattr(generic, "FAST_DECODE", False)
+    slow = read_bag(tmp_path / "bag", options, "robot")
+    np.testing.assert_array_equal(rec.states, slow.states)
+    np.testing.assert_array_equal(rec.actions, slow.actions)
+    assert rec.problems == slow.problems

@@ -160,7 +160,8 @@ def _decode(source: BagSource, raw: tuple[list[bytes], list[int]], msgtype: str,
     if msgtype == JOINT_STATE and all(f in JOINT_FIELDS for f in fields):
         stamps, rows, kept, names = _joint_states(source, raws, tuple(joint_names), fields)
         if len(kept) < len(raws):
-            problems.append(f"{len(raws) - len(kept)} state messages lack some of the joints {list(names)}")
+            lack = f"{'/'.join(fields)} of some of the joints {list(names)}"
+            problems.append(f"{len(raws) - len(kept)} state messages lack the {lack}")
     elif msgtype in ITEM_SIZE and fields == ("data",):
         stamps, rows = np.zeros(len(raws), np.int64), _multiarrays(source, raws, msgtype)
     else:
