@@ -216,13 +216,13 @@ class Pipeline:
 
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> None:
-        from hetero_il_ros.bag_io.fleet_options import given_in_args, ros_parameters
+        from hetero_il_ros.bag_io.fleet_options import given_in_args
         from hetero_il_ros.nodes.trainer import DONE
 
         a = self.args
         deadline = time.monotonic() + a.timeout
         threads = {"torch_threads": a.threads}
-        fleet_params = ros_parameters(given_in_args(a))
+        fleet_params = given_in_args(a)  # the user's fleet flags, passed on as the nodes' parameters
         self.start("ingest", {"fleet": a.fleet, **fleet_params})
         self.start(
             "trainer",

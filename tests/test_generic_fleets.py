@@ -516,3 +516,18 @@ def test_joint_states_missing_a_joint_are_dropped_and_counted(tmp_path, monkeypa
     np.testing.assert_array_equal(rec.states, slow.states)
     np.testing.assert_array_equal(rec.actions, slow.actions)
     assert rec.problems == slow.problems
+
+
+def test_pipeline_passes_the_fleet_flags_to_ingest_and_oracle(tmp_path):
+    """A folder of robot bags without fleet.yaml: the topics and the labels come from the flags alone.
+    (This toy robot is not Hopper, so Stage 2 then fails on the dimensions, and the pipeline says so.)"""
+    labels = labelled_fleet(tmp_path / "fleet")
+    flags = ["--state-topic", "/js", "--action-topic", "/cmd", "--oracle-labels", str(tmp_path / "fleet" / "truth")]
+    command = [sys.executable, "-m", "hetero_il_ros.cli", "pipeline", "--fleet", str(tmp_path / "fleet"), *flags]
+    command += ["--out", str(tmp_path / "run"), "--env", "Hopper-v5", *FAST, "--timeout", "240"]
+    run = subprocess.run([*command, *STAGE2], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and "hetero-il pipeline: the trainer failed: RuntimeError" in run.stderr, run.stderr
+    assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 1200 samples" in run.stderr
+    assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout), run.stderr
+    rows = {line.split()[0]: line.split() for line in run.stdout.splitlines() if line.startswith("op-")}
+    assert {k: float(r[3]) for k, r in rows.items()} == pytest.approx({k: v.mean() for k, v in labels.items()})

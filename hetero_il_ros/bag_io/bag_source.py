@@ -38,7 +38,7 @@ class BagSource:
             raise
         except Exception as err:  # rosbags raises many types on a bag it cannot open
             raise BagReadError(
-                f"{path}: not a readable rosbag2 bag ({type(err).__name__}: {_first_line(err)})"
+                f"{path}: not a readable rosbag2 bag ({type(err).__name__}: {first_line(err)})"
             ) from None
         self._store = get_typestore(Stores.ROS2_JAZZY)
 
@@ -105,9 +105,10 @@ class BagSource:
         except Exception as err:
             raise BagReadError(
                 f"{self.path}: type {msgtype} is not a ROS 2 Jazzy type and its stored definition does not parse "
-                f"({type(err).__name__}: {_first_line(err)})"
-            ) from None
+                f"({type(err).__name__}: {first_line(err)})"
+            ) from err
 
 
-def _first_line(err: Exception) -> str:
+def first_line(err: Exception) -> str:
+    """The first line of an error's message: rosbags' parse errors run to many lines."""
     return str(err).strip().splitlines()[0] if str(err).strip() else ""

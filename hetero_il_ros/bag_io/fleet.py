@@ -93,8 +93,8 @@ def read_bag_of(bag: Path, fleet: Fleet, demo_id: str) -> DemoRecording:
         try:  # a foreign bag: name its topics in one line, whatever rosbags made of the rest
             BagSource(bag).require(options.sample_topic)
         except BagReadError as short:
-            raise short from None
-        raise BagReadError(" ".join(str(err).split())) from None
+            raise short from err
+        raise BagReadError(" ".join(str(err).split())) from err
 
 
 def read_demonstrator(fleet: Fleet, demo_id: str) -> tuple[FleetRecording | None, list[SkippedBag]]:

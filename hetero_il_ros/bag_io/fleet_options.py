@@ -148,8 +148,3 @@ def declare_fleet_parameters(node) -> dict[str, Any]:
         if value != default:
             given[name] = value
     return given
-
-
-def ros_parameters(given: dict[str, Any]) -> dict[str, Any]:
-    """Settings as `-p name:=value` parameters for a node (the pipeline passes the user's flags on)."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in given.items()}

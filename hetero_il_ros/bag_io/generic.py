@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hetero_il_ros.bag_io.bag_source import BagSource, _first_line
+from hetero_il_ros.bag_io.bag_source import BagSource, first_line
 from hetero_il_ros.bag_io.episodes import gap_episodes, marker_episodes, steps_within
 from hetero_il_ros.bag_io.fields import JOINT_FIELDS, JOINT_STATE, extract, fields_of, header_stamp, parse_topic
 from hetero_il_ros.bag_io.fleet_options import FleetOptions
@@ -96,9 +96,9 @@ def read_bag(path: str | Path, options: FleetOptions, demonstrator_id: str) -> D
         actions = _decode(source, action_raw, types[action_topic], fields_of(types[action_topic], action_fields), ())
         markers = np.asarray(raw[options.episode_topic][1], np.int64) if options.episode_rule == "topic" else None
     except (BagReadError, ValueError) as err:
-        raise BagReadError(f"{path}: {err}" if not str(err).startswith(str(path)) else str(err)) from None
+        raise BagReadError(str(err) if str(err).startswith(str(path)) else f"{path}: {err}") from err
     except Exception as err:
-        raise BagReadError(f"{path}: unreadable ({type(err).__name__}: {_first_line(err)})") from None
+        raise BagReadError(f"{path}: unreadable ({type(err).__name__}: {first_line(err)})") from err
     problems = [p for s in (*series, actions) for p in s.problems]
     state = _concatenate(series, options.pairing, tolerance, problems)
     if not len(state.stamps) or not len(actions.stamps):

@@ -34,7 +34,7 @@ def load_oracle_labels(folder: str | Path, sizes: dict[str, int]) -> GroundTruth
         try:
             values = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as err:
-            raise ManifestError(f"{path}: not a numpy .npy file of bools ({type(err).__name__}: {err})") from None
+            raise ManifestError(f"{path}: not a numpy .npy file of bools ({type(err).__name__}: {err})") from err
         if values.dtype != np.bool_ or values.ndim != 1:
             raise ManifestError(f"{path}: expected a 1-D array of bools, got {values.dtype} of shape {values.shape}")
         if len(values) != n:

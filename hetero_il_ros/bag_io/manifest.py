@@ -92,7 +92,7 @@ def _from_manifest(manifest: Path, given: dict[str, Any]) -> Fleet:
     try:
         doc = yaml.safe_load(manifest.read_text())
     except yaml.YAMLError as err:
-        raise ManifestError(f"{manifest}: not valid YAML: {err}") from None
+        raise ManifestError(f"{manifest}: not valid YAML: {err}") from err
     doc = {} if doc is None else doc
     if not isinstance(doc, dict):
         raise ManifestError(f"{manifest}: expected a mapping of keys ({', '.join(KEYS)})")
