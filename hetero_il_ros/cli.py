@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
+
 EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
 
 
@@ -255,8 +257,6 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
-    from hetero_il_ros.bag_io.record import BAG_FORMATS
     from hetero_il_ros.core.fleet_sim import MIXTURES
 
     parser = argparse.ArgumentParser(
@@ -318,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
         "trained policies are usually run to demonstrate); much harder to score: see BENCHMARKS.md",
     )
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    from hetero_il_ros.bag_io.record import BAG_FORMATS
+
     p.add_argument(
         "--bag-format",
         choices=BAG_FORMATS,

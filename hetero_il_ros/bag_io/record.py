@@ -144,13 +144,13 @@ def record_fleet(
             progress(i)
     env.close()
     info = {
+        "bag_format": bag_format,
         "env_id": env_id,
         "samples_per_demonstrator": samples,
         "storage": storage,
         "seed": seed,
         "stochastic_actions": stochastic,
         "mixture": mode,
-        "bag_format": bag_format,
         **(describe or {}),
     }
     reading = (
