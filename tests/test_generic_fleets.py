@@ -531,3 +531,14 @@ def test_pipeline_passes_the_fleet_flags_to_ingest_and_oracle(tmp_path):
     assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout), run.stderr
     rows = {line.split()[0]: line.split() for line in run.stdout.splitlines() if line.startswith("op-")}
     assert {k: float(r[3]) for k, r in rows.items()} == pytest.approx({k: v.mean() for k, v in labels.items()})
+
+
+def test_read_bag_checks_its_options(tmp_path):
+    robot_bag(tmp_path / "bag", n=5)
+    options = FleetOptions(state_topic=("/joint_states",), action_topic="/cmd")
+    with pytest.raises(ValueError, match="episode_rule must be one of gap, topic, bag, got 'pause'"):
+        read_bag(tmp_path / "bag", options.replace(episode_rule="pause"), "robot")
+    with pytest.raises(ValueError, match="episode_rule 'topic' needs an episode_topic"):
+        read_bag(tmp_path / "bag", options.replace(episode_rule="topic"), "robot")
+    with pytest.raises(ValueError, match="need both a state topic and an action topic"):
+        read_bag(tmp_path / "bag", options.replace(action_topic=""), "robot")

@@ -27,7 +27,7 @@ import numpy as np
 from hetero_il_ros.bag_io.bag_source import BagSource, first_line
 from hetero_il_ros.bag_io.episodes import gap_episodes, marker_episodes, steps_within
 from hetero_il_ros.bag_io.fields import JOINT_FIELDS, JOINT_STATE, extract, fields_of, header_stamp, parse_topic
-from hetero_il_ros.bag_io.fleet_options import FleetOptions
+from hetero_il_ros.bag_io.fleet_options import EPISODE_RULES, PAIRINGS, FleetOptions
 from hetero_il_ros.bag_io.reader import BagReadError, DemoRecording
 
 ITEM_SIZE = {"std_msgs/msg/Float64MultiArray": 8, "std_msgs/msg/Float32MultiArray": 4}
@@ -70,8 +70,10 @@ def read_generic_bag(
 
 def read_bag(path: str | Path, options: FleetOptions, demonstrator_id: str) -> DemoRecording:
     """The paired samples of one generic bag, with its episodes found as `options` says."""
-    if options.pairing not in ("previous", "nearest"):
-        raise ValueError(f"pairing must be 'previous' or 'nearest', got {options.pairing!r}")
+    if options.pairing not in PAIRINGS:
+        raise ValueError(f"pairing must be one of {', '.join(PAIRINGS)}, got {options.pairing!r}")
+    if options.episode_rule not in EPISODE_RULES:
+        raise ValueError(f"episode_rule must be one of {', '.join(EPISODE_RULES)}, got {options.episode_rule!r}")
     if not options.state_topic or not options.action_topic:
         raise ValueError("generic bags need both a state topic and an action topic (--state-topic, --action-topic)")
     path = Path(path)
