@@ -35,6 +35,7 @@ from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, MIXTURES, SUBOPTIMAL, suboptimal_policies, table6_alphas
 from hetero_il_ros.core.operators import load_calibration
+from hetero_il_ros.core.trust import assess
 
 VARIANTS = {
     "paper": Stage1Config(e_step="hard", pool="sample"),  # Table 13 as written
@@ -117,6 +118,12 @@ def confusion(scores: list[np.ndarray], labels: list[np.ndarray]) -> dict[str, f
         "accuracy": (tp + tn) / len(pred),
         "precision": tp / max(tp + fp, 1),
     }
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Rank correlation of the estimated and the true expertise over the operators (ties by order)."""
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def query_ablation(result, dataset, oracle, truly_aligned: bool, trials: int, rng) -> dict[int, float]:
@@ -240,9 +247,13 @@ def main() -> None:
                         continue
                     err = np.abs(res.alpha - true_alpha)
                     aligned = res.alignment.answered
+                    trust = assess(res, dataset)
                     row.update(
                         alpha_hat=res.alpha.tolist(),
                         mean_abs_error=float(err.mean()),
+                        spearman=spearman(res.alpha, true_alpha),
+                        trust=trust.summary(),
+                        covered=((trust.low <= true_alpha) & (true_alpha <= trust.high)).tolist(),
                         alignment=res.alignment.status,
                         **confusion(res.scores, labels),
                         restart_s=res.timing["restart_s"],
@@ -259,7 +270,8 @@ def main() -> None:
                     rows.append(row)
                     print(
                         f"{test}/{kind}/{mixture} m={m} seed={seed} {name}: err {err.mean():.4f} "
-                        f"prec {row['precision']:.3f} "
+                        f"spearman {row['spearman']:.2f} prec {row['precision']:.3f} "
+                        f"covered {sum(row['covered'])}/{m} {'trusted' if trust.trusted else 'UNTRUSTED'} "
                         f"{row['total_s']:.0f}s",
                         file=sys.stderr,
                         flush=True,
@@ -285,8 +297,9 @@ def merge(paths: list[Path], out: Path) -> None:
 def summarise(rows: list[dict]) -> str:
     lines = [
         "| task | test | π_sub | m | variant | seeds | mean abs α error (mean ± std over seeds) | paper | "
-        "accuracy / precision | paper | TP / TN / FP / FN (mean) | Stage 1 s (total) | s per restart |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Spearman (mean) | accuracy / precision | paper | 90 % interval coverage | untrusted | "
+        "TP / TN / FP / FN (mean) | Stage 1 s (total) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def key(r: dict) -> tuple:
@@ -301,17 +314,23 @@ def summarise(rows: list[dict]) -> str:
         ok = [r for r in sel if "refused" not in r]
         if not ok:
             lines.append(
-                f"{head} {len(sel)} | refused ({len(sel)}/{len(sel)}) | {paper_error} | | {paper_acc_prec} | | | |"
+                f"{head} {len(sel)} | refused ({len(sel)}/{len(sel)}) | {paper_error} | | | {paper_acc_prec} | "
+                f"| {len(sel)}/{len(sel)} (refused) | | |"
             )
             continue
         e = np.array([r["mean_abs_error"] for r in ok])
         counts = " / ".join(f"{np.mean([r[c] for r in ok]):.0f}" for c in ("TP", "TN", "FP", "FN"))
+        covered = [c for r in ok for c in r.get("covered", [])]
+        coverage = f"{np.mean(covered):.2f} ({sum(covered)}/{len(covered)})" if covered else "-"
+        flagged = sum(1 for r in sel if "refused" in r or not r.get("trust", {}).get("trusted", True))
+        spear = [r["spearman"] for r in ok if "spearman" in r]
         lines.append(
             f"{head} {len(sel)} | {e.mean():.4f} ± {e.std():.4f}"
             f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | {paper_error} | "
+            f"{np.mean(spear) if spear else float('nan'):.2f} | "
             f"{np.mean([r['accuracy'] for r in ok]):.4f} / {np.mean([r['precision'] for r in ok]):.4f} | "
-            f"{paper_acc_prec} | {counts} | "
-            f"{np.mean([r['total_s'] for r in ok]):.1f} | {np.mean([np.mean(r['restart_s']) for r in ok]):.1f} |"
+            f"{paper_acc_prec} | {coverage} | {flagged}/{len(sel)} | {counts} | "
+            f"{np.mean([r['total_s'] for r in ok]):.1f} |"
         )
     qa = [r for r in rows if "query_ablation" in r]
     if qa:

@@ -29,7 +29,7 @@ def policies():
 
 
 @pytest.mark.parametrize("name", ["optimal", "suboptimal"])
-@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"])
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5"])
 def test_shipped_checkpoints_reach_their_tabulated_return(task, name):
     folder = POLICIES.parent / task
     policy = DemonstratorPolicy.load(folder / f"{name}.safetensors")
@@ -40,7 +40,7 @@ def test_shipped_checkpoints_reach_their_tabulated_return(task, name):
     )
 
 
-@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"])
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5"])
 def test_suboptimal_is_clearly_worse_but_purposeful(task):
     table = json.loads((POLICIES.parent / task / "selection.json").read_text())
     ratio = table["suboptimal"]["reeval_return_mean"] / table["optimal"]["reeval_return_mean"]
@@ -171,7 +171,7 @@ def test_lapse_schedule_has_the_asked_stationary_share_and_run_length():
     assert abs(runs[~starts_good].mean() - 20.0 * 0.7 / 0.3) < 3.0  # bad runs: L (1 - a) / a
 
 
-@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"])
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5"])
 def test_every_shipped_bad_operator_is_clearly_worse_than_optimal(task):
     from hetero_il_ros.core.operators import OPERATOR_KINDS, load_calibration, make_operator
 

@@ -25,7 +25,7 @@ CALIBRATION_FILE = "operators.json"  # beside a task's optimal/suboptimal checkp
 # Strengths tried by `calibrate`, weakest first: noise and bias in units of the action half-range
 # (bias along a random unit direction), lag in control steps.
 LADDERS: dict[str, tuple[float, ...]] = {
-    "noise": (0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
+    "noise": (0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.5, 2.0),
     "lag": (2, 3, 4, 6, 8, 12, 16),
     "bias": (0.3, 0.45, 0.6, 0.8, 1.0, 1.5, 2.0),
 }
