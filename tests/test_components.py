@@ -116,3 +116,18 @@ def test_restarts_in_worker_processes_equal_the_sequential_run(model):
     # every epoch of every restart was reported, from the workers as from the sequential run
     assert len(events[1]) == len(events[2]) == 3 * 10
     assert sorted((e.restart, e.epoch) for e in events[2]) == sorted((e.restart, e.epoch) for e in events[1])
+
+
+def test_auto_keeps_the_papers_model_for_one_shared_failure_and_consensus_for_many():
+    shared, shared_truth, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=1, episode_length=50)
+    res = fit_stage1(shared, Stage1Config(model="auto", **FAST))
+    assert res.model_choice["chosen"] == "paper" and res.config.model == "paper"
+    gains = res.model_choice["heldout_gain"]
+    assert gains["paper"] >= 0.9 * gains["consensus"]
+    per_operator, truth = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9])
+    res = fit_stage1(per_operator, Stage1Config(model="auto", **FAST))
+    assert res.model_choice["chosen"] == "consensus", res.model_choice
+    assert "their own ways" in res.model_choice["reason"]
+    realised = np.array([truth[i].mean() for i in per_operator.ids])
+    assert np.abs(res.alpha - realised).mean() < 0.08
+    assert res.metadata()["model_choice"]["chosen"] == "consensus"

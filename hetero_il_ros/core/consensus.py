@@ -37,7 +37,9 @@ _EPS = 1e-6
 
 @dataclass
 class ConsensusFit:
-    starts: list[dict]  # every start of the search: its initial W, final W, α_i(W) and F(W)
+    starts: list[dict]  # every start of the search: its initial W, final W, α_i(W) and F(W) (single samples)
+    best: int  # the start of the highest F
+    alpha: np.ndarray  # α_i(W) of the best start, from posteriors pooled over episodes
 
 
 def calibrate_temperature(logits: np.ndarray, z: np.ndarray) -> float:
@@ -75,7 +77,8 @@ def fit_weights(
     """Maximise F(W) (module docstring) from `starts` random W at once; `pool(r)` pools a sample vector over episodes.
 
     The ascent uses single-sample posteriors of at most SEARCH_SAMPLES samples; each start's final W
-    is then scored on every sample, with pooled posteriors.
+    is then scored on every sample, and the best one's α recomputed with pooled posteriors (pooling
+    is the expensive part, and only the kept W needs it).
     """
     m = q.shape[1]
     rows = np.sort(rng.choice(len(z), size=min(len(z), SEARCH_SAMPLES), replace=False))
@@ -97,7 +100,7 @@ def fit_weights(
         opt.step()
     runs = []
     for start, w in zip(init, torch.softmax(theta, dim=1).detach().numpy(), strict=True):
-        alpha = _explained(q, z, sizes, w, pool)
+        alpha = _explained(q, z, sizes, w, lambda r: r)
         runs.append(
             {
                 "init": start.tolist(),
@@ -106,7 +109,8 @@ def fit_weights(
                 "objective": float(np.log(alpha + DELTA).sum()),
             }
         )
-    return ConsensusFit(runs)
+    best = max(range(len(runs)), key=lambda i: runs[i]["objective"])
+    return ConsensusFit(runs, best, _explained(q, z, sizes, np.array(runs[best]["weights"]), pool))
 
 
 def _explained(q: np.ndarray, z: np.ndarray, sizes: np.ndarray, weights: np.ndarray, pool) -> np.ndarray:

@@ -32,7 +32,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +50,12 @@ from hetero_il_ros.core.transition import log_transition, surrogate_loss
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
 E_STEPS = ("hard", "soft", "posterior", "hybrid")
-MODELS = ("paper", "components", "consensus")  # the paper's T | core/components.py | core/consensus.py
+# the paper's T | core/components.py | core/consensus.py | auto: paper or consensus, whichever fits (fit_stage1)
+MODELS = ("paper", "components", "consensus", "auto")
+CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
+# auto keeps the paper's model when its held-out gain is at least this share of the consensus
+# classifier's: then one shared π_sub explains who recorded what as well as an unconstrained model
+ADEQUACY = 0.9
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,11 @@ class Stage1Config:
             raise ValueError(f"alpha_prime must lie in (0, 1), got {self.alpha_prime}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device {self.device!r} requested but this machine has no CUDA device; use 'cpu'")
+
+    def total_epochs(self) -> int:
+        """Training epochs a fit runs (for progress bars): restarts, classifier folds, or both for auto."""
+        per_model = {"consensus": CONSENSUS_FOLDS, "auto": self.restarts + CONSENSUS_FOLDS}
+        return per_model.get(self.model, self.restarts) * self.epochs
 
     def fingerprint_fields(self) -> dict:
         """What determines a restart's outcome (not how many restarts, where, or the queries)."""
@@ -173,6 +183,7 @@ class Stage1Result:
     dropped: dict[str, int]
     pooled: bool = False  # scores and E-steps pooled f over episodes
     homogeneity: float | None = None  # nats/sample for whole-episode skill over per-sample (pooling.py)
+    model_choice: dict | None = None  # model "auto": which model was kept, and the evidence
     sigma: np.ndarray | None = None  # the alternative's share per demonstrator (paper: 1 - alpha)
     alt_scores: list[np.ndarray] | None = None  # each sample's posterior of that alternative
 
@@ -226,6 +237,7 @@ class Stage1Result:
             "demonstrators": self.ids,
             "alpha": self.alpha.tolist(),
             "model": self.config.model,
+            "model_choice": self.model_choice,
             "alternative_share": self.sigma.tolist(),
             "alpha_prime": self.config.alpha_prime,
             "e_step": self.config.e_step,
@@ -337,10 +349,81 @@ def fit_stage1(
     settings loads it instead of training it again.
     """
     started = time.monotonic()
+    return _align(_fit(dataset, config, progress, cache_dir, started), dataset, query, config, started)
+
+
+def _fit(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    progress: Callable[[Stage1Progress], None] | None,
+    cache_dir: str | Path | None,
+    started: float,
+) -> Stage1Result:
+    if config.model == "auto":
+        return _fit_auto(dataset, config, progress, cache_dir, started)
     if config.model == "consensus":
         from hetero_il_ros.core.stage1_consensus import fit_consensus  # it builds on this module
 
-        return _align(fit_consensus(dataset, config, progress, started), dataset, query, config, started)
+        return fit_consensus(dataset, config, progress, started)
+    return _fit_em(dataset, config, progress, cache_dir, started)
+
+
+def _fit_auto(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    progress: Callable[[Stage1Progress], None] | None,
+    cache_dir: str | Path | None,
+    started: float,
+) -> Stage1Result:
+    """Both the paper's model and the consensus model; the paper's is kept where it is adequate.
+
+    Adequate: its held-out gain (nats per sample by which it predicts who recorded a sample better
+    than the priors) is at least ADEQUACY x the cross-fitted classifier's, which assumes nothing
+    about how operators fail. Where operators fail each their own way the paper's one-dimensional
+    model falls far short of that, and the consensus model is kept. A model that refuses the fleet
+    (not identifiable) is out; both refusing is a refusal.
+    """
+    from hetero_il_ros.core.stage1_consensus import fit_consensus
+
+    fits: dict[str, Stage1Result | NotIdentifiableError] = {}
+    for name in ("paper", "consensus"):
+        cfg = replace(config, model=name)
+        try:
+            fits[name] = (
+                fit_consensus(dataset, cfg, progress, started)
+                if name == "consensus"
+                else _fit_em(dataset, cfg, progress, cache_dir, started)
+            )
+        except NotIdentifiableError as err:
+            fits[name] = err
+    usable = {k: v for k, v in fits.items() if isinstance(v, Stage1Result)}
+    if not usable:
+        raise NotIdentifiableError(f"neither model identifies this fleet. The paper's model: {fits['paper']}")
+    gains = {k: float(v.restarts[v.selected].heldout_gain) for k, v in usable.items()}
+    if len(usable) == 1:
+        chosen = next(iter(usable))
+        reason = f"the other model refused the fleet: {fits['consensus' if chosen == 'paper' else 'paper']}"
+    else:
+        adequate = gains["paper"] >= ADEQUACY * gains["consensus"]
+        chosen = "paper" if adequate else "consensus"
+        reason = (
+            f"the paper's model gains {gains['paper']:.4f} nats/sample on held-out samples, the unconstrained "
+            f"classifier {gains['consensus']:.4f}: "
+            + ("one shared suboptimal behaviour explains the fleet" if adequate else "operators fail in their own ways")
+        )
+    result = usable[chosen]
+    result.model_choice = {"chosen": chosen, "heldout_gain": gains, "reason": reason}
+    return result
+
+
+def _fit_em(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    progress: Callable[[Stage1Progress], None] | None,
+    cache_dir: str | Path | None,
+    started: float,
+) -> Stage1Result:
+    """R restarts of Algorithm 1 (the paper's T, or the components model), the best accepted one."""
     x, _ = dataset.features()
     mu = _priors(dataset, config)
     heldout = _holdout_mask(dataset, config)
@@ -391,7 +474,7 @@ def fit_stage1(
         best.sigma.copy(),
         alt_scores,
     )
-    return _align(result, dataset, query, config, started)
+    return result
 
 
 def _align(

@@ -24,13 +24,19 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
-CONSENSUS_FOLDS = 3
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
 
 
 def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, started: float):
     """A Stage1Result (alignment not yet asked) of the consensus model; see the module docstring."""
-    from hetero_il_ros.core.em import RestartResult, Stage1Progress, Stage1Result, _new_model, accepted_restarts
+    from hetero_il_ros.core.em import (
+        CONSENSUS_FOLDS,
+        RestartResult,
+        Stage1Progress,
+        Stage1Result,
+        _new_model,
+        accepted_restarts,
+    )
 
     x, z = dataset.features()
     fold_of = _folds(dataset, config)
@@ -68,7 +74,7 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
     best_fold = int(np.argmin([f["heldout_nll"] for f in folds]))
     restarts = []
     for i, run in enumerate(fit.starts):
-        alpha = np.array(run["alpha"])
+        alpha = fit.alpha if i == fit.best else np.array(run["alpha"])
         dispersion = float(np.var(alpha))
         checks = [
             (dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"),
@@ -94,8 +100,10 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
                 folds[best_fold]["state_dict"],
             )
         )
-    selected = max(accepted_restarts(restarts), key=lambda res: fit.starts[res.restart]["objective"]).restart
-    alpha = np.array(fit.starts[selected]["alpha"])
+    if not restarts[fit.best].accepted:
+        accepted_restarts([restarts[fit.best]])  # raises NotIdentifiableError with the reasons
+    selected = fit.best
+    alpha = fit.alpha.copy()
     weights = np.array(fit.starts[selected]["weights"])
     model = _new_model(dataset, x, config)
     model.load_state_dict({**folds[best_fold]["state_dict"], **_head(model, weights, temperature)})
@@ -127,6 +135,8 @@ def _head(model, weights: np.ndarray, temperature: float) -> dict[str, torch.Ten
 
 def _folds(dataset: FleetDataset, config) -> np.ndarray:
     """Each sample's fold: whole episodes per fold when episodes are recorded, else single samples."""
+    from hetero_il_ros.core.em import CONSENSUS_FOLDS
+
     rng = np.random.default_rng(config.seed + 104_729)
     out = []
     for d in dataset:

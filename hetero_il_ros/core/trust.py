@@ -84,7 +84,13 @@ def bootstrap_intervals(
 
 
 def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
-    """Per operator, the lowest and highest α̂ of the accepted restarts, each in the selected one's orientation."""
+    """Per operator, the lowest and highest α̂ of the accepted restarts, each in the selected one's orientation.
+
+    The consensus model has one classifier, not restarts: its starts of the W search are not
+    independent fits, so they add nothing here.
+    """
+    if result.config.model == "consensus":
+        return result.alpha.copy(), result.alpha.copy()
     estimates = []
     for r in result.restarts:
         if r.accepted:
