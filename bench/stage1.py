@@ -50,8 +50,11 @@ VARIANTS = {
     "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
     # core/components.py: optimal, shared and per-operator suboptimal components
     "components": Stage1Config(model="components", pool="episode"),
-    "components-sample": Stage1Config(model="components", pool="sample"),
     "components-lr1e-3": Stage1Config(model="components", pool="episode", lr=1e-3),
+    # core/consensus.py: π* is what every operator shares; auto: it or the paper's, by held-out fit
+    "consensus": Stage1Config(model="consensus", pool="episode"),
+    "auto": Stage1Config(model="auto", pool="episode"),
+    "auto-markov": Stage1Config(model="auto", pool="markov"),
 }
 MIXTURE_NOTE = {
     "per_step": ", switching per step",
