@@ -16,11 +16,18 @@ EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
 
 
 def _add_stage1_args(p: argparse.ArgumentParser) -> None:
-    from hetero_il_ros.core.em import E_STEPS, Stage1Config
+    from hetero_il_ros.core.em import E_STEPS, MODELS, Stage1Config
     from hetero_il_ros.core.pooling import POOLS
 
     d = Stage1Config()
     g = p.add_argument_group("Stage 1 (defaults: the paper's Table 13, except --pool)")
+    g.add_argument(
+        "--model",
+        choices=MODELS,
+        default=d.model,
+        help="auto: the paper's one shared suboptimal policy where it fits the fleet, else consensus (pi* is what "
+        "every operator shares); paper; consensus; components (default %(default)s)",
+    )
     g.add_argument("--e-step", choices=E_STEPS, default=d.e_step, help="expertise update rule (default %(default)s)")
     g.add_argument(
         "--pool",
@@ -47,6 +54,7 @@ def _stage1_config(args: argparse.Namespace):
     from hetero_il_ros.core.em import Stage1Config
 
     return Stage1Config(
+        model=args.model,
         e_step=args.e_step,
         pool=args.pool,
         pool_steps=args.pool_steps,

@@ -256,6 +256,7 @@ class Pipeline:
                 "expected_demonstrators": len(accepted),
                 "wait_for_verdict": a.alignment != "none",
                 "verdict_timeout_s": a.verdict_timeout,
+                "model": a.model,
                 "e_step": a.e_step,
                 "pool": a.pool,
                 "restarts": a.restarts,

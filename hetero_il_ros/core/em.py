@@ -71,7 +71,7 @@ class Stage1Config:
     alpha_init: tuple[float, float] = (0.1, 0.9)  # alpha ~ U(low, high) at each restart
     alpha_prime: float = 0.5  # a' of Eq. 5: expected expertise where f is deployed
     dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
-    model: str = "paper"  # paper: Eq. 5's T | components: optimal, shared and per-operator suboptimal
+    model: str = "auto"  # auto | paper: Eq. 5's T | consensus | components (MODELS)
     occam: float = 0.1  # components: weight of the preference for components every operator shares
     e_step: str = "hard"  # paper: hard | soft | posterior | hybrid (components: always the posterior mean)
     posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule

@@ -61,6 +61,7 @@ class ScorerNode(Node):
         self.score_chunk = declare(self, "score_chunk_size", 10_000, "scores per published ScoreChunk")
         threads = declare(self, "torch_threads", 1, "torch threads for training (2 cores here: 1)")
         self.config = Stage1Config(
+            model=declare(self, "model", d.model, "auto (paper or consensus, by held-out fit) | paper | consensus"),
             e_step=declare(self, "e_step", d.e_step, "E-step: hard (paper) | soft | posterior | hybrid"),
             pool=declare(self, "pool", d.pool, "sample (paper) | episode: pool f's log-odds over each episode"),
             pool_steps=declare(self, "pool_steps", d.pool_steps, "pool = episode: how many final E-steps pool"),
