@@ -7,14 +7,16 @@ one numpy matrix instead of message by message — about 3x faster than per-mess
 deserialisation. When the layouts differ, each message is decoded on its own and the malformed
 ones are rejected with a reason.
 
-Damage is reported, never silent: a bag whose index promises more messages than it delivers
-(a garbled chunk), or a truncated MCAP file (read back as far as it is intact), comes back with
-`problems` filled in; a bag with nothing salvageable raises BagReadError.
+Damage is reported, never silent. An MCAP file is streamed record by record (`scan_mcap`), so a
+chunk whose CRC fails, or that does not decompress, costs only its own messages, and a truncated
+file gives up only its incomplete tail; each loss is in `problems` by bag, chunk and sample range.
+Chunks without a CRC (bags written by rosbags) cannot show damage by themselves: their decoded rows
+are checked instead (finite, (episode, step) strictly increasing) and implausible ones rejected. A
+bag with nothing salvageable raises BagReadError.
 """
 
 from __future__ import annotations
 
-import io
 import struct
 import zlib
 from collections import Counter
@@ -22,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 from rosbags.highlevel import AnyReader
 
 from hetero_il_ros.bag_io.topics import LABEL_TOPIC, SAMPLE_TOPIC
@@ -51,7 +54,7 @@ class DemoRecording:
 def read_demo_bag(path: str | Path, topic: str = SAMPLE_TOPIC) -> DemoRecording:
     """All DemoSample messages on `topic` of the bag at `path` (a bag folder or a .mcap/.db3 file)."""
     path = Path(path)
-    raws, stamps, problems = _raw_messages(path, topic, DEMO_SAMPLE)
+    raws, stamps, problems, unchecked = _raw_messages(path, topic, DEMO_SAMPLE)
     if not raws:
         raise BagReadError(
             f"{path}: topic {topic} has no readable messages" + (f" ({'; '.join(problems)})" if problems else "")
@@ -64,6 +67,19 @@ def read_demo_bag(path: str | Path, topic: str = SAMPLE_TOPIC) -> DemoRecording:
     else:
         rejected_reasons = []
     ids, states, actions, episodes, steps, keep = decoded
+    suspect = _implausible_rows(states, actions, episodes, steps, unchecked[keep])
+    if suspect.any():
+        first = int(np.flatnonzero(suspect)[0])
+        problems.append(
+            f"{path}: {int(suspect.sum())} samples from chunks without a CRC rejected as damaged (not finite, or "
+            f"episode/step out of order), first: sample {int(keep[first])} (episode {episodes[first]} step "
+            f"{steps[first]}); rewrite the bag with this version to get CRCs"
+        )
+        good = ~suspect
+        ids = [i for i, g in zip(ids, good, strict=True) if g]
+        states, actions, episodes, steps, keep = states[good], actions[good], episodes[good], steps[good], keep[good]
+        if not len(keep):
+            raise BagReadError(f"{path}: every sample on {topic} was rejected ({'; '.join(problems)})")
     names = Counter(ids)
     demo_id = names.most_common(1)[0][0]
     if len(names) > 1:
@@ -76,15 +92,31 @@ def read_demo_bag(path: str | Path, topic: str = SAMPLE_TOPIC) -> DemoRecording:
         episodes,
         steps,
         np.asarray(stamps, np.int64)[keep],
-        rejected=len(rejected_reasons),
+        rejected=len(rejected_reasons) + int(suspect.sum()),
         problems=problems,
     )
+
+
+def _implausible_rows(
+    states: np.ndarray, actions: np.ndarray, episodes: np.ndarray, steps: np.ndarray, unchecked: np.ndarray
+) -> np.ndarray:
+    """Rows from CRC-less storage that damage would explain: non-finite values, or an (episode, step)
+    that breaks the recording's strictly increasing order (both rows of a broken pair are suspect:
+    which of the two is garbage cannot be told). Rows whose chunk CRC matched are never suspect."""
+    if not unchecked.any():
+        return np.zeros(len(states), bool)
+    bad = ~(np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1))
+    key = episodes.astype(np.int64) << 32 | steps.astype(np.int64)
+    broken = np.flatnonzero(np.diff(key) <= 0)
+    bad[broken] = True
+    bad[broken + 1] = True
+    return bad & unchecked
 
 
 def read_labels(path: str | Path, topic: str = LABEL_TOPIC) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ground truth of a simulated fleet: (episodes, steps, optimal). Evaluation code only."""
     path = Path(path)
-    raws, _, problems = _raw_messages(path, topic, OPTIMALITY_LABEL)
+    raws, _, problems, _ = _raw_messages(path, topic, OPTIMALITY_LABEL)
     if not raws:
         raise BagReadError(
             f"{path}: no ground-truth labels on {topic}" + (f" ({'; '.join(problems)})" if problems else "")
@@ -98,46 +130,74 @@ def read_labels(path: str | Path, topic: str = LABEL_TOPIC) -> tuple[np.ndarray,
     )
 
 
-def _raw_messages(path: Path, topic: str, msgtype: str) -> tuple[list[bytes], list[int], list[str]]:
+def _raw_messages(path: Path, topic: str, msgtype: str) -> tuple[list[bytes], list[int], list[str], np.ndarray]:
+    """Raw messages of `topic`, their log times, what was wrong, and per message whether it must be
+    validated after decoding (it came from a chunk without a CRC, so damage would go unnoticed)."""
     if not path.exists():
         raise BagReadError(f"{path}: no such bag (expected a rosbag2 folder or a .mcap/.db3 file)")
+    mcap_file = single_mcap(path)
+    scan = scan_mcap(mcap_file, (topic,)) if mcap_file else None
+    if scan is not None:
+        _check_topic(path, topic, msgtype, scan.channels)
+        raws, stamps, unchecked = scan.found[topic]
+        problems = scan.problems(path, topic, _expected_count(path, topic))
+        order = np.argsort(np.asarray(stamps, np.int64), kind="stable")  # log-time order, ties in file order
+        if (order != np.arange(len(order))).any():
+            raws, stamps, unchecked = (
+                [raws[i] for i in order],
+                [stamps[i] for i in order],
+                [unchecked[i] for i in order],
+            )
+        return raws, stamps, problems, np.asarray(unchecked, bool)
     problems: list[str] = []
     raws: list[bytes] = []
     stamps: list[int] = []
     try:
         with AnyReader([path], default_typestore=typestore()) as reader:
             conns = [c for c in reader.connections if c.topic == topic]
-            if not conns:
-                topics = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
-                raise BagReadError(
-                    f"{path}: no topic {topic}; the bag has {', '.join(topics) or 'no topics'}. "
-                    "Map the right topic in the ingest parameters"
-                )
-            wrong = [c.msgtype for c in conns if c.msgtype != msgtype]
-            if wrong:
-                raise BagReadError(f"{path}: topic {topic} carries {wrong[0]}, expected {msgtype}")
+            _check_topic(path, topic, msgtype, {c.id: (c.topic, c.msgtype) for c in reader.connections})
             expected = sum(c.msgcount for c in conns)
-            fast = read_indexed_mcap(mcap_file, (topic,)) if (mcap_file := single_mcap(path)) else None
-            if fast is not None:
-                raws, stamps = fast[topic]
-            else:
-                for _, stamp, raw in reader.messages(connections=conns):
-                    raws.append(bytes(raw))
-                    stamps.append(stamp)
+            for _, stamp, raw in reader.messages(connections=conns):
+                raws.append(bytes(raw))
+                stamps.append(stamp)
             if len(raws) < expected:
                 problems.append(
                     f"the bag index lists {expected} messages on {topic} but only {len(raws)} could be "
-                    f"read: {expected - len(raws)} lost to a damaged chunk"
+                    f"read: {expected - len(raws)} lost to damage"
                 )
     except BagReadError:
         raise
-    except Exception as err:  # rosbags/mcap raise many types on damage: report, then salvage
-        raws, stamps, how = _salvage_mcap(path, topic)
-        problems.append(
-            f"unreadable as a whole ({type(err).__name__}: {err}); salvaged {len(raws)} messages from the "
-            f"intact part ({how})"
+    except Exception as err:  # rosbags raises many types on damage (sqlite3: "database disk image is malformed")
+        raise BagReadError(
+            f"{path}: unreadable ({type(err).__name__}: {err}); no intact part could be salvaged from this storage"
+        ) from err
+    return raws, stamps, problems, np.ones(len(raws), bool)  # sqlite3 and rosbags' paths check nothing
+
+
+def _check_topic(path: Path, topic: str, msgtype: str, channels: dict[int, tuple[str, str]]) -> None:
+    types = [t for name, t in channels.values() if name == topic]
+    if not types:
+        found = sorted({f"{name} ({t})" for name, t in channels.values()})
+        raise BagReadError(
+            f"{path}: no topic {topic}; the bag has {', '.join(found) or 'no readable topics'}. "
+            "Map the right topic in the ingest parameters"
         )
-    return raws, stamps, problems
+    if any(t != msgtype for t in types):
+        raise BagReadError(f"{path}: topic {topic} carries {types[0]}, expected {msgtype}")
+
+
+def _expected_count(path: Path, topic: str) -> int | None:
+    """How many messages metadata.yaml says `topic` has (None: no metadata, e.g. a bare .mcap file)."""
+    meta = path / "metadata.yaml" if path.is_dir() else None
+    if meta is None or not meta.is_file():
+        return None
+    try:
+        info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+        return sum(
+            t["message_count"] for t in info["topics_with_message_count"] if t["topic_metadata"]["name"] == topic
+        )
+    except (yaml.YAMLError, KeyError, TypeError):
+        return None
 
 
 def single_mcap(path: Path) -> Path | None:
@@ -149,133 +209,221 @@ def single_mcap(path: Path) -> Path | None:
 
 
 def read_indexed_mcap(file: Path, topics: tuple[str, ...]) -> dict[str, tuple[list[bytes], list[int]]] | None:
-    """Raw messages of `topics` read straight from the chunks of an indexed MCAP file, per topic in
-    log-time order (ties in file order, as rosbags yields them); None when there is no chunk index.
+    """Raw messages of `topics` from an MCAP file, per topic in log-time order (ties in file order);
+    None when the file has no chunks (left to rosbags). Any damage raises ValueError naming the chunk.
 
-    rosbags yields each message through nested generators and a heap merge, most of the ingest
-    node's time; this loop over each decompressed chunk is about 3x faster (bench/ingest_speed.py).
-    It also finds messages by the file's own channel ids, where rosbags 0.11.9 matches them to
-    metadata.yaml's topic order and reads nothing from some rosbag2-written bags. Damage is treated
-    as rosbags treats it (what raises there raises here, so the caller salvages).
-    """
-    from mcap.reader import make_reader
-
-    with open(file, "rb") as fh:
-        try:
-            summary = make_reader(fh).get_summary()
-        except Exception:  # a damaged summary: rosbags reads what it can of it, as before
-            return None
-        wanted = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics} if summary else {}
-        if not wanted or not summary.chunk_indexes:  # channels or chunks not in the summary: leave it to rosbags
-            return None
-        found: dict[str, tuple[list[bytes], list[int]]] = {t: ([], []) for t in topics}
-        for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            fh.seek(index.chunk_start_offset)
-            records = _chunk_records(fh.read(index.chunk_length), index)
-            end, pos = len(records), 0
-            first, last = index.message_start_time, index.message_end_time
-            while pos < end:
-                (length,) = _U64.unpack_from(records, pos + 1)
-                stop = pos + 9 + length
-                if stop > end:  # a garbled length: an error on a message, else the rest of the chunk is
-                    if records[pos] == 0x05:  # skipped (as rosbags does; the count check reports the loss)
-                        raise ValueError(f"chunk at {index.chunk_start_offset}: a message overruns the chunk")
-                    break
-                if records[pos] == 0x05:  # Message: channel u16, sequence u32, log time u64, publish time u64, data
-                    if length < 22:
-                        raise ValueError(f"chunk at {index.chunk_start_offset}: a message record is too short")
-                    channel, _, log_time, _ = _MESSAGE.unpack_from(records, pos + 9)
-                    topic = wanted.get(channel)
-                    # outside its chunk's time range: garbled (CRC-less chunks), dropped as rosbags does, so
-                    # that the count check reports it
-                    if topic is not None and first <= log_time <= last:
-                        raws, stamps = found[topic]
-                        raws.append(records[pos + 31 : stop])
-                        stamps.append(log_time)
-                pos = stop
-    for topic, (raws, stamps) in found.items():
+    About 3x faster than rosbags' message iterator (bench/ingest_speed.py), and it finds messages by
+    the file's own channel ids, where rosbags 0.11.9 matches them to metadata.yaml's topic order and
+    reads nothing from some rosbag2-written bags."""
+    scan = scan_mcap(file, topics)
+    if scan is None or not scan.chunks:
+        return None
+    if scan.losses:
+        raise ValueError(f"{file}: {scan.losses[0].describe()}")
+    out = {}
+    for topic, (raws, stamps, _) in scan.found.items():
         times = np.asarray(stamps, np.int64)
-        if len(times) > 1 and (np.diff(times) < 0).any():
-            order = np.argsort(times, kind="stable")
-            found[topic] = ([raws[i] for i in order], times[order].tolist())
-    return found
+        order = np.argsort(times, kind="stable")
+        out[topic] = ([raws[i] for i in order], times[order].tolist())
+    return out
 
 
-_U64 = struct.Struct("<Q")
-_MESSAGE = struct.Struct("<HIQQ")
+@dataclass
+class ChunkLoss:
+    """Records the file could not deliver: one damaged chunk, or the truncated tail."""
+
+    chunk: int  # ordinal of the chunk in the file, from 0
+    offset: int  # byte offset of its record
+    reason: str
+    first: dict[str, int] = field(default_factory=dict)  # per topic: index (file order) of its first message lost
+    lost: dict[str, int] | None = None  # per topic: how many (None: unknown, everything after `first`)
+
+    def describe(self, topic: str | None = None) -> str:
+        where = f"chunk {self.chunk} at byte {self.offset}"
+        first = self.first.get(topic, 0) if topic is not None else None
+        if self.lost is None:
+            tail = "" if topic is None else f"; the {first} samples before it were salvaged, every later one is lost"
+            return f"the file is cut inside {where} ({self.reason}){tail}"
+        if topic is None:
+            return f"damaged {where}: {self.reason}"
+        n = self.lost.get(topic, 0)
+        lost = f"samples {first}..{first + n - 1} ({n}) lost" if n else "none of its samples lost"
+        return f"damaged {where}: {self.reason}; {lost}, the other chunks salvaged"
 
 
-def _chunk_records(chunk: bytes, index) -> bytes:
-    """The decompressed, CRC-checked records of one MCAP Chunk record. Sizes and compression come
-    from the chunk index, as rosbags takes them (a garbled chunk header is then ignored the same way)."""
-    offset, start = index.chunk_start_offset, 49 + len(index.compression)  # fixed fields, then the data
-    if len(chunk) < start + index.compressed_size:
-        raise ValueError(f"chunk at {offset} is truncated")
-    (crc,) = struct.unpack_from("<I", chunk, 33)
-    data = chunk[start : start + index.compressed_size]
-    if index.compression == "zstd":
+@dataclass
+class McapScan:
+    channels: dict[int, tuple[str, str]]  # id -> (topic, message type)
+    found: dict[str, tuple[list[bytes], list[int], list[bool]]]  # per topic: data, log time, from a CRC-less chunk
+    losses: list[ChunkLoss]
+    chunks: int
+    data_crc_ok: bool | None  # None: no data section CRC (or the file ends before it)
+
+    def problems(self, path: Path, topic: str, expected: int | None) -> list[str]:
+        out = [f"{path}: {loss.describe(topic)}" for loss in self.losses]
+        got = len(self.found[topic][0])
+        if expected is not None and self.losses:
+            out.append(f"{path}: {got} of the {expected} messages metadata.yaml lists on {topic} were salvaged")
+        if self.data_crc_ok is False and not self.losses:
+            out.append(f"{path}: the data section CRC does not match, though every chunk's did: damage outside them")
+        return out
+
+
+MAGIC = b"\x89MCAP0\r\n"
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_MESSAGE = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
+_CHUNK = struct.Struct("<QQQI")  # message start time, end time, uncompressed size, uncompressed CRC
+OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX, OP_DATA_END = 2, 3, 4, 5, 6, 7, 0x0F
+
+
+class _Scanner:
+    """The record walk of `scan_mcap`. Messages are kept by channel id and given their topics at the
+    end: the mcap writer puts channel records in the first chunk, so when that chunk is damaged
+    only the summary section (read last) names the channels of the rest."""
+
+    def __init__(self) -> None:
+        self.schemas: dict[int, str] = {}
+        self.channels: dict[int, tuple[str, str]] = {}
+        self.messages: list[tuple[int, bytes, int, bool]] = []  # channel, data, log time, CRC-less
+        self.losses: list[tuple[ChunkLoss, int, dict[int, int] | None]] = []  # loss, messages before, lost per channel
+
+    def records(self, buf: bytes, start: int, end: int, unchecked: bool, span: tuple[int, int] | None) -> list:
+        """Schemas and channels of buf[start:end] registered, its messages returned; ValueError on damage."""
+        out = []
+        while start < end:
+            if start + 9 > end:
+                raise ValueError("a record header overruns its container")
+            op, (length,) = buf[start], _U64.unpack_from(buf, start + 1)
+            body, stop = start + 9, start + 9 + length
+            if stop > end:
+                raise ValueError("a record overruns its container")
+            if op == OP_SCHEMA:
+                (sid,) = _U16.unpack_from(buf, body)
+                self.schemas[sid] = _string(buf, body + 2)[0]
+            elif op == OP_CHANNEL:
+                cid, sid = struct.unpack_from("<HH", buf, body)
+                self.channels[cid] = (_string(buf, body + 4)[0], self.schemas.get(sid, ""))
+            elif op == OP_MESSAGE:
+                if length < _MESSAGE.size:
+                    raise ValueError("a message record is too short")
+                cid, _, log_time, _ = _MESSAGE.unpack_from(buf, body)
+                if span is not None and not span[0] <= log_time <= span[1]:
+                    raise ValueError(f"a message's log time {log_time} lies outside the chunk's range")
+                out.append((cid, buf[body + _MESSAGE.size : stop], log_time, unchecked))
+            start = stop
+        return out
+
+    def lose(self, chunk: int, offset: int, reason: str, per_channel: dict[int, int] | None) -> None:
+        self.losses.append((ChunkLoss(chunk, offset, reason), len(self.messages), per_channel))
+
+    def result(self, topics: tuple[str, ...], chunks: int, data_crc_ok: bool | None) -> McapScan:
+        found: dict[str, tuple[list[bytes], list[int], list[bool]]] = {t: ([], [], []) for t in topics}
+        topic_of = {cid: name for cid, (name, _) in self.channels.items()}
+        seen = dict.fromkeys(topics, 0)  # messages delivered or lost so far, per topic
+        done = 0
+        for loss, before, per_channel in [*self.losses, (None, len(self.messages), None)]:
+            for cid, raw, log_time, unchecked in self.messages[done:before]:
+                if topic_of.get(cid) in found:
+                    raws, stamps, flags = found[topic_of[cid]]
+                    raws.append(raw)
+                    stamps.append(log_time)
+                    flags.append(unchecked)
+                    seen[topic_of[cid]] += 1
+            done = before
+            if loss is None:
+                break
+            loss.first = dict(seen)
+            if per_channel is not None:
+                loss.lost = dict.fromkeys(topics, 0)
+                for cid, n in per_channel.items():
+                    if topic_of.get(cid) in found:
+                        loss.lost[topic_of[cid]] += n
+                        seen[topic_of[cid]] += n
+        return McapScan(self.channels, found, [loss for loss, _, _ in self.losses], chunks, data_crc_ok)
+
+
+def scan_mcap(file: Path, topics: tuple[str, ...]) -> McapScan | None:
+    """Stream through an MCAP file record by record, keeping every intact record; None if not MCAP.
+
+    Needs no index, so a truncated file gives up only its incomplete tail and a damaged chunk (CRC
+    mismatch, undecompressible, a record overrunning it, or — without a CRC — a message outside its
+    chunk's time range) only its own messages; the message index records that follow a chunk say
+    how many of each channel it held. The data section's CRC is checked when present, and the
+    summary section is read for the channels."""
+    data = file.read_bytes()
+    if data[:8] != MAGIC:
+        return None
+    scan = _Scanner()
+    chunks, pos, data_crc_ok, summary = 0, 8, None, False
+    lost: dict[int, int] | None = None  # the previous chunk was damaged: its message indexes count what it held
+    while pos < len(data):
+        if pos + 9 > len(data) or pos + 9 + _U64.unpack_from(data, pos + 1)[0] > len(data):
+            if not summary:  # a cut summary costs no data
+                scan.lose(chunks, pos, f"it ends at byte {len(data)}", None)
+            break
+        op, (length,) = data[pos], _U64.unpack_from(data, pos + 1)
+        body, stop = pos + 9, pos + 9 + length
+        if op == OP_CHUNK:
+            lost = None
+            try:
+                records, crc = _chunk_body(data, body, stop)
+                span = None if crc else _CHUNK.unpack_from(data, body)[:2]
+                scan.messages += scan.records(records, 0, len(records), not crc, span)
+            except Exception as err:  # zstd/lz4 raise their own types: the chunk is lost either way
+                lost = {}
+                scan.lose(chunks, pos, str(err), lost)
+            chunks += 1
+        elif op == OP_MESSAGE_INDEX and lost is not None and length >= 6:
+            (cid,) = _U16.unpack_from(data, body)
+            lost[cid] = lost.get(cid, 0) + _U32.unpack_from(data, body + 2)[0] // 16  # (log time, offset) pairs
+        elif op == OP_DATA_END:
+            (crc,) = _U32.unpack_from(data, body) if length >= 4 else (0,)
+            data_crc_ok = None if not crc else zlib.crc32(data[:pos]) == crc
+            summary = True
+        elif op == OP_FOOTER:
+            break
+        elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
+            try:
+                messages = scan.records(data, pos, stop, True, None)
+                scan.messages += [] if summary else messages
+            except (ValueError, struct.error, UnicodeDecodeError) as err:
+                if not summary:
+                    scan.lose(chunks, pos, f"a damaged record outside chunks ({err})", {})
+        pos = stop
+    return scan.result(topics, chunks, data_crc_ok)
+
+
+def _string(buf: bytes, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    if pos + 4 + n > len(buf):
+        raise ValueError("a string overruns its record")
+    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
+
+
+def _chunk_body(data: bytes, body: int, stop: int) -> tuple[bytes, int]:
+    """The decompressed records of the Chunk record whose body spans data[body:stop], and its CRC
+    (0: none written), after checking the sizes and, when there is one, the CRC."""
+    _, _, size, crc = _CHUNK.unpack_from(data, body)
+    compression, at = _string(data, body + _CHUNK.size)
+    (compressed,) = _U64.unpack_from(data, at)
+    if at + 8 + compressed != stop:
+        raise ValueError("the chunk's length fields disagree")
+    records = data[at + 8 : stop]
+    if compression == "zstd":
         import zstandard
 
-        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=index.uncompressed_size)
-    elif index.compression == "lz4":
+        records = zstandard.ZstdDecompressor().decompress(records, max_output_size=size)
+    elif compression == "lz4":
         import lz4.frame
 
-        data = lz4.frame.decompress(data)
-    elif index.compression:
-        raise ValueError(f"chunk at {offset}: unsupported compression {index.compression!r}")
-    if len(data) != index.uncompressed_size:
-        raise ValueError(f"chunk at {offset}: {len(data)} bytes decompressed, the index says {index.uncompressed_size}")
-    if crc and zlib.crc32(data) != crc:
-        raise ValueError(f"chunk at {offset}: checksum mismatch")
-    return data
-
-
-def _salvage_mcap(path: Path, topic: str) -> tuple[list[bytes], list[int], str]:
-    """Every intact chunk of a damaged MCAP: through its index when the summary survived (a bad
-    chunk costs only its own messages), else front to back up to the damage (a truncated file)."""
-    from mcap.exceptions import EndOfFile
-    from mcap.reader import NonSeekingReader, make_reader
-    from mcap.records import Message
-    from mcap.stream_reader import StreamReader
-
-    files = [path] if path.is_file() else sorted(path.glob("*.mcap"))
-    raws: list[bytes] = []
-    stamps: list[int] = []
-    bad_chunks, how = 0, "by chunk index"
-    for f in files:
-        with open(f, "rb") as fh:
-            try:
-                summary = make_reader(fh).get_summary()
-            except Exception:
-                summary = None
-            if summary is None or not summary.chunk_indexes:
-                how = "front to back, up to the damage"
-                fh.seek(0)
-                try:
-                    for _, channel, message in NonSeekingReader(fh).iter_messages(log_time_order=False):
-                        if channel.topic == topic:
-                            raws.append(message.data)
-                            stamps.append(message.log_time)
-                except Exception:  # the damaged tail: what came before it is kept
-                    pass
-                continue
-            wanted = {cid for cid, ch in summary.channels.items() if ch.topic == topic}
-            for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-                fh.seek(index.chunk_start_offset)
-                found: list[tuple[bytes, int]] = []
-                try:
-                    for record in StreamReader(io.BytesIO(fh.read(index.chunk_length)), skip_magic=True).records:
-                        if isinstance(record, Message) and record.channel_id in wanted:
-                            found.append((record.data, record.log_time))
-                except EndOfFile:
-                    pass
-                except Exception:  # this chunk is garbled: skip it whole, its partial content is suspect
-                    bad_chunks += 1
-                    continue
-                raws += [d for d, _ in found]
-                stamps += [t for _, t in found]
-    note = f"read {how}" + (f", {bad_chunks} damaged chunk(s) skipped" if bad_chunks else "")
-    return raws, stamps, note
+        records = lz4.frame.decompress(records)
+    elif compression:
+        raise ValueError(f"unsupported compression {compression!r}")
+    if len(records) != size:
+        raise ValueError(f"{len(records)} bytes decompressed, the chunk header says {size}")
+    if crc and zlib.crc32(records) != crc:
+        raise ValueError("chunk CRC mismatch")
+    return records, crc
 
 
 def _cdr_layout(raw: bytes) -> tuple[int, ...] | None:

@@ -7,31 +7,26 @@ the scorer never saw — rows the dataset dropped for NaN/inf, messages the read
 decode — get no score: a made-up value would read as a verdict. Scores are matched to messages
 by (episode, step), which survives every row the reader or the dataset dropped.
 
-Written with the mcap package's writer, not rosbags': rosbags' MCAP has no chunk CRCs, so a
-garbled chunk in a file a team acts on could go unnoticed. Schemas are `ros2msg` with the full
-definition text and the folder has a rosbag2 (version 9) metadata.yaml, as rosbag2 writes them,
-so rosbags' readers and Foxglove open the bag with no type registration. Like DemoBagWriter, the
-bag is built in a hidden staging folder and renamed into place, and an existing path is refused.
+Written with writer.Rosbag2McapWriter (chunk and data CRCs, as every bag the project writes), so a
+garbled chunk is detected on read. Like DemoBagWriter, the bag is built in a hidden staging folder
+and renamed into place, and an existing path is refused.
 """
 
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 import yaml
-from mcap.writer import CompressionType, Writer
 from rosbags.highlevel import AnyReader
-from rosbags.interfaces import Connection, MessageDefinitionFormat, Qos
-from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.interfaces import Connection, MessageDefinitionFormat
 
 from hetero_il_ros.bag_io.reader import BagReadError
 from hetero_il_ros.bag_io.topics import SAMPLE_TOPIC, SCORE_TOPIC
-from hetero_il_ros.bag_io.writer import BagExistsError
+from hetero_il_ros.bag_io.writer import BagExistsError, Rosbag2McapWriter, Topic, schema_topic
 from hetero_il_ros.msg_schemas import DEMO_SAMPLE, SAMPLE_SCORE, typestore
 
 PROGRESS_EVERY = 1000  # messages between progress callbacks
@@ -45,97 +40,7 @@ class ScoredBagSummary:
     unscored: int  # DemoSample messages with no score (dropped by the dataset, or undecodable)
 
 
-@dataclass(frozen=True)
-class _Topic:
-    """One rosbag2 connection as it goes into the output: what metadata.yaml and MCAP both need."""
-
-    name: str
-    msgtype: str
-    definition: str
-    encoding: str  # ros2msg | ros2idl
-    digest: str  # RIHS01 type hash, '' when unknown
-    serialization_format: str
-    qos: Sequence[Qos]
-
-
-class _Rosbag2McapWriter:
-    """A rosbag2 (version 9) MCAP file with zstd chunks and CRCs; metadata.yaml comes from `metadata()`."""
-
-    def __init__(self, stream: BinaryIO):
-        self._mcap = Writer(stream, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
-        self._mcap.start(profile="ros2", library="hetero_il_ros scored bag (mcap-python)")
-        self._schemas: dict[str, int] = {}
-        self._topics: list[_Topic] = []
-        self._counts: list[int] = []
-        self._first, self._last = 2**63 - 1, 0
-
-    def add_topic(self, topic: _Topic) -> int:
-        if topic.msgtype not in self._schemas:
-            self._schemas[topic.msgtype] = self._mcap.register_schema(
-                topic.msgtype, topic.encoding, topic.definition.encode()
-            )
-        qos = yaml.safe_dump(dump_qos_v9(list(topic.qos)), default_flow_style=False, sort_keys=False).strip()
-        channel = self._mcap.register_channel(
-            topic.name,
-            topic.serialization_format,
-            self._schemas[topic.msgtype],
-            {"offered_qos_profiles": qos, "topic_type_hash": topic.digest},
-        )
-        self._topics.append(topic)
-        self._counts.append(0)
-        return channel
-
-    def write(self, channel: int, log_time: int, data: bytes) -> None:
-        self._mcap.add_message(channel, log_time, data, log_time)
-        self._counts[channel - 1] += 1  # mcap numbers channels 1, 2, ... in registration order
-        self._first, self._last = min(self._first, log_time), max(self._last, log_time)
-
-    def metadata(self, file_name: str, custom_data: dict[str, str]) -> dict:
-        """The rosbag2_bagfile_information fields rosbag2 (and rosbags' writer) emit, for version 9."""
-        count = sum(self._counts)
-        start = self._first if count else 0
-        duration = self._last - self._first if count else 0
-        return {
-            "version": 9,
-            "storage_identifier": "mcap",
-            "relative_file_paths": [file_name],
-            "duration": {"nanoseconds": duration},
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": count,
-            "topics_with_message_count": [
-                {
-                    "topic_metadata": {
-                        "name": t.name,
-                        "type": t.msgtype,
-                        "serialization_format": t.serialization_format,
-                        "offered_qos_profiles": dump_qos_v9(list(t.qos)),
-                        "type_description_hash": t.digest,
-                    },
-                    "message_count": n,
-                }
-                for t, n in zip(self._topics, self._counts, strict=True)
-            ],
-            "compression_format": "",  # zstd is inside the MCAP chunks, not around the file
-            "compression_mode": "",
-            "files": [
-                {
-                    "path": file_name,
-                    "starting_time": {"nanoseconds_since_epoch": start},
-                    "duration": {"nanoseconds": duration},
-                    "message_count": count,
-                }
-            ],
-            "custom_data": custom_data,
-            "ros_distro": "jazzy",
-        }
-
-    def finish(self, info: dict) -> None:
-        """Embed the metadata in the file as rosbag2 does (a bare .mcap stays self-describing), then close."""
-        self._mcap.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(info, sort_keys=False)})
-        self._mcap.finish()
-
-
-def _topic_of(conn: Connection, reader: AnyReader) -> _Topic:
+def _topic_of(conn: Connection, reader: AnyReader) -> Topic:
     """The connection's own definition and hash; old bags store neither, so they come from the typestore."""
     definition, digest = conn.msgdef.data, conn.digest
     try:
@@ -147,7 +52,7 @@ def _topic_of(conn: Connection, reader: AnyReader) -> _Topic:
             f"{reader.paths[0]}: topic {conn.topic} ({conn.msgtype}) has no stored definition and the type is unknown"
         ) from None
     encoding = "ros2idl" if conn.msgdef.format == MessageDefinitionFormat.IDL else "ros2msg"
-    return _Topic(
+    return Topic(
         conn.topic,
         conn.msgtype,
         definition,
@@ -156,12 +61,6 @@ def _topic_of(conn: Connection, reader: AnyReader) -> _Topic:
         conn.ext.serialization_format,
         conn.ext.offered_qos_profiles,
     )
-
-
-def _score_topic() -> _Topic:
-    store = typestore()
-    definition = store.generate_msgdef(SAMPLE_SCORE, ros_version=2)[0]
-    return _Topic(SCORE_TOPIC, SAMPLE_SCORE, definition, "ros2msg", store.hash_rihs01(SAMPLE_SCORE), "cdr", ())
 
 
 def write_scored_bag(
@@ -201,11 +100,11 @@ def write_scored_bag(
             AnyReader([input_bag], default_typestore=typestore()) as reader,
             open(bag_dir / file_name, "wb") as stream,
         ):
-            writer = _Rosbag2McapWriter(stream)
+            writer = Rosbag2McapWriter(stream, "hetero_il_ros scored bag (mcap-python)")
             if any(c.topic == SCORE_TOPIC for c in reader.connections):
                 raise ValueError(f"{input_bag} already has {SCORE_TOPIC}: it is a scored bag; score the original")
             channels = {c.id: writer.add_topic(_topic_of(c, reader)) for c in reader.connections}
-            score_channel = writer.add_topic(_score_topic())
+            score_channel = writer.add_topic(schema_topic(SCORE_TOPIC, SAMPLE_SCORE))
             copied, written, unscored = _copy_with_scores(
                 reader, writer, channels, score_channel, topic, demonstrator_id, scores, lookup, progress
             )
@@ -231,7 +130,7 @@ def write_scored_bag(
 
 def _copy_with_scores(
     reader: AnyReader,
-    writer: _Rosbag2McapWriter,
+    writer: Rosbag2McapWriter,
     channels: dict[int, int],
     score_channel: int,
     topic: str,

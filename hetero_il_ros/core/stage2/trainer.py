@@ -53,6 +53,7 @@ from hetero_il_ros.core.stage2.checkpoint import (
 from hetero_il_ros.core.stage2.config import Stage2Config
 from hetero_il_ros.core.stage2.refinement import Refiner, wgail_weights
 from hetero_il_ros.core.stage2.reward import LogScoreReward, buffer_transitions, log_score, relabel_replay_buffer
+from hetero_il_ros.core.stage2.sac_state import CheckpointError, load_sac, save_sac
 from hetero_il_ros.core.stage2.selection import (
     RelabelState,
     initial_d_opt,
@@ -144,28 +145,34 @@ class Stage2Trainer:
 
     @classmethod
     def resume(cls, checkpoint_dir: str | Path, dataset: FleetDataset) -> Stage2Trainer:
-        """The trainer exactly as it was after its last checkpointed iteration (same fleet required)."""
+        """The trainer exactly as it was after its last checkpointed iteration (same fleet required).
+
+        Nothing is unpickled: SAC is rebuilt from the checkpoint's configuration and its state loaded
+        from safetensors, JSON and npz (sac_state.py); files of any other kind in the folder are ignored."""
         ckpt = latest_checkpoint(checkpoint_dir)
-        state = json.loads((ckpt / "state.json").read_text())
+        try:
+            state = json.loads((ckpt / "state.json").read_text())
+        except (OSError, ValueError) as err:
+            raise CheckpointError(f"{ckpt / 'state.json'} cannot be read ({err}): not a resumable checkpoint") from err
         if state["fleet"] != dataset.digest():
             raise ValueError(f"{ckpt} was written for a different fleet than the one given")
         config = Stage2Config.from_dict(state["config"])
         f = ScoringModel.load(ckpt / "f")[0] if (ckpt / "f").is_dir() else None
         self = cls.__new__(cls)
-        self._setup(state["env_id"], dataset, config, f, state["alpha"], checkpoint_dir, sac_zip=ckpt / "sac.zip")
-        if config.learns_from_reward:
-            self.sac.load_replay_buffer(ckpt / "replay_buffer.pkl")
-        with np.load(ckpt / "arrays.npz") as arrays:
+        self._setup(state["env_id"], dataset, config, f, state["alpha"], checkpoint_dir)
+        torch_rng = load_sac(self.sac, ckpt, self._extra_optimizers(), replay=config.learns_from_reward)
+        with np.load(ckpt / "arrays.npz", allow_pickle=False) as arrays:
             self.positives = arrays["positives"]
             self.weights = arrays["weights"] if "weights" in arrays else None
-        torch_state = torch.load(ckpt / "torch_state.pt", weights_only=True)
-        if self.refiner is not None:
-            self.refiner.optimizer.load_state_dict(torch_state["f_optimizer"])
         self.iteration = state["iteration"]
         self.relabel_state = RelabelState(**state["relabel"])
         self.log = [IterationRecord(**r) for r in state["log"]]
-        restore_rng(state["rng"], torch_state["torch_rng"], self.rng)  # last: loading SAC reseeds the globals
+        restore_rng(state["rng"], torch_rng, self.rng)  # last: building SAC reseeds the globals
         return self
+
+    def _extra_optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """Optimisers a checkpoint keeps besides SAC's own: f's, when f is refined."""
+        return {} if self.refiner is None else {"f": self.refiner.optimizer}
 
     def _setup(
         self,
@@ -175,7 +182,6 @@ class Stage2Trainer:
         f: ScoringModel | None,
         alpha: np.ndarray | list[float] | None,
         checkpoint_dir: str | Path | None,
-        sac_zip: Path | None = None,
     ) -> None:
         self.env_id, self.dataset, self.config, self.f = env_id, dataset, config, f
         self.alpha = None if alpha is None else np.asarray(alpha, np.float64)
@@ -189,13 +195,10 @@ class Stage2Trainer:
         env = gym.make(env_id)
         if config.learns_from_reward:
             env = LogScoreReward(env, self._reward)
-        if sac_zip is None:
-            kwargs = config.sac.kwargs()
-            if config.standardise_states:
-                kwargs["policy_kwargs"].update(standardisation_kwargs(self._split(self.x)[0]))
-            self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
-        else:
-            self.sac = SAC.load(sac_zip, env=env, device="cpu")
+        kwargs = config.sac.kwargs()
+        if config.standardise_states:
+            kwargs["policy_kwargs"].update(standardisation_kwargs(self._split(self.x)[0]))
+        self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
         self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
         if config.bc_weight:
             cloning = CloningActorOptimizer(
@@ -351,16 +354,12 @@ class Stage2Trainer:
         return write_checkpoint(self.checkpoint_dir, name, self._write)
 
     def _write(self, directory: Path) -> None:
-        self.sac.save(directory / "sac.zip")
-        if self.config.learns_from_reward:
-            self.sac.save_replay_buffer(directory / "replay_buffer.pkl")
+        rng, torch_rng = capture_rng(self.rng)
+        save_sac(self.sac, directory, torch_rng, self._extra_optimizers(), replay=self.config.learns_from_reward)
         if self.f is not None:
             self.f.save(directory / "f", {"stage2_iteration": self.iteration})
         arrays = {"positives": self.positives} | ({} if self.weights is None else {"weights": self.weights})
         np.savez(directory / "arrays.npz", **arrays)
-        rng, torch_rng = capture_rng(self.rng)
-        optimizer = {} if self.refiner is None else self.refiner.optimizer.state_dict()
-        torch.save({"torch_rng": torch_rng, "f_optimizer": optimizer}, directory / "torch_state.pt")
         state = {
             "env_id": self.env_id,
             "config": self.config.to_dict(),
