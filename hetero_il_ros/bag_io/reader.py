@@ -106,8 +106,8 @@ def _implausible_rows(
     if not unchecked.any():
         return np.zeros(len(states), bool)
     bad = ~(np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1))
-    key = episodes.astype(np.int64) << 32 | steps.astype(np.int64)
-    broken = np.flatnonzero(np.diff(key) <= 0)
+    ep, st = episodes[:-1], steps[:-1]
+    broken = np.flatnonzero((episodes[1:] < ep) | ((episodes[1:] == ep) & (steps[1:] <= st)))
     bad[broken] = True
     bad[broken + 1] = True
     return bad & unchecked
