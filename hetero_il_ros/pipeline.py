@@ -27,6 +27,7 @@ from pathlib import Path
 import yaml
 
 from hetero_il_ros.cli import EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, _add_stage1_args
+from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
 
 EXIT_INTERRUPTED = 130
 
@@ -49,14 +50,16 @@ class NodeProcess:
 
     def __init__(self, name: str, params: dict, log_dir: Path, node_name: str | None = None) -> None:
         self.name = node_name or name
-        self.log = log_dir / f"{self.name}.log"
+        self.log = new_log(log_dir, self.name)
         args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
         for key, value in params.items():
             args += ["-p", f"{key}:={ros_param(value)}"]
         if node_name:
             args += ["-r", f"__node:={node_name}"]
-        with open(self.log, "w") as fh:  # the child keeps its own descriptor
-            self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        with open(self.log, "x") as fh:  # the child keeps its own descriptor
+            self.proc = subprocess.Popen(
+                args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent()
+            )
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")
@@ -87,6 +90,40 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 return self.proc.wait()
+
+
+def new_log(log_dir: Path, name: str) -> Path:
+    """`name.log`, or `name.2.log`, `name.3.log`, ... when an earlier run's log is there: a crashed
+    run's log is evidence, never written over."""
+    log, n = log_dir / f"{name}.log", 1
+    while log.exists():
+        n += 1
+        log = log_dir / f"{name}.{n}.log"
+    return log
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent():
+    """A preexec_fn that makes the child get SIGTERM when the pipeline dies, kill -9 included (Linux's
+    PR_SET_PDEATHSIG; the node's handler then stops it cleanly). libc is loaded here, before the fork,
+    so that the child only makes the call. None where there is no prctl."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        prctl = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def arm() -> None:
+        prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # the parent died before the call: nobody would send the signal
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return arm
 
 
 def isolate_ros() -> str:
@@ -341,9 +378,22 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
+    try:
+        lock = FolderLock(out, "hetero-il pipeline").acquire()
+    except FolderInUseError as err:
+        print(f"hetero-il pipeline: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return _run_pipeline(args, out, truth, say)
+    finally:
+        lock.release()
+
+
+def _run_pipeline(args: argparse.Namespace, out: Path, truth: dict[str, float] | None, say: Console) -> int:
+    """The run itself, on an output folder this process holds."""
     (out / "logs").mkdir(parents=True, exist_ok=True)
     domain = isolate_ros()
-    say(f"fleet {fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
+    say(f"fleet {args.fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
     # SIGTERM must unwind like Ctrl-C, or the nodes would outlive the pipeline
     signal.signal(signal.SIGTERM, _interrupt)
     pipeline = Pipeline(args, out, truth, say)

@@ -9,6 +9,7 @@ import os
 import pickle
 import re
 import shutil
+import subprocess
 import sys
 import zipfile
 from pathlib import Path
@@ -25,6 +26,7 @@ from hetero_il_ros.bag_io.reader import read_demo_bag
 from hetero_il_ros.bag_io.topics import SAMPLE_TOPIC
 from hetero_il_ros.bag_io.writer import DemoBagWriter
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
+from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
 from hetero_il_ros.core.stage2 import Stage2Trainer
 from hetero_il_ros.core.stage2.sac_state import CheckpointError
 from hetero_il_ros.msg_schemas import DEMO_SAMPLE, typestore
@@ -258,3 +260,76 @@ def test_a_bag_we_write_is_crc_checked_end_to_end(tmp_path):
         assert sum(1 for _ in reader.iter_messages()) == 6000
         assert len(reader.get_summary().chunk_indexes) > 1  # small chunks: a damaged one costs little
     assert read_demo_bag(tmp_path / "new").problems == []
+
+
+# -- one writer per folder --------------------------------------------------------------------------
+
+HOLD = (
+    "import sys, time; from hetero_il_ros.core.folder_lock import FolderLock; "
+    "FolderLock(sys.argv[1], 'holder').acquire(); print('held', flush=True); time.sleep(60)"
+)
+
+
+def _holder(folder: Path) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(folder)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_a_dead_holders_lock_is_taken_over(tmp_path):
+    holder = _holder(tmp_path / "out")
+    try:
+        with pytest.raises(FolderInUseError, match=rf"in use by another writer \(pid {holder.pid}: holder"):
+            FolderLock(tmp_path / "out", "second").acquire()
+    finally:
+        holder.kill()  # kill -9: no clean-up of its lock file
+        holder.wait()
+    assert (tmp_path / "out" / ".lock").is_file()  # left behind by the dead holder
+    with FolderLock(tmp_path / "out", "third"):
+        assert (tmp_path / "out" / ".lock").read_text().startswith(f"pid {os.getpid()}: third")
+    assert not (tmp_path / "out" / ".lock").exists()
+
+
+def test_a_pipeline_on_a_folder_in_use_is_refused_and_touches_nothing(tmp_path):
+    (tmp_path / "out").mkdir()
+    holder = _holder(tmp_path / "out")
+    before = {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file()}
+    try:
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "hetero_il_ros.cli",
+                "pipeline",
+                "--fleet",
+                str(SHIPPED_FLEET),
+                "--out",
+                str(tmp_path / "out"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        holder.kill()
+        holder.wait()
+    assert run.returncode == 2
+    assert f"is in use by another writer (pid {holder.pid}: holder" in run.stderr
+    assert {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file()} == before  # no logs/ either
+
+
+# -- a damaged restart cache ---------------------------------------------------------------------------
+
+
+def test_a_damaged_restart_cache_entry_is_discarded_with_a_warning_and_recomputed(tmp_path, fast_config):
+    from hetero_il_ros.core.em import fit_stage1
+    from hetero_il_ros.core.synthetic import synthetic_fleet
+
+    dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=400, seed=0)
+    first = fit_stage1(dataset, fast_config, cache_dir=tmp_path)
+    entry = tmp_path / "restart_1.safetensors"
+    entry.write_bytes(entry.read_bytes()[:100])  # truncated
+    with pytest.warns(UserWarning, match=r"restart_1.safetensors is damaged .*: discarded, restart 1 is trained again"):
+        again = fit_stage1(dataset, fast_config, cache_dir=tmp_path)
+    np.testing.assert_array_equal(again.alpha, first.alpha)  # recomputed, the same fit
+    assert len(entry.read_bytes()) > 100  # stored whole again

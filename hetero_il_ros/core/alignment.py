@@ -27,6 +27,10 @@ class AlignmentQuery:
     predicted_optimal: bool
 
 
+# Most samples one alignment query may ask about: someone answers each one, and a handful decide
+# (a strict majority of confident samples); the rest only costs the expert time.
+MAX_QUERY_SAMPLES = 200
+
 # Returns, per query, whether the predicted label is correct; None when nobody answered.
 QueryCallback = Callable[[Sequence[AlignmentQuery]], Sequence[bool] | None]
 
@@ -68,6 +72,8 @@ def select_queries(
     are where an inversion is unambiguous to an expert; asking about both labels keeps a biased
     answerer from passing for an aligned one.
     """
+    if not 1 <= n <= MAX_QUERY_SAMPLES:
+        raise ValueError(f"{n} alignment queries asked for: a query asks about 1 to {MAX_QUERY_SAMPLES} samples")
     pools: dict[bool, list[tuple[int, int]]] = {True: [], False: []}
     for d, s in enumerate(scores):
         for optimal in (True, False):

@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -490,15 +491,27 @@ class _RestartCache:
         return self.dir / f"restart_{r}.safetensors", self.dir / f"restart_{r}.json"
 
     def load(self, r: int) -> RestartResult | None:
+        """Restart r as stored, or None: absent, made for other inputs, or damaged. A damaged entry
+        (truncated, garbled) is deleted with a warning, so the restart is trained again and stored whole."""
         weights, meta_path = self._paths(r)
         if not (weights.is_file() and meta_path.is_file()):
             return None
-        meta = json.loads(meta_path.read_text())
-        if meta.get("fingerprint") != self.fingerprint:
+        try:
+            meta = json.loads(meta_path.read_text())
+            if meta.get("fingerprint") != self.fingerprint:
+                return None
+            s = meta["summary"]
+            arrays = {"alpha_init": np.array(s["alpha_init"]), "alpha": np.array(s["alpha"])}
+            return RestartResult(**{**s, **arrays}, state_dict=load_file(str(weights)))
+        except Exception as err:  # json, safetensors and a changed summary each raise their own types
+            warnings.warn(
+                f"restart cache entry {weights} is damaged ({type(err).__name__}: {err}): discarded, restart {r} "
+                "is trained again",
+                stacklevel=2,
+            )
+            weights.unlink(missing_ok=True)
+            meta_path.unlink(missing_ok=True)
             return None
-        s = meta["summary"]
-        arrays = {"alpha_init": np.array(s["alpha_init"]), "alpha": np.array(s["alpha"])}
-        return RestartResult(**{**s, **arrays}, state_dict=load_file(str(weights)))
 
     def store(self, result: RestartResult) -> None:
         weights, meta_path = self._paths(result.restart)

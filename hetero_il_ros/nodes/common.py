@@ -77,18 +77,41 @@ def chunk_to_msg(chunk: Chunk):
     )
 
 
+class MalformedChunkError(ValueError):
+    """A DemonstrationChunk that cannot be a slice of a recording; the message says which and why."""
+
+
 def chunk_from_msg(msg) -> Chunk:
+    """The chunk a DemonstrationChunk carries; MalformedChunkError for one that is empty or whose
+    fields disagree (it is rejected whole: guessing its shape would invent samples or a demonstrator)."""
     states = np.frombuffer(msg.states, np.float32)
     actions = np.frombuffer(msg.actions, np.float32)
-    ds, da = max(msg.state_dim, 1), max(msg.action_dim, 1)
+    n = len(msg.episodes)
+    where = f"chunk {msg.chunk_index} of {msg.demonstrator_id!r} from {msg.source_id!r}"
+    problem = None
+    if not msg.demonstrator_id:
+        problem = "it names no demonstrator"
+    elif n == 0:
+        problem = "it holds no samples"
+    elif msg.state_dim < 1 or msg.action_dim < 1:
+        problem = f"state_dim/action_dim {msg.state_dim}/{msg.action_dim} must both be >= 1"
+    elif len(states) != n * msg.state_dim or len(actions) != n * msg.action_dim or len(msg.steps) != n:
+        problem = (
+            f"{n} episodes, {len(msg.steps)} steps, {len(states)} state and {len(actions)} action values "
+            f"do not make {n} samples of dims {msg.state_dim}/{msg.action_dim}"
+        )
+    elif msg.last and msg.total_samples < msg.first_index + n:
+        problem = f"the last chunk says {msg.total_samples} samples in total, yet it ends at {msg.first_index + n}"
+    if problem:
+        raise MalformedChunkError(f"rejected: {where}: {problem}")
     return Chunk(
         msg.source_id,
         msg.demonstrator_id,
         msg.bag_path,
         msg.chunk_index,
         msg.first_index,
-        states.reshape(-1, ds) if len(states) % ds == 0 else states.reshape(1, -1),
-        actions.reshape(-1, da) if len(actions) % da == 0 else actions.reshape(1, -1),
+        states.reshape(n, msg.state_dim),
+        actions.reshape(n, msg.action_dim),
         np.frombuffer(msg.episodes, np.uint32),
         np.frombuffer(msg.steps, np.uint32),
         msg.crc32,
@@ -98,7 +121,8 @@ def chunk_from_msg(msg) -> Chunk:
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Spin until SIGINT/SIGTERM, then close and destroy the node and shut rclpy down; 0 on a clean stop.
+    """Spin until SIGINT/SIGTERM, or until the node sets `exit_code` (it failed), then close and destroy
+    the node and shut rclpy down; 0 on a clean stop, else the node's `exit_code`.
 
     The stop signals are handled here, not by rclpy: rclpy's handler wakes `spin` through a guard
     condition, and once in about 150 stops a SIGTERM was lost that way (the node then waited in
@@ -116,7 +140,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     try:
         node = make_node()
         executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
+        while not stop.is_set() and rclpy.ok() and getattr(node, "exit_code", None) is None:
             executor.spin_once(timeout_sec=POLL_S)
     finally:
         executor.shutdown()
@@ -130,7 +154,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
             steps.append(_timed("rclpy.shutdown", rclpy.shutdown))
         if sum(dt for _, dt in steps) > SLOW_STOP_S:
             print("slow stop: " + ", ".join(f"{name} {dt:.1f} s" for name, dt in steps), file=sys.stderr, flush=True)
-    return 0
+    return getattr(node, "exit_code", None) or 0
 
 
 POLL_S = 0.2  # longest a stop request waits for the executor to notice it

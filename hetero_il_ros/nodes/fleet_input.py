@@ -15,7 +15,7 @@ from rclpy.node import Node
 
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.fleet_transport import FleetAssembler
-from hetero_il_ros.nodes.common import REPLAYED_STREAM, chunk_from_msg
+from hetero_il_ros.nodes.common import REPLAYED_STREAM, MalformedChunkError, chunk_from_msg
 from hetero_il_ros.nodes.ingest import DEMONSTRATIONS
 
 
@@ -30,7 +30,11 @@ class FleetInput:
         node.create_subscription(DemonstrationChunk, DEMONSTRATIONS, self._on_chunk, REPLAYED_STREAM)
 
     def _on_chunk(self, msg: DemonstrationChunk) -> None:
-        verdict = self.assembler.add(chunk_from_msg(msg))
+        try:
+            verdict = self.assembler.add(chunk_from_msg(msg))
+        except MalformedChunkError as err:
+            self._node.get_logger().error(str(err))
+            return
         self.last_chunk = time.monotonic()
         if verdict.startswith("rejected"):
             self._node.get_logger().error(verdict)

@@ -6,14 +6,31 @@ Topics: /scorer/status (phase, restart k of R, epoch, dispersion, ETA), /scorer/
 adapts messages; training runs in its own thread, so services answer while EM trains.
 Results go to `output_dir` (model/, scores.npz, expertise.json); finished EM restarts are kept in
 `output_dir/restarts`, so a restarted scorer with the same inputs resumes instead of retraining.
+`output_dir` takes one scorer at a time (a lock file names the holder).
+
+Failures are never silent: any exception in the training thread sets phase `failed` with the
+reason, publishes and logs it, and the process exits with code 1. Demonstrators that cannot be
+scored (fewer than `min_samples` usable samples, e.g. all NaN, or other dims than the fleet's) are
+skipped with a warning; fewer than 2 left is a failure. SIGTERM/SIGINT stops training at the next
+epoch and the process exits 0.
+
+Alignment: one verdict per fit; a later one must set `override` (it is logged as a warning). A
+query asks for at most MAX_QUERY_SAMPLES samples, expires after `query_ttl_s`, and at most
+`max_open_queries` are kept (the oldest is dropped first); an answered, expired or dropped id is
+told so.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import sys
 import threading
 import time
+import traceback
 import uuid
+from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,16 +45,31 @@ from hetero_il_msgs.msg import (
 from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict
 from rclpy.node import Node
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, decide
+from hetero_il_ros.core.alignment import MAX_QUERY_SAMPLES, AlignmentOutcome, AlignmentQuery, decide
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+from hetero_il_ros.core.folder_lock import FolderLock
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
 
 STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/expertise", "/scorer/scores"
 QUERY_SRV, VERDICT_SRV, SCORES_SRV = "/scorer/alignment_query", "/scorer/alignment_verdict", "/scorer/get_scores"
+CLOSED_IDS_KEPT = 256  # answered/expired query ids remembered, to tell a client why an id is refused
+STOP_JOIN_S = 10.0  # longest a stop waits for the epoch in progress
+FAILED_EXIT_S = 1.0  # a failed scorer keeps publishing its status this long, then exits with code 1
+
+
+class _Stopped(Exception):
+    """Raised from the progress callback to end a fit early when the node is stopped."""
+
+
+@dataclass
+class _OpenQuery:
+    revision: int
+    queries: list[AlignmentQuery]
+    expires: float  # time.monotonic()
 
 
 class ScorerNode(Node):
@@ -59,6 +91,13 @@ class ScorerNode(Node):
         )
         self.verdict_timeout_s = declare(self, "verdict_timeout_s", 120.0, "how long to wait for a verdict, s")
         self.score_chunk = declare(self, "score_chunk_size", 10_000, "scores per published ScoreChunk")
+        self.min_samples = declare(
+            self, "min_samples", 20, "skip (with a warning) a demonstrator with fewer usable samples than this"
+        )
+        self.query_ttl_s = declare(self, "query_ttl_s", 600.0, "an unanswered alignment query expires after this, s")
+        self.max_open_queries = declare(
+            self, "max_open_queries", 8, "unanswered queries kept at once; a new one drops the oldest"
+        )
         threads = declare(self, "torch_threads", 1, "torch threads for training (2 cores here: 1)")
         self.config = Stage1Config(
             e_step=declare(self, "e_step", d.e_step, "E-step: hard (paper) | soft | posterior | hybrid"),
@@ -76,6 +115,7 @@ class ScorerNode(Node):
             dispersion_eps=declare(self, "dispersion_eps", d.dispersion_eps, "Var(alpha) a restart must exceed"),
         )
         torch.set_num_threads(threads)
+        self._folder = FolderLock(self.output_dir, "scorer node").acquire()  # one writer per output folder
         # The first optimiser pulls in torch._dynamo and sympy (~1 s of imports holding the GIL):
         # do it now, not in the training thread, where it stalled service calls by up to 180 ms.
         torch.optim.Adam([torch.zeros(1, requires_grad=True)])
@@ -86,10 +126,15 @@ class ScorerNode(Node):
         self.dataset: FleetDataset | None = None
         self.revision = 0
         self.run_id = ""
-        self._queries: dict[str, tuple[int, list[AlignmentQuery]]] = {}
+        self._queries: OrderedDict[str, _OpenQuery] = OrderedDict()
+        self._closed: OrderedDict[str, str] = OrderedDict()  # query id -> why it is no longer open
+        self._verdict: str | None = None  # the verdict this fit has had, as told to the user
         self._deadline = math.inf
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._failed_at = math.inf
+        self.exit_code: int | None = None  # set when the node must exit (nodes/common.run)
 
         self._status = self.create_publisher(ScorerStatus, STATUS_TOPIC, STATUS)
         self._expertise = self.create_publisher(FleetExpertise, EXPERTISE_TOPIC, LATCHED)
@@ -112,7 +157,11 @@ class ScorerNode(Node):
     def _tick(self) -> None:
         if self.phase == "waiting" and self._ready():
             self.fleet.started = True
-            self.dataset = self.fleet.assembler.dataset()
+            try:
+                self.dataset = self._usable_fleet()
+            except FleetError as err:
+                self._fail(str(err))
+                return
             self.run_id = f"{self.fleet.assembler.checksum():08x}-s{self.config.seed}"
             self.phase, self.message = (
                 "training",
@@ -127,16 +176,49 @@ class ScorerNode(Node):
                 self._publish_results()
             self.phase, self.message = "done", "no verdict before the timeout: orientation unverified"
             self.get_logger().warning(self.message)
+        if self.phase == "failed" and time.monotonic() - self._failed_at > FAILED_EXIT_S:
+            self.exit_code = 1
         self._publish_status()
+
+    def _usable_fleet(self) -> FleetDataset:
+        """The complete demonstrators that can be scored: the fleet's dims (the most common), and at least
+        `min_samples` finite samples. The others are skipped with a warning; FleetError if fewer than 2 remain."""
+        asm = self.fleet.assembler
+        arrays = {d: asm.arrays(d) for d in asm.complete()}
+        dims = [(s.shape[1], a.shape[1]) for s, a in arrays.values()]
+        fleet_dims = max(set(dims), key=dims.count)
+        usable, skipped = [], []
+        for demo_id, (states, actions) in arrays.items():
+            finite = int((np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1)).sum())
+            if (states.shape[1], actions.shape[1]) != fleet_dims:
+                skipped.append(
+                    f"{demo_id!r}: state/action dims {states.shape[1]}/{actions.shape[1]}, the fleet's {fleet_dims}"
+                )
+            elif finite < self.min_samples:
+                skipped.append(f"{demo_id!r}: {finite} usable of {len(states)} samples, min_samples {self.min_samples}")
+            else:
+                usable.append(demo_id)
+        for reason in skipped:
+            self.get_logger().warning(f"demonstrator skipped: {reason}")
+        if len(usable) < 2:
+            raise FleetError(
+                f"{len(usable)} scorable demonstrators ({usable}) after skipping {len(skipped)} "
+                f"({'; '.join(skipped)}): Stage 1 needs 2 or more"
+            )
+        return asm.dataset(usable)
 
     def _train(self) -> None:
         try:
             result = fit_stage1(
                 self.dataset, self.config, progress=self._on_progress, cache_dir=self.output_dir / "restarts"
             )
-        except (NotIdentifiableError, FleetError, ValueError) as err:
-            self.phase, self.message = "failed", str(err)
-            self.get_logger().error(f"Stage 1 failed: {err}")
+        except _Stopped:
+            self.get_logger().info("stopped before Stage 1 finished: a restart resumes from the finished restarts")
+            return
+        except Exception as err:  # the thread's boundary: every failure is reported, none lost with the thread
+            self.get_logger().error(f"Stage 1 failed:\n{traceback.format_exc()}")
+            known = isinstance(err, (NotIdentifiableError, FleetError, ValueError))  # their messages say it all
+            self._fail(str(err) if known else f"{type(err).__name__}: {err}")
             return
         with self._lock:
             self.result = result
@@ -153,8 +235,30 @@ class ScorerNode(Node):
         if advice:
             self.get_logger().warning(advice)
 
+    def _fail(self, reason: str) -> None:
+        """Phase `failed` with the reason, logged and published now; the node exits FAILED_EXIT_S later."""
+        self.phase, self.message = "failed", reason
+        self._failed_at = time.monotonic()
+        self.get_logger().error(f"Stage 1 failed: {reason}")
+        self._publish_status()
+
     def _on_progress(self, p: Stage1Progress) -> None:
+        """Called after every epoch: where a stop request ends the fit."""
         self.progress = p
+        if self._stop.is_set():
+            raise _Stopped
+
+    def close(self) -> None:
+        """Stop the fit at its next epoch and wait for the thread, so that rclpy and the interpreter are
+        never shut down under a running torch thread (that aborted with SIGABRT)."""
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=STOP_JOIN_S)
+        if not self.training():
+            self._folder.release()
+
+    def training(self) -> bool:
+        return self._worker is not None and self._worker.is_alive()
 
     def _publish_results(self) -> None:
         """Save and publish expertise and scores (caller holds the lock)."""
@@ -221,11 +325,21 @@ class ScorerNode(Node):
                 response.ok, response.message = False, f"no model yet (phase {self.phase}): try again later"
                 return response
             n = request.n or self.config.n_queries
+            if not 1 <= n <= MAX_QUERY_SAMPLES:
+                response.ok = False
+                response.message = f"n = {n}: a query asks for 1 to {MAX_QUERY_SAMPLES} samples"
+                return response
+            self._expire_queries()
             queries = self.result.alignment_queries(self.dataset, n)
             query_id = uuid.uuid4().hex[:12]
-            self._queries[query_id] = (self.revision, queries)
+            self._queries[query_id] = _OpenQuery(self.revision, queries, time.monotonic() + self.query_ttl_s)
+            while len(self._queries) > self.max_open_queries:
+                old, _ = self._queries.popitem(last=False)
+                self._close(old, f"dropped unanswered when more than {self.max_open_queries} queries were open")
         response.ok, response.query_id = True, query_id
-        response.message = f"{len(queries)} samples: for each, is the predicted label right?"
+        response.message = (
+            f"{len(queries)} samples: for each, is the predicted label right? (expires in {self.query_ttl_s:g} s)"
+        )
         response.samples = [
             AlignmentSample(
                 demonstrator_id=q.demonstrator_id,
@@ -239,30 +353,56 @@ class ScorerNode(Node):
         ]
         return response
 
+    def _expire_queries(self) -> None:
+        now = time.monotonic()
+        for query_id in [q for q, entry in self._queries.items() if entry.expires < now]:
+            del self._queries[query_id]
+            self._close(query_id, f"expired unanswered after {self.query_ttl_s:g} s (query_ttl_s)")
+
+    def _close(self, query_id: str, why: str) -> None:
+        self._closed[query_id] = why
+        while len(self._closed) > CLOSED_IDS_KEPT:
+            self._closed.popitem(last=False)
+
     def _on_verdict(self, request: SubmitAlignmentVerdict.Request, response: SubmitAlignmentVerdict.Response):
+        response.accepted = False
         with self._lock:
+            self._expire_queries()
             entry = self._queries.get(request.query_id)
             if entry is None:
-                response.accepted = False
-                response.message = f"unknown query_id {request.query_id!r}: call {QUERY_SRV} first and quote its id"
+                why = self._closed.get(request.query_id)
+                response.message = (
+                    f"query_id {request.query_id!r} {why}; call {QUERY_SRV} for a new one"
+                    if why
+                    else f"unknown query_id {request.query_id!r}: call {QUERY_SRV} first and quote its id"
+                )
                 return response
-            revision, queries = entry
-            if revision != self.revision:
-                response.accepted = False
+            if entry.revision != self.revision:
                 response.message = "this query predates the last flip: its predicted labels are stale; ask again"
                 return response
             answers = list(request.label_correct)
-            if len(answers) != len(queries):
-                response.accepted = False
-                response.message = f"{len(answers)} answers for {len(queries)} samples: answer every sample once"
+            if len(answers) != len(entry.queries):
+                response.message = f"{len(answers)} answers for {len(entry.queries)} samples: answer every sample once"
                 return response
-            outcome = decide(queries, answers)
+            if self._verdict is not None and not request.override:
+                response.message = (
+                    f"this model already has its verdict ({self._verdict}); to replace it, submit again with "
+                    "override: true"
+                )
+                return response
+            outcome = decide(entry.queries, answers)
+            replaced = self._verdict
             self.result.apply_alignment(outcome)
             del self._queries[request.query_id]
+            self._close(request.query_id, "is already answered")
             self._publish_results()
+            self._verdict = f"{outcome.status}, {sum(answers)}/{len(answers)} labels right"
         self.phase = "done"
         self.message = f"expert verdict: {outcome.status} ({sum(answers)}/{len(answers)} labels right)"
-        self.get_logger().info(self.message)
+        if replaced is not None:
+            self.get_logger().warning(f"verdict override: {self.message} replaces the earlier verdict ({replaced})")
+        else:
+            self.get_logger().info(self.message)
         if outcome.advice:
             self.get_logger().warning(outcome.advice)
         response.accepted, response.flipped, response.message = True, outcome.flipped, self.message
@@ -279,6 +419,10 @@ class ScorerNode(Node):
                 return response
             scores = self.result.scores[self.result.ids.index(request.demonstrator_id)]
         stop = len(scores) if request.stop == 0 else min(request.stop, len(scores))
+        if request.stop and request.start > request.stop:
+            response.ok = False
+            response.message = f"start {request.start} > stop {request.stop}: give start <= stop (stop 0: to the end)"
+            return response
         if request.start > stop:
             response.ok, response.message = False, f"start {request.start} is past the end ({len(scores)} samples)"
             return response
@@ -288,7 +432,18 @@ class ScorerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run(ScorerNode, args)
+    nodes: list[ScorerNode] = []
+
+    def make() -> ScorerNode:
+        nodes.append(ScorerNode())
+        return nodes[-1]
+
+    code = run(make, args)
+    if nodes and nodes[0].training():  # an epoch longer than STOP_JOIN_S: leave before finalisation aborts
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from rclpy.node import Node
 
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.folder_lock import FolderLock
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2 import METHODS, IterationRecord, Stage2Config, Stage2Trainer
 from hetero_il_ros.core.stage2.checkpoint import LATEST
@@ -72,6 +73,7 @@ class TrainerNode(Node):
         self.config = dataclasses.replace(
             base, **changes, sac=dataclasses.replace(base.sac, learning_starts=learning_starts)
         )
+        self._folder = FolderLock(self.checkpoint_dir, "trainer node").acquire()  # one writer per checkpoint folder
         self.fleet = FleetInput(self)
         self.expertise: FleetExpertise | None = None
         self.model: ScoringModel | None = None
@@ -219,6 +221,8 @@ class TrainerNode(Node):
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=3)
+        if not self.mid_iteration():  # else the process leaves at once, and the kernel drops the lock
+            self._folder.release()
 
     def mid_iteration(self) -> bool:
         return self._worker is not None and self._worker.is_alive()

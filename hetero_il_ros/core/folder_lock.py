@@ -1,0 +1,75 @@
+"""One writer per output or checkpoint folder: a lock file that names its holder.
+
+Two trainers resuming one checkpoint folder, or two `score --out` runs sharing one output folder,
+would interleave their writes and leave a mix of both. `FolderLock` takes an exclusive `flock` on
+`<folder>/.lock` and writes the holder's pid and command into it; a second writer is refused with
+that pid. The kernel drops the lock when its holder dies (kill -9 included), so a lock left by a
+dead process is taken over with no clean-up step, and the new holder's pid replaces the old one.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import sys
+from pathlib import Path
+from types import TracebackType
+
+LOCK_NAME = ".lock"
+
+
+class FolderInUseError(RuntimeError):
+    """Another live process holds the folder; the message names its pid."""
+
+
+class FolderLock:
+    """`with FolderLock(folder, "hetero-il score"):` — or `acquire()` now, released when the process ends."""
+
+    def __init__(self, folder: str | Path, what: str) -> None:
+        self.folder, self.what = Path(folder), what
+        self.path = self.folder / LOCK_NAME
+        self._fd: int | None = None
+
+    def acquire(self) -> FolderLock:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read(fd)
+                os.close(fd)
+                raise FolderInUseError(
+                    f"{self.folder} is in use by another writer ({holder or 'pid unknown'}); a folder takes one "
+                    f"writer at a time: wait for that process to finish, stop it, or choose another folder"
+                ) from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:  # released and removed between our open and our lock
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()}: {self.what} ({' '.join(sys.argv)[:200]})\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        self.path.unlink(missing_ok=True)  # while still held: a newcomer then locks a fresh file, not this one
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> FolderLock:
+        return self.acquire()
+
+    def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self.release()
+
+
+def _read(fd: int) -> str:
+    os.lseek(fd, 0, os.SEEK_SET)
+    return os.read(fd, 512).decode(errors="replace").strip()
