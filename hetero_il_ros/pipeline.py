@@ -402,6 +402,7 @@ def _run_pipeline(args: argparse.Namespace, out: Path, truth: dict[str, float] |
         pipeline.run()
     except PipelineError as err:
         code, reason = EXIT_UNSCORABLE, str(err)
+        say(f"{reason}; stopping the nodes")  # at once: stopping them can take seconds
     except KeyboardInterrupt:
         code, reason = EXIT_INTERRUPTED, "interrupted"
     finally:

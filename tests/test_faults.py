@@ -9,8 +9,10 @@ import os
 import pickle
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
+from ros_harness import isolate_ros
 from test_stage2_trainer import fleet, tiny, trainer  # noqa: F401 - `fleet` is a fixture
 
 from hetero_il_ros.bag_io.reader import read_demo_bag
@@ -30,6 +33,17 @@ from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
 from hetero_il_ros.core.stage2 import Stage2Trainer
 from hetero_il_ros.core.stage2.sac_state import CheckpointError
 from hetero_il_ros.msg_schemas import DEMO_SAMPLE, typestore
+
+isolate_ros()
+
+from hetero_il_msgs.msg import DemonstrationChunk, FleetExpertise, ScorerStatus  # noqa: E402
+from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict  # noqa: E402
+from test_nodes import FAST, Watch, client, procs  # noqa: E402, F401 - `client` and `procs` are fixtures
+
+from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
+from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
+from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, chunk_to_msg  # noqa: E402
+from hetero_il_ros.nodes.ingest import DEMONSTRATIONS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_FLEET = ROOT / "bags" / "default_fleet"
@@ -333,3 +347,150 @@ def test_a_damaged_restart_cache_entry_is_discarded_with_a_warning_and_recompute
         again = fit_stage1(dataset, fast_config, cache_dir=tmp_path)
     np.testing.assert_array_equal(again.alpha, first.alpha)  # recomputed, the same fit
     assert len(entry.read_bytes()) > 100  # stored whole again
+
+
+# -- nodes under hostile input and failure ---------------------------------------------------------
+
+
+def _publish_chunks(test_client, msgs) -> None:
+    pub = test_client.node.create_publisher(DemonstrationChunk, DEMONSTRATIONS, REPLAYED_STREAM)
+    test_client.spin_until(lambda: pub.get_subscription_count() > 0, what="the scorer to subscribe")
+    for m in msgs:
+        pub.publish(m)
+
+
+def _fleet_chunks(alphas, samples, seed=0) -> tuple[list, object]:
+    dataset, _, _ = synthetic_fleet(alphas, samples=samples, separation=6.0, seed=seed, episode_length=50)
+    msgs = []
+    for d in dataset:
+        steps = np.arange(len(d)) % 50
+        msgs += [
+            chunk_to_msg(c)
+            for c in make_chunks("test", d.demonstrator_id, "", d.states, d.actions, d.episodes, steps, 300)
+        ]
+    return msgs, dataset
+
+
+def _demo(demo_id: str, states: np.ndarray, action_dim: int) -> list:
+    n = len(states)
+    actions = np.zeros((n, action_dim), np.float32)
+    chunks = make_chunks("test", demo_id, "", states.astype(np.float32), actions, np.zeros(n), np.arange(n), 300)
+    return [chunk_to_msg(c) for c in chunks]
+
+
+def _log_has(test_client, node, text: str) -> None:
+    test_client.spin_until(lambda: text in node.output(), what=f"{node.name}'s log to say {text!r}")
+
+
+def test_hostile_chunks_and_unusable_demonstrators_are_rejected_and_the_rest_scored(tmp_path, procs, client):  # noqa: F811
+    good, dataset = _fleet_chunks([0.15, 0.85], 600)
+    ds, da = dataset.state_dim, dataset.action_dim
+    hostile = [
+        DemonstrationChunk(),  # `{}`: no demonstrator, no samples
+        DemonstrationChunk(demonstrator_id="ghost", last=True),  # empty, and claims to be complete
+        DemonstrationChunk(demonstrator_id="liar", state_dim=ds, action_dim=da, episodes=[0, 0], steps=[0, 1]),
+    ]
+    unusable = (
+        _demo("wrong_dims", np.ones((100, ds + 2)), da)
+        + _demo("all_nan", np.full((100, ds), np.nan), da)
+        + _demo("three", np.ones((3, ds)), da)
+    )
+    status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
+    expertise = Watch(client, FleetExpertise, "/scorer/expertise", LATCHED)
+    params = {
+        **FAST,
+        "expected_demonstrators": 5,
+        "verdict_timeout_s": 300.0,
+        "query_ttl_s": 4.0,
+        "max_open_queries": 3,
+    }
+    scorer = procs("scorer", {"output_dir": tmp_path / "out", **params})
+    _publish_chunks(client, hostile + good + unusable)
+    for reason in (
+        "rejected: chunk 0 of '' from '': it names no demonstrator",
+        "rejected: chunk 0 of 'ghost' from '': it holds no samples",
+        "rejected: chunk 0 of 'liar' from '': 2 episodes, 2 steps, 0 state and 0 action values do not make 2 samples",
+        f"demonstrator skipped: 'wrong_dims': state/action dims {ds + 2}/{da}, the fleet's ({ds}, {da})",
+        "demonstrator skipped: 'all_nan': 0 usable of 100 samples, min_samples 20",
+        "demonstrator skipped: 'three': 3 usable of 3 samples, min_samples 20",
+    ):
+        _log_has(client, scorer, reason)
+    client.spin_until(lambda: status.last is not None and status.last.phase == "awaiting_verdict", what="a model")
+
+    def query(n=0):
+        return client.call(GetAlignmentQuery, "/scorer/alignment_query", GetAlignmentQuery.Request(n=n))
+
+    def verdict(query_id, answers, override=False):
+        request = SubmitAlignmentVerdict.Request(query_id=query_id, label_correct=answers, override=override)
+        return client.call(SubmitAlignmentVerdict, "/scorer/alignment_verdict", request)
+
+    too_many = query(201)
+    assert not too_many.ok and too_many.message == "n = 201: a query asks for 1 to 200 samples"
+    dropped, expired, kept_1, kept_2 = query(), query(), query(), query()  # max_open_queries 3: `dropped` goes
+    first = verdict(kept_2.query_id, [True] * 5)
+    assert first.accepted and first.message == "expert verdict: verified (5/5 labels right)"
+    again = verdict(kept_2.query_id, [False] * 5)
+    assert not again.accepted and again.message.startswith(f"query_id {kept_2.query_id!r} is already answered")
+    late = verdict(kept_1.query_id, [False] * 5)  # asked before the verdict: its labels are stale
+    assert not late.accepted and "predates the last flip" in late.message
+    second = query()
+    refused = verdict(second.query_id, [False] * 3 + [True] * 2)
+    assert not refused.accepted
+    assert refused.message == (
+        "this model already has its verdict (verified, 5/5 labels right); "
+        "to replace it, submit again with override: true"
+    )
+    assert expertise.last.alignment == "verified"  # the refused verdict changed nothing
+    lost = verdict(dropped.query_id, [True] * 5)
+    assert not lost.accepted and "dropped unanswered when more than 3 queries were open" in lost.message
+    time.sleep(4.0)
+    gone = verdict(expired.query_id, [True] * 5)
+    assert not gone.accepted and "expired unanswered after 4 s (query_ttl_s)" in gone.message
+    third = query()
+    replaced = verdict(third.query_id, [False] * 5, override=True)
+    assert replaced.accepted and replaced.flipped
+    _log_has(
+        client, scorer, "verdict override: expert verdict: flipped (0/5 labels right) replaces the earlier verdict"
+    )
+    client.spin_until(lambda: expertise.last.alignment == "flipped", what="the overridden expertise")
+    assert [d.demonstrator_id for d in expertise.last.demonstrators] == dataset.ids  # only the scorable ones
+    bad_range = client.call(
+        GetScores, "/scorer/get_scores", GetScores.Request(demonstrator_id=dataset.ids[0], start=10, stop=5)
+    )
+    assert not bad_range.ok and bad_range.message == "start 10 > stop 5: give start <= stop (stop 0: to the end)"
+    assert scorer.stop(signal.SIGTERM) == 0
+
+
+def test_a_worker_exception_is_failed_published_and_exits_non_zero(tmp_path, procs, client):  # noqa: F811
+    good, _ = _fleet_chunks([0.15, 0.85], 300)
+    status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
+    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "expected_demonstrators": 2, "device": "mps"})
+    _publish_chunks(client, good)
+    client.spin_until(lambda: status.last is not None and status.last.phase == "failed", what="the failure")
+    assert status.last.message == "RuntimeError: PyTorch is not linked with support for mps devices"
+    assert scorer.wait(10.0) == 1
+    assert "Stage 1 failed: RuntimeError: PyTorch is not linked with support for mps devices" in scorer.output()
+
+
+def test_too_few_usable_demonstrators_fail_the_scorer_with_the_reason(tmp_path, procs, client):  # noqa: F811
+    chunks, dataset = _fleet_chunks([0.15, 0.85], 300)
+    good = [c for c in chunks if c.demonstrator_id == "demo_0"]
+    status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
+    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "expected_demonstrators": 2})
+    _publish_chunks(client, good + _demo("all_nan", np.full((50, dataset.state_dim), np.nan), dataset.action_dim))
+    client.spin_until(lambda: status.last is not None and status.last.phase == "failed", what="the failure")
+    assert status.last.message.startswith("1 scorable demonstrators (['demo_0']) after skipping 1")
+    assert scorer.wait(10.0) == 1
+
+
+def test_sigterm_mid_fit_stops_the_scorer_cleanly(tmp_path, procs, client):  # noqa: F811
+    good, _ = _fleet_chunks([0.15, 0.5, 0.85], 3000)
+    status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
+    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "epochs": 5000, "batch_size": 100})
+    _publish_chunks(client, good)
+    client.spin_until(lambda: status.last is not None and status.last.epoch >= 2, what="training to be under way")
+    t0 = time.monotonic()
+    assert scorer.stop(signal.SIGTERM) == 0  # SIGABRT ("terminate called without an active exception") before
+    assert time.monotonic() - t0 < 5.0
+    assert "terminate called" not in scorer.output()
+    assert "stopped before Stage 1 finished" in scorer.output()
