@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import zipfile
 from pathlib import Path
@@ -38,7 +39,7 @@ isolate_ros()
 
 from hetero_il_msgs.msg import DemonstrationChunk, FleetExpertise, ScorerStatus  # noqa: E402
 from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict  # noqa: E402
-from test_nodes import FAST, Watch, client, procs  # noqa: E402, F401 - `client` and `procs` are fixtures
+from test_nodes import FAST, Watch, client, procs, write_fleet  # noqa: E402, F401 - `client` and `procs` are fixtures
 
 from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
 from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
@@ -494,3 +495,93 @@ def test_sigterm_mid_fit_stops_the_scorer_cleanly(tmp_path, procs, client):  # n
     assert time.monotonic() - t0 < 5.0
     assert "terminate called" not in scorer.output()
     assert "stopped before Stage 1 finished" in scorer.output()
+
+
+# -- the pipeline: orphans, and how fast a failure reaches the user -------------------------------------
+
+
+class _Pipeline:
+    """`hetero-il pipeline` as a user runs it; every stderr line kept with the wall time it arrived."""
+
+    def __init__(self, fleet_dir: Path, out: Path, *extra: str) -> None:
+        args = ["pipeline", "--fleet", str(fleet_dir), "--out", str(out), "--env", "Hopper-v5", "--alignment", "none"]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "hetero_il_ros.cli", *args, *extra],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.lines: list[tuple[float, str]] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append((time.time(), line.rstrip()))
+
+    def wait_for(self, text: str, timeout: float = 120.0) -> tuple[float, str]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for t, line in list(self.lines):
+                if text in line:
+                    return t, line
+            if self.proc.poll() is not None and not self._reader.is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"the pipeline never said {text!r}; it said:\n" + "\n".join(x for _, x in self.lines))
+
+    def children(self) -> dict[str, int]:
+        started = (re.search(r"started (\w+) \(pid (\d+)", line) for _, line in self.lines)
+        return {m[1]: int(m[2]) for m in started if m}
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie nobody has reaped yet has exited)."""
+    try:
+        return Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def test_kill_9_of_the_pipeline_takes_its_nodes_with_it(tmp_path):
+    write_fleet(tmp_path / "fleet", samples=3000)
+    run = _Pipeline(tmp_path / "fleet", tmp_path / "out", "--epochs", "5000", "--batch-size", "100")
+    try:
+        run.wait_for("scorer: training")
+        children = run.children()
+        assert set(children) == {"ingest", "trainer", "scorer"}
+        assert all(_alive(pid) for pid in children.values())
+        run.proc.kill()
+        run.proc.wait()
+        deadline = time.monotonic() + 5.0
+        while any(_alive(pid) for pid in children.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [name for name, pid in children.items() if _alive(pid)]  # none orphaned
+    finally:
+        for pid in run.children().values():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    with FolderLock(tmp_path / "out", "the next run"):  # the dead pipeline's lock is taken over
+        pass
+    logs = sorted(p.name for p in (tmp_path / "out" / "logs").iterdir())
+    assert logs == ["ingest.log", "scorer.log", "trainer.log"]
+    rerun = _Pipeline(tmp_path / "fleet", tmp_path / "out", "--device", "mps")
+    rerun.wait_for("started ingest")
+    rerun.proc.kill()
+    rerun.proc.wait()
+    assert "ingest.2.log" in {p.name for p in (tmp_path / "out" / "logs").iterdir()}  # the first run's log kept
+
+
+def test_a_node_failure_reaches_the_user_within_5_s(tmp_path):
+    """The scorer's worker raises (a device this machine lacks); measured: its log's failure time to
+    the pipeline's report (README, Reliability)."""
+    write_fleet(tmp_path / "fleet")
+    run = _Pipeline(tmp_path / "fleet", tmp_path / "out", "--device", "mps")
+    reported, line = run.wait_for("the scorer failed")
+    assert run.proc.wait(60) == 1
+    assert "RuntimeError: PyTorch is not linked with support for mps devices" in line
+    log = (tmp_path / "out" / "logs" / "scorer.log").read_text()
+    failed = float(re.search(r"\[ERROR\] \[(\d+\.\d+)\] \[scorer\]: Stage 1 failed: RuntimeError", log)[1])
+    delay = reported - failed
+    print(f"failure to report: {delay:.3f} s")
+    assert 0 <= delay < 5.0
