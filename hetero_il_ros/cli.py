@@ -74,6 +74,22 @@ def _progress_bar(config):
 
 def cmd_score(args: argparse.Namespace) -> int:
     """Stage 1 on a fleet: expertise per demonstrator, scores per sample, the model."""
+    from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
+
+    if not args.out:
+        return _score(args)
+    try:
+        lock = FolderLock(args.out, "hetero-il score").acquire()  # one writer per output folder
+    except FolderInUseError as err:
+        print(f"hetero-il score: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return _score(args)
+    finally:
+        lock.release()
+
+
+def _score(args: argparse.Namespace) -> int:
     import torch
 
     from hetero_il_ros.bag_io.reader import BagReadError

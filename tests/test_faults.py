@@ -333,6 +333,20 @@ def test_a_pipeline_on_a_folder_in_use_is_refused_and_touches_nothing(tmp_path):
     assert {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file()} == before  # no logs/ either
 
 
+def test_score_into_a_folder_in_use_is_refused_and_touches_nothing(tmp_path, capsys):
+    from hetero_il_ros.cli import main
+
+    holder = _holder(tmp_path / "run")
+    before = {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()}
+    try:
+        assert main(["score", "--fleet", str(SHIPPED_FLEET), "--out", str(tmp_path / "run")]) == 2
+    finally:
+        holder.kill()
+        holder.wait()
+    assert f"is in use by another writer (pid {holder.pid}: holder" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()} == before
+
+
 # -- a damaged restart cache ---------------------------------------------------------------------------
 
 
