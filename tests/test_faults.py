@@ -45,6 +45,7 @@ from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
 from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, chunk_to_msg  # noqa: E402
 from hetero_il_ros.nodes.ingest import DEMONSTRATIONS  # noqa: E402
+from hetero_il_ros.pipeline import NodeProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_FLEET = ROOT / "bags" / "default_fleet"
@@ -345,6 +346,20 @@ def test_score_into_a_folder_in_use_is_refused_and_touches_nothing(tmp_path, cap
         holder.wait()
     assert f"is in use by another writer (pid {holder.pid}: holder" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("node, folder", [("trainer", "checkpoint_dir"), ("scorer", "output_dir")])
+def test_a_node_on_a_folder_in_use_exits_naming_the_holder(tmp_path, node, folder):
+    holder = _holder(tmp_path / "out")
+    try:
+        second = NodeProcess(node, {folder: tmp_path / "out"}, tmp_path)
+        assert second.wait(60) == 1
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (
+        f"FolderInUseError: {tmp_path / 'out'} is in use by another writer (pid {holder.pid}: holder" in second.output()
+    )
 
 
 # -- a damaged restart cache ---------------------------------------------------------------------------
