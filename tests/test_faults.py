@@ -5,6 +5,7 @@ the input is byte-identical afterwards. The table in README.md (Reliability) lis
 """
 
 import io
+import json
 import os
 import pickle
 import re
@@ -484,6 +485,12 @@ def test_hostile_chunks_and_unusable_demonstrators_are_rejected_and_the_rest_sco
     )
     client.spin_until(lambda: expertise.last.alignment == "flipped", what="the overridden expertise")
     assert [d.demonstrator_id for d in expertise.last.demonstrators] == dataset.ids  # only the scorable ones
+    recorded = json.loads((Path(expertise.last.model_dir) / "model.json").read_text())["skipped_demonstrators"]
+    assert recorded == {
+        "wrong_dims": f"state/action dims {ds + 2}/{da}, the fleet's ({ds}, {da})",
+        "all_nan": "0 usable of 100 samples, min_samples 20",
+        "three": "3 usable of 3 samples, min_samples 20",
+    }
     bad_range = client.call(
         GetScores, "/scorer/get_scores", GetScores.Request(demonstrator_id=dataset.ids[0], start=10, stop=5)
     )

@@ -158,6 +158,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
 
 
 POLL_S = 0.2  # longest a stop request waits for the executor to notice it
+FAILED_EXIT_S = 1.0  # a failed node keeps publishing why this long, then exits with code 1
 SLOW_STOP_S = 2.0  # a stop slower than this is reported, step by step, so a hang can be located
 
 

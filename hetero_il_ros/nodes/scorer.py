@@ -50,7 +50,7 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
 from hetero_il_ros.core.folder_lock import FolderLock
-from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
+from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
 
@@ -58,7 +58,6 @@ STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/experti
 QUERY_SRV, VERDICT_SRV, SCORES_SRV = "/scorer/alignment_query", "/scorer/alignment_verdict", "/scorer/get_scores"
 CLOSED_IDS_KEPT = 256  # answered/expired query ids remembered, to tell a client why an id is refused
 STOP_JOIN_S = 10.0  # longest a stop waits for the epoch in progress
-FAILED_EXIT_S = 1.0  # a failed scorer keeps publishing its status this long, then exits with code 1
 
 
 class _Stopped(Exception):
@@ -124,6 +123,7 @@ class ScorerNode(Node):
         self.progress: Stage1Progress | None = None
         self.result: Stage1Result | None = None
         self.dataset: FleetDataset | None = None
+        self.skipped: dict[str, str] = {}  # demonstrator id -> why it was not scored
         self.revision = 0
         self.run_id = ""
         self._queries: OrderedDict[str, _OpenQuery] = OrderedDict()
@@ -187,17 +187,18 @@ class ScorerNode(Node):
         arrays = {d: asm.arrays(d) for d in asm.complete()}
         dims = [(s.shape[1], a.shape[1]) for s, a in arrays.values()]
         fleet_dims = max(set(dims), key=dims.count)
-        usable, skipped = [], []
+        usable, self.skipped = [], {}
         for demo_id, (states, actions) in arrays.items():
             finite = int((np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1)).sum())
             if (states.shape[1], actions.shape[1]) != fleet_dims:
-                skipped.append(
-                    f"{demo_id!r}: state/action dims {states.shape[1]}/{actions.shape[1]}, the fleet's {fleet_dims}"
+                self.skipped[demo_id] = (
+                    f"state/action dims {states.shape[1]}/{actions.shape[1]}, the fleet's {fleet_dims}"
                 )
             elif finite < self.min_samples:
-                skipped.append(f"{demo_id!r}: {finite} usable of {len(states)} samples, min_samples {self.min_samples}")
+                self.skipped[demo_id] = f"{finite} usable of {len(states)} samples, min_samples {self.min_samples}"
             else:
                 usable.append(demo_id)
+        skipped = [f"{demo_id!r}: {why}" for demo_id, why in self.skipped.items()]
         for reason in skipped:
             self.get_logger().warning(f"demonstrator skipped: {reason}")
         if len(usable) < 2:
@@ -226,7 +227,7 @@ class ScorerNode(Node):
                 self._deadline = time.monotonic() + self.verdict_timeout_s
                 self.phase = "awaiting_verdict"
                 self.message = f"call {QUERY_SRV} and answer on {VERDICT_SRV} within {self.verdict_timeout_s:g} s"
-                save_run(result, self.output_dir, {"run_id": self.run_id})
+                save_run(result, self.output_dir, self._run_record())
             else:
                 self._publish_results()
                 self.phase, self.message = "done", "orientation not verified by an expert"
@@ -260,11 +261,15 @@ class ScorerNode(Node):
     def training(self) -> bool:
         return self._worker is not None and self._worker.is_alive()
 
+    def _run_record(self) -> dict:
+        """What model.json records about this run besides the fit: its id and the demonstrators skipped."""
+        return {"run_id": self.run_id, "skipped_demonstrators": self.skipped}
+
     def _publish_results(self) -> None:
         """Save and publish expertise and scores (caller holds the lock)."""
         res = self.result
         self.revision += 1
-        model_dir = save_run(res, self.output_dir, {"run_id": self.run_id, "revision": self.revision})
+        model_dir = save_run(res, self.output_dir, {**self._run_record(), "revision": self.revision})
         msg = FleetExpertise(
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,

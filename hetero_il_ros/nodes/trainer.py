@@ -3,8 +3,10 @@
 Waits for the latched /scorer/expertise (its model_dir holds the Stage 1 model) and for every
 demonstrator that model names, complete, on /fleet/demonstrations; then trains in a worker thread
 (the executor only adapts messages) and publishes /trainer/progress after every iteration. Every
-iteration is checkpointed into `checkpoint_dir`; started again on the same folder, the node resumes
-from the last checkpoint instead of starting over. The final policy goes to
+iteration is checkpointed into `checkpoint_dir` (one trainer per folder: a lock file names the
+holder); started again on the same folder, the node resumes from the last checkpoint instead of
+starting over. A failure is a progress message starting with FAILED, logged, and the process then
+exits with code 1. The final policy goes to
 `checkpoint_dir/policy.safetensors`. A new expertise revision (an alignment flip) replaces the model
 until training starts; after that it is reported and left alone: a run trains on one model.
 """
@@ -17,6 +19,7 @@ import math
 import os
 import sys
 import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -32,7 +35,7 @@ from hetero_il_ros.core.folder_lock import FolderLock
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2 import METHODS, IterationRecord, Stage2Config, Stage2Trainer
 from hetero_il_ros.core.stage2.checkpoint import LATEST
-from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, declare, run
+from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, declare, run
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.nodes.scorer import EXPERTISE_TOPIC
 
@@ -81,6 +84,8 @@ class TrainerNode(Node):
         self.phase = "waiting"  # waiting | training | done | failed
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        self._failed_at = math.inf
+        self.exit_code: int | None = None  # set when the node must exit (nodes/common.run)
         self.create_subscription(FleetExpertise, EXPERTISE_TOPIC, self._on_expertise, LATCHED)
         # every iteration's report is small and a late subscriber (a plot, the pipeline) wants the whole curve
         self._progress = self.create_publisher(TrainerProgress, PROGRESS_TOPIC, REPLAYED_STREAM)
@@ -113,6 +118,8 @@ class TrainerNode(Node):
         self.get_logger().info(f"model of expertise {msg.run_id} (alignment {msg.alignment}){replaced}")
 
     def _tick(self) -> None:
+        if self.phase == "failed" and time.monotonic() - self._failed_at > FAILED_EXIT_S:
+            self.exit_code = 1  # nodes/common.run exits with it
         if self.phase != "waiting" or self.expertise is None:
             return
         ids = self.meta["demonstrators"]
@@ -209,7 +216,9 @@ class TrainerNode(Node):
         self._progress.publish(msg)
 
     def _fail(self, reason: str, iteration: int = 0) -> None:
+        """Report the failure on the progress topic and the log; the node exits FAILED_EXIT_S later."""
         self.phase = "failed"
+        self._failed_at = time.monotonic()
         msg = TrainerProgress(iteration=iteration, eval_return=math.nan, surrogate_reward=math.nan)
         msg.message = f"{FAILED}{reason}"
         msg.header.stamp = self.get_clock().now().to_msg()
