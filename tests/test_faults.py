@@ -268,6 +268,28 @@ def test_bit_rot_in_a_crc_less_bag_is_caught_by_validating_the_rows(tmp_path):
     assert mcap.read_bytes() == damaged
 
 
+def test_a_damaged_sqlite3_bag_gives_up_only_its_unreadable_rows(tmp_path):
+    with DemoBagWriter(tmp_path / "old", "op", storage="sqlite3") as w:
+        for i in range(3000):  # state[0] = i: says which sample survived
+            w.write(i // 100, i % 100, 10**9 + i, np.full(11, i, np.float32), np.zeros(3, np.float32), i % 2 == 0)
+    db = next((tmp_path / "old").glob("*.db3"))
+    data = bytearray(db.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 4096] = b"\xaa" * 4096  # one page garbled
+    db.write_bytes(bytes(data))
+    damaged = bytes(data)
+    rec = read_demo_bag(tmp_path / "old")
+    kept = rec.states[:, 0].astype(int)
+    lost = np.setdiff1d(np.arange(3000), kept)
+    assert 0 < len(lost) < 100  # one page's rows, not the bag
+    np.testing.assert_array_equal(rec.steps, kept % 100)  # the rest intact and in order
+    assert "database disk image is malformed" in rec.problems[0]
+    assert f"salvaged {len(kept)} messages by scanning the messages table; unreadable message ids: " in rec.problems[0]
+    assert db.read_bytes() == damaged and sorted(p.name for p in (tmp_path / "old").iterdir()) == [
+        "metadata.yaml",
+        db.name,
+    ]
+
+
 def test_a_bag_we_write_is_crc_checked_end_to_end(tmp_path):
     with DemoBagWriter(tmp_path / "new", "op") as w:
         for i in range(3000):

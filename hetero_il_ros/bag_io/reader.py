@@ -168,10 +168,60 @@ def _raw_messages(path: Path, topic: str, msgtype: str) -> tuple[list[bytes], li
     except BagReadError:
         raise
     except Exception as err:  # rosbags raises many types on damage (sqlite3: "database disk image is malformed")
-        raise BagReadError(
-            f"{path}: unreadable ({type(err).__name__}: {err}); no intact part could be salvaged from this storage"
-        ) from err
+        databases = [path] if path.suffix == ".db3" else sorted(path.glob("*.db3")) if path.is_dir() else []
+        if not databases:
+            raise BagReadError(f"{path}: unreadable ({type(err).__name__}: {err})") from err
+        raws, stamps, note = _salvage_sqlite(databases, topic)
+        problems.append(f"{path}: unreadable as a whole ({type(err).__name__}: {err}); {note}")
     return raws, stamps, problems, np.ones(len(raws), bool)  # sqlite3 and rosbags' paths check nothing
+
+
+def _salvage_sqlite(databases: list[Path], topic: str) -> tuple[list[bytes], list[int], str]:
+    """The intact rows of `topic` in damaged rosbag2 sqlite3 files, read-only, scanned by message id.
+
+    A range of ids that raises is halved until the unreadable ids are isolated, so a damaged page
+    costs only the rows stored on it."""
+    import sqlite3
+
+    raws: list[bytes] = []
+    stamps: list[int] = []
+    lost: list[str] = []
+
+    def scan(con, topic_id: int, lo: int, hi: int) -> None:
+        try:
+            rows = con.execute(
+                "SELECT timestamp, data FROM messages WHERE topic_id = ? AND id >= ? AND id < ? ORDER BY id",
+                (topic_id, lo, hi),
+            ).fetchall()
+        except sqlite3.DatabaseError:
+            if hi - lo == 1:
+                lost.append(str(lo))
+                return
+            mid = (lo + hi) // 2
+            scan(con, topic_id, lo, mid)
+            scan(con, topic_id, mid, hi)
+            return
+        stamps.extend(int(t) for t, _ in rows)
+        raws.extend(bytes(d) for _, d in rows)
+
+    for db in databases:
+        try:
+            con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)  # never writes to the input
+            try:
+                found = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
+                last = con.execute("SELECT max(id) FROM messages").fetchone()[0] if found else None
+                if last is not None:
+                    for lo in range(0, last + 1, SQLITE_SCAN_IDS):
+                        scan(con, found[0], lo, lo + SQLITE_SCAN_IDS)
+            finally:
+                con.close()
+        except sqlite3.DatabaseError as err:
+            lost.append(f"all of {db.name} ({err})")
+    where = f"; unreadable message ids: {', '.join(lost[:10])}{' ...' if len(lost) > 10 else ''}" if lost else ""
+    return raws, stamps, f"salvaged {len(raws)} messages by scanning the messages table{where}"
+
+
+SQLITE_SCAN_IDS = 1000  # message ids per salvage query
 
 
 def _check_topic(path: Path, topic: str, msgtype: str, channels: dict[int, tuple[str, str]]) -> None:
