@@ -125,6 +125,26 @@ def test_a_checkpoint_of_pickles_only_is_refused_with_the_reason(fleet, tmp_path
     assert set(planted) <= set(before)
 
 
+def test_a_damaged_checkpoint_is_refused_naming_the_file(fleet, tmp_path):  # noqa: F811
+    trainer(fleet, tiny("scoring"), checkpoint_dir=tmp_path).step()
+    ckpt = tmp_path / "iter_0001"
+    for name, match in (
+        ("sac.safetensors", r"sac.safetensors or sac.json is damaged"),
+        ("sac.json", r"sac.safetensors or sac.json is damaged"),
+        ("replay.npz", r"replay.npz: the replay buffer cannot be read"),
+        ("arrays.npz", r"f/ or arrays.npz is damaged"),
+        ("f/model.safetensors", r"f/ or arrays.npz is damaged"),
+    ):
+        original = (ckpt / name).read_bytes()
+        (ckpt / name).write_bytes(original[: len(original) // 2])  # truncated
+        before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        with pytest.raises(CheckpointError, match=match):
+            Stage2Trainer.resume(tmp_path, fleet[0])
+        assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+        (ckpt / name).write_bytes(original)
+    assert Stage2Trainer.resume(tmp_path, fleet[0]).iteration == 1  # whole again: resumes
+
+
 def test_the_shipped_policies_load_without_pickle():
     files = sorted((ROOT / "bags" / "policies").glob("*/*.safetensors"))
     assert len(files) >= 6

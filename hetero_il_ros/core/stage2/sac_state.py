@@ -155,6 +155,6 @@ def _load_replay(rb, path: Path) -> None:
                 want[:used] = value
     except CheckpointError:
         raise
-    except (OSError, ValueError, KeyError) as err:  # a damaged npz, or one holding object arrays
+    except Exception as err:  # a damaged npz (zipfile, zlib and numpy each raise their own), or object arrays
         raise CheckpointError(f"{path}: the replay buffer cannot be read ({type(err).__name__}: {err})") from err
     rb.pos, rb.full = pos, full

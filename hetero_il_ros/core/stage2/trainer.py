@@ -157,13 +157,17 @@ class Stage2Trainer:
         if state["fleet"] != dataset.digest():
             raise ValueError(f"{ckpt} was written for a different fleet than the one given")
         config = Stage2Config.from_dict(state["config"])
-        f = ScoringModel.load(ckpt / "f")[0] if (ckpt / "f").is_dir() else None
+        try:
+            f = ScoringModel.load(ckpt / "f")[0] if (ckpt / "f").is_dir() else None
+            with np.load(ckpt / "arrays.npz", allow_pickle=False) as arrays:
+                positives = arrays["positives"]
+                weights = arrays["weights"] if "weights" in arrays else None
+        except Exception as err:  # safetensors, zipfile and numpy each raise their own types on damage
+            raise CheckpointError(f"{ckpt}: f/ or arrays.npz is damaged ({type(err).__name__}: {err})") from err
         self = cls.__new__(cls)
         self._setup(state["env_id"], dataset, config, f, state["alpha"], checkpoint_dir)
         torch_rng = load_sac(self.sac, ckpt, self._extra_optimizers(), replay=config.learns_from_reward)
-        with np.load(ckpt / "arrays.npz", allow_pickle=False) as arrays:
-            self.positives = arrays["positives"]
-            self.weights = arrays["weights"] if "weights" in arrays else None
+        self.positives, self.weights = positives, weights
         self.iteration = state["iteration"]
         self.relabel_state = RelabelState(**state["relabel"])
         self.log = [IterationRecord(**r) for r in state["log"]]
