@@ -4,7 +4,9 @@ ingest publishes the fleet; once it has finished, the scorer starts and waits fo
 demonstrators ingest accepted (the stream is replayed to it); the oracle answers the alignment
 query from the fleet's labels (a simulated fleet); the trainer runs Stage 2 on the scorer's model.
 Each is `python -m hetero_il_ros.nodes.<name> --ros-args -p ...` with localhost-only discovery on a
-ROS domain of the run's own (both unless already set), logging to OUT/logs/<node>.log. Progress
+ROS domain of the run's own (both unless already set), logging to OUT/logs/<node>.log (<node>.2.log
+and on when an earlier run's log is there). The nodes die with the pipeline, kill -9 included
+(PR_SET_PDEATHSIG), and OUT takes one pipeline at a time (a lock file names the holder). Progress
 goes to stderr; the expertise table (against the truth when the fleet has labels) and the
 trainer's last report to stdout. Every node is stopped with SIGTERM at the end. ROS and torch are
 imported only when the command runs: every `hetero-il` command builds this module's parser.

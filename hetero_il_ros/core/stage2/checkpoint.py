@@ -2,7 +2,9 @@
 
 Layout under a run's root:
     latest             name of the newest complete checkpoint (replaced atomically, last)
-    iter_0007/         one iteration's checkpoint, written under a temporary name and renamed into place
+    iter_0007/         one iteration's checkpoint, written under a temporary name and renamed into place:
+                       state.json, arrays.npz, f/ and SAC's sac.safetensors, sac.json, replay.npz
+                       (sac_state.py); nothing in it is pickled
     policies/          the actor after every iteration (small; pick the best evaluated one, not the last)
 Older iter_* directories are removed once `latest` points past them.
 """
