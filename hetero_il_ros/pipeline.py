@@ -338,11 +338,17 @@ class Pipeline:
 
 
 def _truth(fleet: str) -> dict[str, float] | None:
-    """Realised expertise per demonstrator from the fleet's labels; None for a fleet without them."""
-    from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+    """Realised expertise per scorable demonstrator from the fleet's labels; None for a fleet without
+    them. Unusable demonstrators are left out here as the scorer leaves them out (FleetError if < 2)."""
+    from hetero_il_ros.bag_io.fleet import load_ground_truth, read_fleet
     from hetero_il_ros.bag_io.reader import BagReadError
+    from hetero_il_ros.core.dataset import FleetDataset
+    from hetero_il_ros.core.screening import screen_demonstrators
 
-    dataset, recordings, _ = load_fleet(fleet)
+    recordings, _ = read_fleet(fleet)
+    usable, _ = screen_demonstrators({k: (r.states, r.actions) for k, r in recordings.items()}, min_samples=1)
+    recordings = {k: recordings[k] for k in usable}
+    dataset = FleetDataset.from_arrays({k: (r.states, r.actions) for k, r in recordings.items()})
     try:
         truth = load_ground_truth(fleet, recordings)
     except BagReadError:

@@ -663,3 +663,24 @@ def test_a_node_failure_reaches_the_user_within_5_s(tmp_path):
     delay = reported - failed
     print(f"failure to report: {delay:.3f} s")
     assert 0 <= delay < 5.0
+
+
+def test_unusable_demonstrators_in_a_fleet_do_not_stop_the_pipeline(tmp_path):
+    dataset, _ = write_fleet(tmp_path / "fleet")
+    with DemoBagWriter(tmp_path / "fleet" / "all_nan", "all_nan") as w:
+        for i in range(200):
+            w.write(i // 50, i % 50, 10**9 + i, np.full(dataset.state_dim, np.nan), np.zeros(dataset.action_dim))
+    with DemoBagWriter(tmp_path / "fleet" / "other_robot", "other_robot") as w:
+        for i in range(200):
+            w.write(i // 50, i % 50, 10**9 + i, np.zeros(dataset.state_dim + 3), np.zeros(dataset.action_dim))
+    before = {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()}
+    run = _Pipeline(tmp_path / "fleet", tmp_path / "out")
+    try:
+        run.wait_for("scorer: expertise")
+    finally:
+        run.proc.send_signal(signal.SIGTERM)
+        run.proc.wait(60)
+    log = (tmp_path / "out" / "logs" / "scorer.log").read_text()
+    assert any("ingest: all_nan failed" in x for _, x in run.lines)  # ingest already refuses a bag of NaN
+    assert f"demonstrator skipped: 'other_robot': state/action dims {dataset.state_dim + 3}/" in log
+    assert {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()} == before

@@ -50,6 +50,7 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
 from hetero_il_ros.core.folder_lock import FolderLock
+from hetero_il_ros.core.screening import screen_demonstrators
 from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
@@ -181,31 +182,12 @@ class ScorerNode(Node):
         self._publish_status()
 
     def _usable_fleet(self) -> FleetDataset:
-        """The complete demonstrators that can be scored: the fleet's dims (the most common), and at least
-        `min_samples` finite samples. The others are skipped with a warning; FleetError if fewer than 2 remain."""
+        """The complete demonstrators that can be scored (core/screening.py); the others are skipped with a
+        warning and recorded in model.json. FleetError if fewer than 2 remain."""
         asm = self.fleet.assembler
-        arrays = {d: asm.arrays(d) for d in asm.complete()}
-        dims = [(s.shape[1], a.shape[1]) for s, a in arrays.values()]
-        fleet_dims = max(set(dims), key=dims.count)
-        usable, self.skipped = [], {}
-        for demo_id, (states, actions) in arrays.items():
-            finite = int((np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1)).sum())
-            if (states.shape[1], actions.shape[1]) != fleet_dims:
-                self.skipped[demo_id] = (
-                    f"state/action dims {states.shape[1]}/{actions.shape[1]}, the fleet's {fleet_dims}"
-                )
-            elif finite < self.min_samples:
-                self.skipped[demo_id] = f"{finite} usable of {len(states)} samples, min_samples {self.min_samples}"
-            else:
-                usable.append(demo_id)
-        skipped = [f"{demo_id!r}: {why}" for demo_id, why in self.skipped.items()]
-        for reason in skipped:
-            self.get_logger().warning(f"demonstrator skipped: {reason}")
-        if len(usable) < 2:
-            raise FleetError(
-                f"{len(usable)} scorable demonstrators ({usable}) after skipping {len(skipped)} "
-                f"({'; '.join(skipped)}): Stage 1 needs 2 or more"
-            )
+        usable, self.skipped = screen_demonstrators({d: asm.arrays(d) for d in asm.complete()}, self.min_samples)
+        for demo_id, why in self.skipped.items():
+            self.get_logger().warning(f"demonstrator skipped: {demo_id!r}: {why}")
         return asm.dataset(usable)
 
     def _train(self) -> None:

@@ -1,0 +1,45 @@
+"""Which demonstrators of a fleet can be scored at all, and why the others cannot.
+
+One unusable demonstrator (another robot's dims, every sample NaN, a handful of samples that would
+get a confident α̂ from nothing) must not stop the fleet: it is skipped with its reason, and only
+fewer than two usable ones are fatal (expertise is relative: it needs two operators to compare).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from hetero_il_ros.core.errors import FleetError
+
+MIN_DEMONSTRATORS = 2
+
+
+def screen_demonstrators(
+    arrays: Mapping[str, tuple[np.ndarray, np.ndarray]], min_samples: int
+) -> tuple[list[str], dict[str, str]]:
+    """(usable ids in the given order, {skipped id: reason}). The fleet's dims are the most common
+    ones; a usable demonstrator has them and at least `min_samples` finite samples.
+    FleetError when fewer than MIN_DEMONSTRATORS are usable, naming every skipped one and why."""
+    dims = [(np.shape(s)[1], np.shape(a)[1]) for s, a in arrays.values() if np.ndim(s) == np.ndim(a) == 2]
+    fleet_dims = max(set(dims), key=dims.count) if dims else None
+    usable, skipped = [], {}
+    for demo_id, (states, actions) in arrays.items():
+        states, actions = np.asarray(states), np.asarray(actions)
+        if states.ndim != 2 or actions.ndim != 2 or (states.shape[1], actions.shape[1]) != fleet_dims:
+            shape = f"{states.shape[1]}/{actions.shape[1]}" if states.ndim == actions.ndim == 2 else "not 2-D"
+            skipped[demo_id] = f"state/action dims {shape}, the fleet's {fleet_dims}"
+            continue
+        finite = int((np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1)).sum())
+        if finite < min_samples:
+            skipped[demo_id] = f"{finite} usable of {len(states)} samples, min_samples {min_samples}"
+        else:
+            usable.append(demo_id)
+    if len(usable) < MIN_DEMONSTRATORS:
+        reasons = "; ".join(f"{k!r}: {why}" for k, why in skipped.items())
+        raise FleetError(
+            f"{len(usable)} scorable demonstrators ({usable}) after skipping {len(skipped)} ({reasons}): "
+            f"Stage 1 needs {MIN_DEMONSTRATORS} or more"
+        )
+    return usable, skipped
