@@ -30,6 +30,7 @@ import yaml
 
 from hetero_il_ros.cli import EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, _add_stage1_args
 from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
+from hetero_il_ros.supervision import PARENT_ENV
 
 EXIT_INTERRUPTED = 130
 
@@ -58,10 +59,9 @@ class NodeProcess:
             args += ["-p", f"{key}:={ros_param(value)}"]
         if node_name:
             args += ["-r", f"__node:={node_name}"]
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}  # the node dies with this process (nodes/common.py)
         with open(self.log, "x") as fh:  # the child keeps its own descriptor
-            self.proc = subprocess.Popen(
-                args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent()
-            )
+            self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")
@@ -102,30 +102,6 @@ def new_log(log_dir: Path, name: str) -> Path:
         n += 1
         log = log_dir / f"{name}.{n}.log"
     return log
-
-
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with_parent():
-    """A preexec_fn that makes the child get SIGTERM when the pipeline dies, kill -9 included (Linux's
-    PR_SET_PDEATHSIG; the node's handler then stops it cleanly). libc is loaded here, before the fork,
-    so that the child only makes the call. None where there is no prctl."""
-    import ctypes
-    import ctypes.util
-
-    try:
-        prctl = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-
-    def arm() -> None:
-        prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() != parent:  # the parent died before the call: nobody would send the signal
-            os.kill(os.getpid(), signal.SIGTERM)
-
-    return arm
 
 
 def isolate_ros() -> str:

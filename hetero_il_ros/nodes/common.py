@@ -19,6 +19,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from hetero_il_ros.fleet_transport import Chunk
+from hetero_il_ros.supervision import die_with_parent
 
 # Results a late subscriber must still get (expertise, summaries, the model location): the last
 # one is kept by the publisher and replayed to anyone who joins later.
@@ -135,6 +136,7 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    die_with_parent()
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node, executor = None, SingleThreadedExecutor()
     try:
