@@ -292,5 +292,7 @@ def test_restarted_scorer_resumes_from_its_finished_restarts(tmp_path, procs, cl
         ),
         what="the resumed expertise",
     )
+    second_log = tmp_path / "scorer.2.log"  # the first run's log is kept: the second writes a new one
+    client.spin_until(lambda: "Stage 1 finished" in second_log.read_text(), what="the second scorer's log")
     assert [d.alpha for d in expertise.last.demonstrators] == alpha
     assert [p.stat().st_mtime_ns for p in restarts] == stamps  # loaded, not trained again
