@@ -4,7 +4,9 @@ ingest publishes the fleet; once it has finished, the scorer starts and waits fo
 demonstrators ingest accepted (the stream is replayed to it); the oracle answers the alignment
 query from the fleet's labels (a simulated fleet); the trainer runs Stage 2 on the scorer's model.
 Each is `python -m hetero_il_ros.nodes.<name> --ros-args -p ...` with localhost-only discovery on a
-ROS domain of the run's own (both unless already set), logging to OUT/logs/<node>.log. Progress
+ROS domain of the run's own (both unless already set), logging to OUT/logs/<node>.log (<node>.2.log
+and on when an earlier run's log is there). The nodes die with the pipeline, kill -9 included
+(PR_SET_PDEATHSIG), and OUT takes one pipeline at a time (a lock file names the holder). Progress
 goes to stderr; the expertise table (against the truth when the fleet has labels) and the
 trainer's last report to stdout. Every node is stopped with SIGTERM at the end. ROS and torch are
 imported only when the command runs: every `hetero-il` command builds this module's parser.
@@ -28,6 +30,8 @@ from pathlib import Path
 import yaml
 
 from hetero_il_ros.cli import EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, _add_stage1_args
+from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
+from hetero_il_ros.supervision import PARENT_ENV
 
 EXIT_INTERRUPTED = 130
 
@@ -50,14 +54,15 @@ class NodeProcess:
 
     def __init__(self, name: str, params: dict, log_dir: Path, node_name: str | None = None) -> None:
         self.name = node_name or name
-        self.log = log_dir / f"{self.name}.log"
+        self.log = new_log(log_dir, self.name)
         args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
         for key, value in params.items():
             args += ["-p", f"{key}:={ros_param(value)}"]
         if node_name:
             args += ["-r", f"__node:={node_name}"]
-        with open(self.log, "w") as fh:  # the child keeps its own descriptor
-            self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}  # the node dies with this process (nodes/common.py)
+        with open(self.log, "x") as fh:  # the child keeps its own descriptor
+            self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")
@@ -88,6 +93,16 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 return self.proc.wait()
+
+
+def new_log(log_dir: Path, name: str) -> Path:
+    """`name.log`, or `name.2.log`, `name.3.log`, ... when an earlier run's log is there: a crashed
+    run's log is evidence, never written over."""
+    log, n = log_dir / f"{name}.log", 1
+    while log.exists():
+        n += 1
+        log = log_dir / f"{name}.{n}.log"
+    return log
 
 
 def isolate_ros() -> str:
@@ -344,9 +359,22 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
+    try:
+        lock = FolderLock(out, "hetero-il pipeline").acquire()
+    except FolderInUseError as err:
+        print(f"hetero-il pipeline: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return _run_pipeline(args, out, truth, say)
+    finally:
+        lock.release()
+
+
+def _run_pipeline(args: argparse.Namespace, out: Path, truth: dict[str, float] | None, say: Console) -> int:
+    """The run itself, on an output folder this process holds."""
     (out / "logs").mkdir(parents=True, exist_ok=True)
     domain = isolate_ros()
-    say(f"fleet {fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
+    say(f"fleet {args.fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
     # SIGTERM must unwind like Ctrl-C, or the nodes would outlive the pipeline
     signal.signal(signal.SIGTERM, _interrupt)
     pipeline = Pipeline(args, out, truth, say)
@@ -355,6 +383,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         pipeline.run()
     except PipelineError as err:
         code, reason = EXIT_UNSCORABLE, str(err)
+        say(f"{reason}; stopping the nodes")  # at once: stopping them can take seconds
     except KeyboardInterrupt:
         code, reason = EXIT_INTERRUPTED, "interrupted"
     finally:

@@ -119,7 +119,7 @@ def test_restarts_in_worker_processes_equal_the_sequential_run(model):
 
 
 def test_auto_keeps_the_papers_model_for_one_shared_failure_and_consensus_for_many():
-    shared, shared_truth, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=1, episode_length=50)
+    shared, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=1, episode_length=50)
     res = fit_stage1(shared, Stage1Config(model="auto", **FAST))
     assert res.model_choice["chosen"] == "paper" and res.config.model == "paper"
     gains = res.model_choice["heldout_gain"]
@@ -131,3 +131,23 @@ def test_auto_keeps_the_papers_model_for_one_shared_failure_and_consensus_for_ma
     realised = np.array([truth[i].mean() for i in per_operator.ids])
     assert np.abs(res.alpha - realised).mean() < 0.08
     assert res.metadata()["model_choice"]["chosen"] == "consensus"
+
+
+def test_a_stop_request_during_parallel_restarts_ends_the_fit_at_once():
+    import time
+
+    dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=3000, seed=0)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_first(event) -> None:
+        raise Stop
+
+    t0 = time.monotonic()
+    with pytest.raises(Stop):
+        fit_stage1(dataset, Stage1Config(epochs=200, restarts=4, workers=2), progress=stop_after_first)
+    assert time.monotonic() - t0 < 10  # 4 restarts x 200 epochs would take minutes
+    import multiprocessing
+
+    assert multiprocessing.active_children() == []  # no worker left behind

@@ -23,6 +23,7 @@ from hetero_il_ros.bag_io.manifest import MANIFEST, Fleet, find_fleet
 from hetero_il_ros.bag_io.reader import BagReadError, DemoRecording, read_demo_bag, read_labels
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.errors import FleetError
+from hetero_il_ros.core.screening import screen
 
 __all__ = ["MANIFEST", "FleetRead", "find_fleet", "load_fleet", "load_ground_truth", "read_demonstrator", "read_fleet"]
 
@@ -118,6 +119,10 @@ def read_fleet(location: str | Path, given: dict[str, Any] | None = None) -> Fle
         skipped += bad
         if rec is not None:
             recordings[demo_id] = rec
+    # readable but not scorable (another robot's dims, nothing finite): skipped the same way
+    _, unusable = screen({k: (r.states, r.actions) for k, r in recordings.items()}, min_samples=1)
+    for demo_id, reason in unusable.items():
+        skipped.append(SkippedBag(demo_id, recordings.pop(demo_id).path, reason))
     return FleetRead(fleet, recordings, skipped)
 
 

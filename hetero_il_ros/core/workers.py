@@ -27,7 +27,8 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], workers: int, on_eve
     """`fn(*job, report)` for every job, in order of `jobs`; `report(event)` reaches `on_event` in this process.
 
     With `workers` <= 1 (or one job) everything runs here, in order. A worker's exception is
-    raised here, after the other running jobs are cancelled or finished.
+    raised here; so is one raised by `on_event` (a caller's stop request). Either way the other
+    workers are killed at once, not waited for: a stop must not wait for a whole restart.
     """
     if workers <= 1 or len(jobs) <= 1:
         return [fn(*job, on_event) for job in jobs]
@@ -36,20 +37,32 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], workers: int, on_eve
     # computes: it never touches the threads (DDS, the caller's) that it did not inherit.
     ctx = mp.get_context("fork")
     events = ctx.Queue()
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_init, initargs=(events,)) as pool:
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_init, initargs=(events,))
+    try:
         futures = [pool.submit(_call, fn, job) for job in jobs]
         pending = set(futures)
-        try:
-            while pending:
-                _, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
-                _drain(events, on_event)
-                if any(f.exception() for f in futures if f.done()):
-                    break
-        finally:
-            for f in futures:
-                f.cancel()
+        while pending:
+            _, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+            _drain(events, on_event)
+            if any(f.exception() for f in futures if f.done()):
+                break
         _drain(events, on_event)
-        return [f.result() for f in futures]
+        results = [f.result() for f in futures]
+    except BaseException:
+        _kill(pool)
+        raise
+    pool.shutdown(wait=True)
+    return results
+
+
+def _kill(pool: ProcessPoolExecutor) -> None:
+    """Stop every worker now (the executor itself would wait for their running jobs)."""
+    processes = list((pool._processes or {}).values())  # no public way to reach them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        p.kill()
+    for p in processes:
+        p.join(timeout=5)
 
 
 def _drain(events, on_event: Callable[[Any], None]) -> None:
