@@ -151,3 +151,15 @@ def test_a_stop_request_during_parallel_restarts_ends_the_fit_at_once():
     import multiprocessing
 
     assert multiprocessing.active_children() == []  # no worker left behind
+
+
+def test_a_flip_of_the_papers_model_turns_alpha_into_one_minus_alpha():
+    from hetero_il_ros.core.alignment import AlignmentOutcome
+
+    dataset, _, _ = synthetic_fleet([0.2, 0.8], samples=600, seed=0)
+    res = fit_stage1(dataset, Stage1Config(model="paper", **{**FAST, "restarts": 1, "epochs": 5}))
+    alpha, scores = res.alpha.copy(), [s.copy() for s in res.scores]
+    res.apply_alignment(AlignmentOutcome("flipped"))
+    np.testing.assert_allclose(res.alpha, 1.0 - alpha)
+    for new, old in zip(res.scores, scores, strict=True):
+        np.testing.assert_allclose(new, 1.0 - old, atol=1e-6)

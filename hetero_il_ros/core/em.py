@@ -472,8 +472,8 @@ def _fit_em(
         dataset.dropped,
         pooled,
         homogeneity_evidence(raw, [d.episodes for d in dataset], priors) if dataset.has_episodes else None,
-        best.sigma.copy(),
-        alt_scores,
+        sigma=best.sigma.copy(),
+        alt_scores=alt_scores,
     )
     return result
 
