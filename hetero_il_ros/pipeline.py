@@ -317,16 +317,14 @@ class Pipeline:
         )
 
 
-def _truth(args: argparse.Namespace, out: Path) -> dict[str, float] | None:
-    """Realised expertise per demonstrator from the fleet's labels (None for a fleet without them);
-    the fleet as read, with its skipped bags, goes to OUT/scorer/fleet.json."""
+def _truth(args: argparse.Namespace) -> tuple[dict[str, float] | None, dict]:
+    """Realised expertise per demonstrator from the fleet's labels (None for a fleet without them),
+    and the fleet as read, with its skipped bags (for OUT/scorer/fleet.json)."""
     from hetero_il_ros.cli import read_fleet_for
-    from hetero_il_ros.core.atomic import atomic_write_text
-    from hetero_il_ros.run_output import FLEET_JSON
 
     dataset, read, truth = read_fleet_for(args.fleet, args)
-    atomic_write_text(out / "scorer" / FLEET_JSON, json.dumps(read.description(), indent=2))
-    return None if truth is None else dict(zip(dataset.ids, truth.realised_alphas(dataset).tolist(), strict=True))
+    realised = None if truth is None else dict(zip(dataset.ids, truth.realised_alphas(dataset).tolist(), strict=True))
+    return realised, read.description()
 
 
 def _interrupt(signum: int, frame) -> None:
@@ -347,7 +345,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         if min(args.trainer_iterations, args.env_steps, args.eval_episodes) < 1:
             raise ValueError("--trainer-iterations, --env-steps and --eval-episodes must be >= 1")
         out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
-        truth = _truth(args, out)
+        truth, description = _truth(args)
     except (FileNotFoundError, ValueError, FleetError, BagReadError, yaml.YAMLError) as err:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -365,14 +363,20 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return _run_pipeline(args, out, truth, say)
+        return _run_pipeline(args, out, truth, description, say)
     finally:
         lock.release()
 
 
-def _run_pipeline(args: argparse.Namespace, out: Path, truth: dict[str, float] | None, say: Console) -> int:
+def _run_pipeline(
+    args: argparse.Namespace, out: Path, truth: dict[str, float] | None, description: dict, say: Console
+) -> int:
     """The run itself, on an output folder this process holds."""
+    from hetero_il_ros.core.atomic import atomic_write_text
+    from hetero_il_ros.run_output import FLEET_JSON
+
     (out / "logs").mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "scorer" / FLEET_JSON, json.dumps(description, indent=2))
     domain = isolate_ros()
     say(f"fleet {args.fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
     # SIGTERM must unwind like Ctrl-C, or the nodes would outlive the pipeline

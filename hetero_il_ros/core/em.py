@@ -312,7 +312,8 @@ def m_step_epoch(
 def train_scoring_model(
     dataset: FleetDataset, alpha: np.ndarray, config: Stage1Config = Stage1Config()
 ) -> ScoringModel:
-    """Algorithm 3: f from the surrogate risk with expertise known and fixed (no E-step)."""
+    """Algorithm 3: the paper's f from the surrogate risk with expertise known and fixed (no E-step)."""
+    config = replace(config, model="paper")
     x, z = dataset.features()
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
