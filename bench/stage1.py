@@ -37,17 +37,17 @@ from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, MIXTURES, SUBOPTIMAL, sub
 from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.trust import assess
 
-VARIANTS = {
-    "paper": Stage1Config(e_step="hard", pool="sample"),  # Table 13 as written
-    "soft": Stage1Config(e_step="soft", pool="sample"),
-    "hard-lr1e-3": Stage1Config(e_step="hard", lr=1e-3, pool="sample"),
-    "hybrid-lr1e-3": Stage1Config(e_step="hybrid", lr=1e-3, pool="sample"),
-    "posterior-lr1e-3": Stage1Config(e_step="posterior", lr=1e-3, pool="sample"),
-    "soft-lr1e-3": Stage1Config(e_step="soft", lr=1e-3, pool="sample"),
+VARIANTS = {  # the paper's model unless a variant names another
+    "paper": Stage1Config(model="paper", e_step="hard", pool="sample"),  # Table 13 as written
+    "soft": Stage1Config(model="paper", e_step="soft", pool="sample"),
+    "hard-lr1e-3": Stage1Config(model="paper", e_step="hard", lr=1e-3, pool="sample"),
+    "hybrid-lr1e-3": Stage1Config(model="paper", e_step="hybrid", lr=1e-3, pool="sample"),
+    "posterior-lr1e-3": Stage1Config(model="paper", e_step="posterior", lr=1e-3, pool="sample"),
+    "soft-lr1e-3": Stage1Config(model="paper", e_step="soft", lr=1e-3, pool="sample"),
     # ours: the paper's settings with f pooled over each episode in the E-step and the labels
-    "episode": Stage1Config(e_step="hard", pool="episode"),
-    "episode-soft": Stage1Config(e_step="soft", pool="episode"),
-    "episode-hybrid": Stage1Config(e_step="hybrid", pool="episode"),
+    "episode": Stage1Config(model="paper", e_step="hard", pool="episode"),
+    "episode-soft": Stage1Config(model="paper", e_step="soft", pool="episode"),
+    "episode-hybrid": Stage1Config(model="paper", e_step="hybrid", pool="episode"),
     # core/components.py: optimal, shared and per-operator suboptimal components
     "components": Stage1Config(model="components", pool="episode"),
     "components-lr1e-3": Stage1Config(model="components", pool="episode", lr=1e-3),

@@ -55,7 +55,7 @@ def main() -> None:
         true_alpha = truth.realised_alphas(dataset)
         label = np.concatenate(truth.aligned(dataset))
         x, _ = dataset.features()
-        config = Stage1Config(seed=seed, **changes)
+        config = Stage1Config(model="paper", seed=seed, **changes)  # restarts of Algorithm 1 itself
         heldout, mu = _holdout_mask(dataset, config), _priors(dataset, config)
         # the oracle start: alpha ~ U(a, a) for the true a (numpy draws elementwise), all else the same
         oracle = dataclasses.replace(config, alpha_init=(true_alpha, true_alpha))

@@ -31,7 +31,7 @@ def one(size: int, epochs: int) -> dict:
         np.linspace(0.1, 0.9, 6), samples=size // 6, state_dim=11, action_dim=3, separation=6.0, seed=0
     )
     build_s = time.monotonic() - t0
-    cfg = Stage1Config(restarts=1, epochs=epochs, e_step_every=5, lr=1e-3)
+    cfg = Stage1Config(model="paper", restarts=1, epochs=epochs, e_step_every=5, lr=1e-3)
     stamps = [time.monotonic()]
     res = fit_stage1(dataset, cfg, progress=lambda _: stamps.append(time.monotonic()))
     epoch_s = np.diff(stamps[1:])  # from the end of epoch 1 on: the first also holds model set-up

@@ -36,7 +36,14 @@ def main() -> None:
             errs, ts, secs, refused = [], [], [], 0
             for seed, (ds, truth, _) in zip(args.seeds, fleets, strict=True):
                 cfg = Stage1Config(
-                    lr=1e-3, batch_size=batch, epochs=epochs, restarts=2, e_step=mode, seed=seed, min_heldout_t=-np.inf
+                    model="paper",
+                    lr=1e-3,
+                    batch_size=batch,
+                    epochs=epochs,
+                    restarts=2,
+                    e_step=mode,
+                    seed=seed,
+                    min_heldout_t=-np.inf,
                 )
                 t0 = time.monotonic()
                 try:

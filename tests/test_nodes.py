@@ -25,7 +25,8 @@ from hetero_il_ros.nodes.common import LATCHED, LATCHED_FROM_MANY, REPLAYED_STRE
 
 ALPHAS = [0.15, 0.5, 0.85]
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag2-samples"
-FAST = {"lr": 0.001, "restarts": 2, "epochs": 15, "batch_size": 500, "expected_demonstrators": 3}
+# the paper's model: the node tests are about the node, and it is the quicker fit (auto fits two models)
+FAST = {"model": "paper", "lr": 0.001, "restarts": 2, "epochs": 15, "batch_size": 500, "expected_demonstrators": 3}
 
 
 def write_fleet(root, alphas=ALPHAS, samples=1000, seed=0, nan_rows=()):
