@@ -1,0 +1,97 @@
+"""Does Stage 1 refuse or flag what it cannot support, and only that? Seeds of fleets with a known answer.
+
+    .venv/bin/python bench/stage1_trust.py --policies bags/policies/Hopper-v5 --seeds 0 1 2 3 4 5 6 7 8 9 \
+        --out bench/results/stage1_trust.json
+
+Kinds of fleet (6 demonstrators, per-operator failures, pairs drawn):
+  homogeneous   every operator equally skilled (α = 0.5): expertise is not identifiable;
+  no-expert     nobody is ever optimal (α = 0): there is no shared π* to find;
+  identifiable  the general levels 0.1 ... 0.9.
+A fit counts as flagged when it is refused (not identifiable) or marked untrusted (core/trust.py).
+The target: >= 9 in 10 of the first two kinds flagged, <= 1 in 10 of the third.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from run_meta import run_meta
+
+from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.bag_io.record import record_fleet
+from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
+from hetero_il_ros.core.operators import load_calibration
+from hetero_il_ros.core.trust import assess
+
+KINDS = {
+    "homogeneous": lambda m: np.full(m, 0.5),
+    "no-expert": lambda m: np.zeros(m),
+    "identifiable": lambda m: table6_alphas(m, "general"),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policies", type=Path, required=True)
+    parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--samples", type=int, default=2000)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
+    checkpoint = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
+    calibration = load_calibration(args.policies)
+    env_id = optimal.metadata["env_id"]
+    rows = []
+    for kind in args.kinds:
+        for seed in args.seeds:
+            alphas = KINDS[kind](6)
+            subs = suboptimal_policies("per-operator", optimal, checkpoint, 6, seed, calibration)
+            with tempfile.TemporaryDirectory() as tmp:
+                fleet = record_fleet(
+                    env_id, optimal, subs, alphas, args.samples, Path(tmp) / "f", seed=seed, mode="drawn"
+                )
+                dataset, recordings, _ = load_fleet(fleet)
+                truth = load_ground_truth(fleet, recordings).realised_alphas(dataset)
+            row = {"kind": kind, "seed": seed, "alpha_true": truth.tolist()}
+            try:
+                res = fit_stage1(dataset, Stage1Config(seed=seed, n_queries=0))
+                verdict = assess(res, dataset)
+                row.update(
+                    alpha_hat=res.alpha.tolist(),
+                    error=float(np.abs(res.alpha - truth).mean()),
+                    trust=verdict.summary(),
+                    flagged=not verdict.trusted,
+                    model=res.config.model,
+                )
+            except NotIdentifiableError as err:
+                row.update(refused=str(err), flagged=True)
+            rows.append(row)
+            print(
+                f"{kind} seed {seed}: {'FLAGGED' if row['flagged'] else 'trusted'} {row.get('error', 'refused')}",
+                file=sys.stderr,
+                flush=True,
+            )
+            atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
+    atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))
+    print("| fleet | seeds | refused | untrusted | flagged |\n|---|---|---|---|---|")
+    for kind in args.kinds:
+        sel = [r for r in rows if r["kind"] == kind]
+        refused = sum("refused" in r for r in sel)
+        flagged = sum(r["flagged"] for r in sel)
+        print(f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} |")
+
+
+if __name__ == "__main__":
+    main()
