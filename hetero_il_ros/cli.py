@@ -1,7 +1,9 @@
 """`hetero-il`: the offline jobs from the command line (no ROS needed).
 
 Exit codes: 0 success, 1 the job ran but its input cannot be scored (e.g. a homogeneous fleet),
-2 bad arguments or unreadable input.
+2 bad arguments or unreadable input, 3 (score) the result was written but is untrusted: a trust
+check failed (the table's last line says which; trust.json keeps it) — --accept-untrusted turns
+this into 0 for scripts that read the verdict themselves.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from pathlib import Path
 
 from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
 
-EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, EXIT_UNTRUSTED = 0, 1, 2, 3
 
 
 def _add_stage1_args(p: argparse.ArgumentParser) -> None:
@@ -82,8 +84,9 @@ def cmd_score(args: argparse.Namespace) -> int:
     from hetero_il_ros.core.alignment import GroundTruthOracle
     from hetero_il_ros.core.em import fit_stage1
     from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+    from hetero_il_ros.core.trust import LEVEL, assess
     from hetero_il_ros.run_output import save_run
-    from hetero_il_ros.tables import expertise_table
+    from hetero_il_ros.tables import expertise_table, verdict_line
 
     torch.set_num_threads(args.threads)
     try:
@@ -118,16 +121,19 @@ def cmd_score(args: argparse.Namespace) -> int:
     if result.alignment.advice:
         print(f"warning: {result.alignment.advice}", file=sys.stderr)
     true_alpha = truth.realised_alphas(dataset) if truth is not None else None
-    print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha))
+    trust = assess(result, dataset)
+    interval = (trust.low, trust.high, LEVEL)
+    print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha, interval))
     accepted = sum(r.accepted for r in result.restarts)
     print(
         f"restarts accepted {accepted}/{len(result.restarts)}, selected {result.selected}, "
         f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
     )
+    print(verdict_line(trust.trusted, trust.reasons))
     if args.out:
-        save_run(result, args.out, dataset=dataset, fleet=read.description() if read else None)
-        print(f"wrote {args.out}/model, scores.npz, expertise.json", file=sys.stderr)
-    return EXIT_OK
+        save_run(result, args.out, dataset=dataset, fleet=read.description() if read else None, trust=trust)
+        print(f"wrote {args.out}/model, scores.npz, expertise.json, trust.json", file=sys.stderr)
+    return EXIT_OK if trust.trusted or args.accept_untrusted else EXIT_UNTRUSTED
 
 
 def _load_fleet(args: argparse.Namespace):
@@ -285,6 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="folder for the model, scores and expertise (written atomically)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    p.add_argument(
+        "--accept-untrusted",
+        action="store_true",
+        help=f"exit {EXIT_OK}, not {EXIT_UNTRUSTED}, when the result fails a trust check "
+        "(it is written and marked untrusted either way)",
+    )
     add_fleet_arguments(p)
     _add_stage1_args(p)
     p.set_defaults(func=cmd_score)

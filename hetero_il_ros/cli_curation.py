@@ -1,7 +1,7 @@
 """`hetero-il export` and `hetero-il report`: what a team acts on after `hetero-il score`.
 
 Both read a fleet and the run folder `hetero-il score --out RUN` wrote (model/model.json,
-scores.npz, expertise.json) and check that the two belong together (same demonstrators, same
+scores.npz, expertise.json, trust.json) and check that the two belong together (same demonstrators, same
 number of scored samples) before anything is written. Exit codes as in cli.py: 0 done, 2 bad
 arguments or input, with a message naming the file.
 """
@@ -16,10 +16,14 @@ import sys
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hetero_il_ros.cli import EXIT_OK, EXIT_USAGE
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.trust import Trust
 
 SCORED_DIR = "scored"
 
@@ -35,6 +39,8 @@ class ScoringRun:
     path: Path
     meta: dict  # model/model.json
     scores: dict[str, np.ndarray]
+    trust: Trust  # trust.json, aligned with meta["demonstrators"]
+    interval_level: float
 
     @property
     def model_dir(self) -> Path:
@@ -42,11 +48,13 @@ class ScoringRun:
 
 
 def load_run(run_dir: str | Path) -> ScoringRun:
+    from hetero_il_ros.run_output import TRUST_JSON, read_trust
+
     run = Path(run_dir)
     if not run.is_dir():
         raise InputError(f"run folder {run} does not exist (give the --out folder of hetero-il score)")
-    meta_path, scores_path = run / "model" / "model.json", run / "scores.npz"
-    for p in (meta_path, scores_path):
+    meta_path, scores_path, trust_path = run / "model" / "model.json", run / "scores.npz", run / TRUST_JSON
+    for p in (meta_path, scores_path, trust_path):
         if not p.is_file():
             raise InputError(f"{p} is missing: {run} is not a complete hetero-il score output")
     try:
@@ -63,7 +71,14 @@ def load_run(run_dir: str | Path) -> ScoringRun:
     missing = [d for d in meta["demonstrators"] if d not in scores]
     if missing:
         raise InputError(f"{scores_path}: no scores for {', '.join(missing)}")
-    return ScoringRun(run, meta, scores)
+    try:
+        trust, level = read_trust(trust_path, meta["demonstrators"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise InputError(
+            f"{trust_path}: not a trust verdict for demonstrators {meta['demonstrators']} "
+            f"({type(err).__name__}: {err}); rescore with hetero-il score --out"
+        ) from err
+    return ScoringRun(run, meta, scores, trust, level)
 
 
 def load_scored_fleet(fleet: str | Path, run: ScoringRun, args: argparse.Namespace):
@@ -236,7 +251,17 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         labels=truth.aligned(dataset) if truth is not None else None,
         sources=sources,
         skipped=list(skipped),
+        trust=_aligned_trust(run, ids),
+        interval_level=run.interval_level,
     )
+
+
+def _aligned_trust(run: ScoringRun, ids: list[str]):
+    """The run's Trust with its intervals in the order of `ids` (the fleet's, not necessarily the run's)."""
+    from hetero_il_ros.core.trust import Trust
+
+    order = [run.meta["demonstrators"].index(i) for i in ids]
+    return Trust(run.trust.trusted, run.trust.reasons, run.trust.low[order], run.trust.high[order])
 
 
 def _alignment_queries(dataset, truth, scores: list[np.ndarray], status: str, config: dict):

@@ -277,13 +277,19 @@ class Pipeline:
         self.wait(lambda: self.progress and self.progress[-1].message.startswith(DONE), "the trainer", deadline)
 
     def print_expertise(self) -> None:
-        from hetero_il_ros.tables import expertise_table
+        from hetero_il_ros.tables import expertise_table, verdict_line
 
         e = self.expertise
         ids = [d.demonstrator_id for d in e.demonstrators]
         truth = [self.truth.get(i, math.nan) for i in ids] if self.truth is not None else None
+        interval = ([d.alpha_low for d in e.demonstrators], [d.alpha_high for d in e.demonstrators], e.interval_level)
         print(f"expertise {e.run_id} (alignment {e.alignment}, model {e.model_dir}):")
-        print(expertise_table(ids, [d.alpha for d in e.demonstrators], [d.num_samples for d in e.demonstrators], truth))
+        print(
+            expertise_table(
+                ids, [d.alpha for d in e.demonstrators], [d.num_samples for d in e.demonstrators], truth, interval
+            )
+        )
+        print(verdict_line(e.trusted, e.trust_reasons))
         sys.stdout.flush()
 
     def print_trainer(self) -> None:

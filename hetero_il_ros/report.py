@@ -21,6 +21,8 @@ from matplotlib.figure import Figure
 
 from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentQuery
 from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.trust import LEVEL, Trust
+from hetero_il_ros.tables import verdict_line
 
 if TYPE_CHECKING:
     from hetero_il_ros.core.em import Stage1Result
@@ -58,6 +60,8 @@ class ReportData:
     labels: list[np.ndarray] | None = None  # ground truth per scored sample (simulated fleets)
     sources: dict[str, str] = field(default_factory=dict)  # shown at the top: fleet, run, ...
     skipped: Sequence[dict[str, str]] = ()  # bags left out of the fleet: demonstrator, bag, reason
+    trust: Trust | None = None  # the verdict and intervals (trust.json); None: not assessed
+    interval_level: float = LEVEL
 
     @classmethod
     def from_result(
@@ -68,8 +72,10 @@ class ReportData:
         true_alpha: np.ndarray | None = None,
         labels: list[np.ndarray] | None = None,
         sources: dict[str, str] | None = None,
+        trust: Trust | None = None,
     ) -> ReportData:
-        """From a fit in this process: the queries and answers are the ones actually exchanged."""
+        """From a fit in this process: the queries and answers are the ones actually exchanged;
+        `trust`: assess(result, dataset)."""
         return cls(
             ids=list(result.ids),
             alpha=np.asarray(result.alpha),
@@ -86,6 +92,7 @@ class ReportData:
             true_alpha=true_alpha,
             labels=labels,
             sources=sources or {},
+            trust=trust,
         )
 
 
@@ -124,6 +131,7 @@ def write_report(
         )
     sources = "".join(f"<li>{html.escape(k)}: <code>{html.escape(v)}</code></li>" for k, v in data.sources.items())
     page = _PAGE.format(
+        verdict=_verdict_html(data),
         summary=f"{len(data.ids)} demonstrators, {sum(len(s) for s in data.scores)} scored samples",
         sources=f"<ul>{sources}</ul>" if sources else "",
         body="\n".join(sections),
@@ -140,14 +148,25 @@ table {{ border-collapse: collapse; margin: 0.6em 0; }}
 th, td {{ border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }}
 th {{ background: #f2f2f2; }} td:first-child, th:first-child {{ text-align: left; }}
 td.text {{ text-align: left; }} .ok {{ color: #1a7f37; }} .bad {{ color: #b3261e; }}
+.verdict {{ font-size: 1.1em; padding: 0.5em 0.8em; border-left: 0.4em solid; background: #f7f7f7; }}
 img {{ max-width: 100%; }}
 </style></head><body>
 <h1>Fleet report</h1>
+{verdict}
 <p>{summary}</p>
 {sources}
 {body}
 </body></html>
 """
+
+
+def _verdict_html(data: ReportData) -> str:
+    """The first thing on the page: can α̂ be acted on, and if not, why (core/trust.py's reasons)."""
+    if data.trust is None:
+        return "<p class='verdict'>Trust not assessed: this report was given no verdict.</p>"
+    css = "ok" if data.trust.trusted else "bad"
+    line = verdict_line(data.trust.trusted, data.trust.reasons)
+    return f"<p class='verdict {css}' id='verdict'>{html.escape(line)}</p>"
 
 
 def _skipped_table(data: ReportData) -> str:
@@ -187,11 +206,15 @@ def _panels(n: int, title: str, height: float = 2.6) -> tuple[Figure, list]:
 
 def _expertise_table(data: ReportData) -> str:
     head = "<tr><th>demonstrator</th><th>scored samples</th><th>α̂</th>"
+    if data.trust is not None:
+        head += f"<th>{data.interval_level:.0%} interval</th>"
     if data.true_alpha is not None:
         head += "<th>α true</th><th>|error|</th>"
     rows = [head + "</tr>"]
     for i, demo_id in enumerate(data.ids):
         row = f"<tr><td>{html.escape(demo_id)}</td><td>{len(data.scores[i])}</td><td>{data.alpha[i]:.3f}</td>"
+        if data.trust is not None:
+            row += f"<td>{data.trust.low[i]:.3f}–{data.trust.high[i]:.3f}</td>"
         if data.true_alpha is not None:
             row += f"<td>{data.true_alpha[i]:.3f}</td><td>{abs(data.alpha[i] - data.true_alpha[i]):.3f}</td>"
         rows.append(row + "</tr>")
@@ -203,7 +226,17 @@ def _expertise_figure(data: ReportData) -> Figure:
     ax = fig.subplots()
     x = np.arange(len(data.ids))
     width = 0.4 if data.true_alpha is not None else 0.6
-    ax.bar(x - (width / 2 if data.true_alpha is not None else 0), data.alpha, width, label="estimated α̂")
+    errors = None
+    if data.trust is not None:  # asymmetric bars from α̂ to each bound
+        errors = np.vstack([data.alpha - data.trust.low, data.trust.high - data.alpha]).clip(0)
+    ax.bar(
+        x - (width / 2 if data.true_alpha is not None else 0),
+        data.alpha,
+        width,
+        yerr=errors,
+        capsize=4,
+        label="estimated α̂" + (f" ({data.interval_level:.0%} interval)" if errors is not None else ""),
+    )
     if data.true_alpha is not None:
         ax.bar(x + width / 2, data.true_alpha, width, label="true α", color="0.6")
     ax.set_xticks(x, data.ids, rotation=30 if len(data.ids) > 6 else 0)

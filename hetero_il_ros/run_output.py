@@ -4,20 +4,48 @@
     <out>/scores.npz                            scores/<demonstrator id>: f on each accepted sample;
                                                 episodes/<demonstrator id>: that sample's episode
     <out>/expertise.json                        {demonstrator id: alpha_hat}
+    <out>/trust.json                            can α̂ be acted on: {trusted, reasons, level, model,
+                                                intervals: {demonstrator id: [low, high]}}
     <out>/fleet.json                            the fleet read: bags, settings, skipped bags and why
 Each file is written atomically; rewriting (after an alignment flip) replaces them whole.
+expertise.json stays the plain mapping scripts already read; the verdict and the intervals sit
+beside it in trust.json, so a reader of either never has to guess which schema it holds.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
-from hetero_il_ros.core.dataset import FleetDataset
-from hetero_il_ros.core.em import Stage1Result
+from hetero_il_ros.core.trust import LEVEL, Trust
 
-FLEET_JSON = "fleet.json"
+if TYPE_CHECKING:
+    from hetero_il_ros.core.dataset import FleetDataset
+    from hetero_il_ros.core.em import Stage1Result
+
+FLEET_JSON, EXPERTISE_JSON, TRUST_JSON = "fleet.json", "expertise.json", "trust.json"
+
+
+def trust_document(result: Stage1Result, trust: Trust) -> dict:
+    """trust.json's content: the verdict, its reasons and each demonstrator's interval, by id."""
+    return {
+        "trusted": trust.trusted,
+        "reasons": list(trust.reasons),
+        "level": LEVEL,
+        "model": result.config.model,
+        "intervals": {i: [float(lo), float(hi)] for i, lo, hi in zip(result.ids, trust.low, trust.high, strict=True)},
+    }
+
+
+def read_trust(path: Path, ids: list[str]) -> tuple[Trust, float]:
+    """trust.json as a Trust aligned with `ids`, and its interval level; ValueError/KeyError when malformed."""
+    doc = json.loads(path.read_text())
+    bounds = np.array([doc["intervals"][i] for i in ids], dtype=np.float64).reshape(len(ids), 2)
+    return Trust(bool(doc["trusted"]), tuple(map(str, doc["reasons"])), bounds[:, 0], bounds[:, 1]), float(doc["level"])
 
 
 def save_run(
@@ -26,15 +54,19 @@ def save_run(
     extra: dict | None = None,
     dataset: FleetDataset | None = None,
     fleet: dict | None = None,
+    *,
+    trust: Trust,
 ) -> Path:
-    """`dataset` (the one fitted) adds each sample's episode; `fleet` (FleetRead.description()) fleet.json."""
+    """`trust`: assess(result, dataset), so it matches what is published; `dataset` (the one fitted) adds
+    each sample's episode; `fleet` (FleetRead.description()) fleet.json. Returns the model folder."""
     out = Path(out)
     result.model.save(out / "model", {**result.metadata(), **(extra or {})})
     arrays = {f"scores/{i}": s for i, s in zip(result.ids, result.scores, strict=True)}
     if dataset is not None and dataset.has_episodes:
         arrays |= {f"episodes/{d.demonstrator_id}": d.episodes for d in dataset}
     atomic_savez(out / "scores.npz", arrays)
-    atomic_write_text(out / "expertise.json", json.dumps(result.expertise(), indent=2))
+    atomic_write_text(out / EXPERTISE_JSON, json.dumps(result.expertise(), indent=2))
+    atomic_write_text(out / TRUST_JSON, json.dumps(trust_document(result, trust), indent=2))
     if fleet is not None:
         atomic_write_text(out / FLEET_JSON, json.dumps(fleet, indent=2))
     return out / "model"

@@ -34,3 +34,38 @@ def test_stage1_flags_reach_the_fit_configuration():
     assert (config.pool, config.pool_steps, config.restarts) == ("episode", 3, 2)
     with pytest.raises(ValueError, match="pool_steps"):
         _stage1_config(build_parser().parse_args(["score", "--fleet", "f", "--pool-steps", "0"]))
+
+
+SCORE_FAST = ["score", "--synthetic", "general", "--restarts", "2", "--epochs", "10", "--lr", "1e-3"]
+
+
+def test_an_untrusted_result_is_written_marked_and_exits_3_unless_accepted(tmp_path, capsys):
+    import json
+
+    from hetero_il_ros.cli import EXIT_UNTRUSTED
+    from hetero_il_ros.core.trust import MIN_SAMPLES
+
+    few = [*SCORE_FAST, "--samples", str(MIN_SAMPLES - 50)]
+    assert main([*few, "--out", str(tmp_path / "run")]) == EXIT_UNTRUSTED == 3
+    table = capsys.readouterr().out.strip().splitlines()
+    assert table[0].split()[-2:] == ["90%", "interval"]
+    assert table[-1].startswith("UNTRUSTED: ") and f"'demo_0' has only {MIN_SAMPLES - 50} samples" in table[-1]
+    trust = json.loads((tmp_path / "run" / "trust.json").read_text())
+    expertise = json.loads((tmp_path / "run" / "expertise.json").read_text())
+    assert trust["trusted"] is False and trust["level"] == 0.9 and trust["model"] == "paper"
+    assert f"'demo_5' has only {MIN_SAMPLES - 50} samples (fewer than {MIN_SAMPLES})" in trust["reasons"]
+    assert trust["intervals"].keys() == expertise.keys()  # expertise.json keeps its {id: alpha} form
+    for demo_id, (low, high) in trust["intervals"].items():
+        assert 0.0 <= low <= expertise[demo_id] <= high <= 1.0
+    assert main([*few, "--accept-untrusted"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("UNTRUSTED: ")
+
+
+def test_a_trusted_result_exits_0_and_says_so(tmp_path, capsys):
+    import json
+
+    assert main([*SCORE_FAST, "--samples", "800", "--out", str(tmp_path / "run")]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == "TRUSTED"
+    trust = json.loads((tmp_path / "run" / "trust.json").read_text())
+    assert trust["trusted"] is True and trust["reasons"] == []
+    assert all(high - low < 0.3 for low, high in trust["intervals"].values())

@@ -1,7 +1,9 @@
 """Curation outputs: scored bags, the curated export, the fleet report and their command line."""
 
 import base64
+import html
 import json
+import shutil
 import zlib
 from html.parser import HTMLParser
 from pathlib import Path
@@ -22,6 +24,7 @@ from hetero_il_ros.bag_io.writer import BagExistsError, DemoBagWriter
 from hetero_il_ros.cli import main
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.synthetic import synthetic_fleet
+from hetero_il_ros.core.trust import assess
 from hetero_il_ros.curation import select, top_k_count
 
 EPISODE = 50  # steps per episode in the test fleets
@@ -56,7 +59,8 @@ def scored_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("scored")
     fleet = write_fleet(root / "fleet")
     args = ["score", "--fleet", str(fleet), "--restarts", "1", "--epochs", "10", "--lr", "1e-3"]
-    assert main([*args, "--batch-size", "300", "--out", str(root / "run")]) == 0
+    untrusted = ["--accept-untrusted"]  # tiny settings: wide intervals
+    assert main([*args, "--batch-size", "300", "--out", str(root / "run"), *untrusted]) == 0
     return fleet, root / "run"
 
 
@@ -290,6 +294,12 @@ def test_report_renders_every_figure_and_learning_curves_only_when_given(scored_
     ]
     text = (tmp_path / "plain.html").read_text()
     assert "α true" in text and "answer (ground truth)" in text  # a simulated fleet: the truth is beside
+    trust = json.loads((run / "trust.json").read_text())
+    verdict = text.split("<p class='verdict ", 1)[1].split("</p>", 1)[0]
+    assert verdict.startswith("bad' id='verdict'>UNTRUSTED: ") and trust["trusted"] is False  # a tiny fit
+    assert all(html.escape(r) in verdict for r in trust["reasons"])
+    for low, high in trust["intervals"].values():  # the interval column, as trust.json has it
+        assert f"<td>{low:.3f}–{high:.3f}</td>" in text
 
     curves = {"episode return": [[i * 100, float(i)] for i in range(20)], "actor loss": [[0, 2.0], [100, 1.0]]}
     (tmp_path / "curves.json").write_text(json.dumps(curves))
@@ -312,6 +322,33 @@ def test_report_from_a_stage1_result(tmp_path, fast_config):
     write_report(tmp_path / "r.html", data)
     assert len(parse_report(tmp_path / "r.html").sources) == 4
     assert (tmp_path / "r.html").read_text().count("<td class='text'><span") == len(result.alignment.queries) > 0
+    assert "Trust not assessed" in (tmp_path / "r.html").read_text()
+    trust = assess(result, dataset)
+    write_report(tmp_path / "t.html", replace(data, trust=trust))
+    text = (tmp_path / "t.html").read_text()
+    assert ("TRUSTED" if trust.trusted else "UNTRUSTED: ") in text and "Trust not assessed" not in text
+    assert all(f"<td>{lo:.3f}–{hi:.3f}</td>" in text for lo, hi in zip(trust.low, trust.high, strict=True))
+
+
+@pytest.mark.parametrize(
+    "damage, needle",
+    [
+        (lambda p: p.unlink(), "trust.json is missing"),
+        (lambda p: p.write_text('{"trusted": true, "reasons": [], "level": 0.9, "intervals": {}}'), "KeyError"),
+        (lambda p: p.write_text("not json"), "not a trust verdict"),
+    ],
+)
+def test_a_run_without_a_valid_trust_verdict_is_refused(scored_run, tmp_path, capsys, damage, needle):
+    fleet, run = scored_run
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    damage(copy / "trust.json")
+    before = {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    assert main(["report", "--fleet", str(fleet), "--run", str(copy), "--out", str(tmp_path / "r.html")]) == 2
+    err = capsys.readouterr().err
+    assert str(copy / "trust.json") in err and needle in err
+    assert {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
+    assert not (tmp_path / "r.html").exists()
 
 
 # --- command-line errors -------------------------------------------------------------------

@@ -140,6 +140,7 @@ def test_cli_record_then_score(tmp_path, capsys):
                 "1e-3",
                 "--out",
                 str(tmp_path / "run"),
+                "--accept-untrusted",
             ]
         )
         == 0

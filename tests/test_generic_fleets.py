@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT.parent / "shared" / "data" / "rosbag2-samples"
 POLICIES = ROOT / "bags" / "policies" / "Hopper-v5"
 FAST = ["--restarts", "2", "--epochs", "15", "--lr", "1e-3", "--batch-size", "300"]
+UNTRUSTED = ["--accept-untrusted"]  # FAST settings on small fleets give wide intervals: exit 3 otherwise
 STAGE2 = ["--trainer-iterations", "1", "--env-steps", "150", "--learning-starts", "100", "--eval-episodes", "1"]
 N = 60
 PERIOD = 10_000_000
@@ -250,7 +251,8 @@ def test_generic_fleet_scores_with_oracle_labels_and_keeps_episodes(tmp_path, ca
     labels = labelled_fleet(tmp_path / "fleet")
     run = tmp_path / "run"
     args = ["score", "--fleet", str(tmp_path / "fleet"), "--state-topic", "/js", "--action-topic", "/cmd"]
-    assert main([*args, "--oracle-labels", str(tmp_path / "fleet" / "truth"), "--out", str(run), *FAST]) == 0
+    labelled = ["--oracle-labels", str(tmp_path / "fleet" / "truth")]
+    assert main([*args, *labelled, "--out", str(run), *FAST, *UNTRUSTED]) == 0
     out = capsys.readouterr().out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith("op-")}
     for demo, optimal in labels.items():
@@ -282,7 +284,7 @@ def test_a_foreign_bag_is_skipped_and_named_and_the_rest_is_scored(tmp_path, cap
     before = snapshot(fleet)
     run = tmp_path / "run"
     args = ["score", "--fleet", str(fleet), "--state-topic", "/js", "--action-topic", "/cmd", "--out", str(run)]
-    assert main([*args, *FAST]) == 0
+    assert main([*args, *FAST, *UNTRUSTED]) == 0
     err = capsys.readouterr().err
     line = next(x for x in err.splitlines() if "'talker'" in x)
     assert "skipped: no topic /js; the bag has /parameter_events, /rosout, /topic" in line
@@ -457,8 +459,8 @@ def readme_run(tmp_path_factory):
     assert main([*record[1:], *small]) == 0
     native = tmp / "native"
     assert main([*record[1:], *small, "--bag-format", "schema", "--out", str(native)]) == 0
-    assert main([*score[1:], *FAST]) == 0
-    assert main(["score", "--fleet", str(native), "--out", str(tmp / "native_run"), *FAST]) == 0
+    assert main([*score[1:], *FAST, *UNTRUSTED]) == 0
+    assert main(["score", "--fleet", str(native), "--out", str(tmp / "native_run"), *FAST, *UNTRUSTED]) == 0
     return tmp, commands, export, report, pipeline
 
 
@@ -486,7 +488,7 @@ def test_readme_generic_example_runs_the_node_suite(readme_run):
     assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 4500 samples" in run.stderr
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
     native = json.loads((tmp / "native_run" / "expertise.json").read_text())
-    assert all(abs(float(alpha) - native[demo]) < 0.15 for demo, _, alpha, _, _ in rows) and len(rows) == 3
+    assert all(abs(float(alpha) - native[demo]) < 0.15 for demo, _, alpha, *_ in rows) and len(rows) == 3
     assert re.search(r"trainer: iteration 1, \d+ env steps", run.stdout)
     assert json.loads((tmp / "robots_pipeline" / "scorer" / "fleet.json").read_text())["skipped"] == []
 

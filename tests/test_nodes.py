@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import signal
 import time
@@ -96,6 +97,17 @@ class Watch:
         return self.msgs[-1] if self.msgs else None
 
 
+def assert_trust_published(msg: FleetExpertise, out: Path) -> None:
+    """The topic carries the verdict and intervals that trust.json holds, each interval around its α̂."""
+    trust = json.loads((out / "trust.json").read_text())
+    assert (msg.trusted, list(msg.trust_reasons)) == (trust["trusted"], trust["reasons"])
+    assert msg.trusted == (not msg.trust_reasons) and msg.interval_level == trust["level"] == 0.9
+    assert msg.model == trust["model"] == "paper"
+    for d in msg.demonstrators:
+        assert [d.alpha_low, d.alpha_high] == trust["intervals"][d.demonstrator_id]
+        assert 0.0 <= d.alpha_low <= d.alpha <= d.alpha_high <= 1.0
+
+
 def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, procs, client):
     dataset, _ = write_fleet(tmp_path / "fleet")
     summary = Watch(client, IngestSummary, "/fleet/ingest_summary", LATCHED_FROM_MANY)
@@ -126,6 +138,7 @@ def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, p
     alpha = np.array([d.alpha for d in msg.demonstrators])
     assert np.abs(alpha - np.array(ALPHAS)).mean() < 0.03
     assert msg.pool == "episode" and msg.homogeneity > 0  # the ingest carried every sample's episode
+    assert_trust_published(msg, tmp_path / "out")
     # a late subscriber still gets the latched expertise and every score chunk
     late = Client("late_subscriber")
     try:
@@ -198,6 +211,7 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
     assert verdict.accepted and verdict.flipped
     client.spin_until(lambda: expertise.last is not None, what="the flipped expertise")
     assert expertise.last.alignment == "flipped"
+    assert_trust_published(expertise.last, tmp_path / "out")  # assessed again on the flipped α̂
     after = client.call(GetScores, "/scorer/get_scores", GetScores.Request(demonstrator_id="demo_0")).scores
     np.testing.assert_allclose(np.asarray(after), 1 - np.asarray(before), atol=1e-6)
     stale = client.call(

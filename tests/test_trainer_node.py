@@ -74,8 +74,13 @@ class FakeUpstream:
                 run_id=run_id,
                 alignment="verified",
                 model_dir=str(self.model_dir),
+                model="paper",
+                trusted=True,
+                interval_level=0.9,
                 demonstrators=[
-                    DemonstratorExpertise(demonstrator_id=d.demonstrator_id, alpha=a, num_samples=len(d))
+                    DemonstratorExpertise(
+                        demonstrator_id=d.demonstrator_id, alpha=a, num_samples=len(d), alpha_low=a, alpha_high=a
+                    )
                     for d, a in zip(self.dataset, ALPHAS, strict=True)
                 ],
             )
@@ -178,7 +183,8 @@ def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fl
     assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout)  # the oracle settled it
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
     assert [r[0] for r in rows] == ["demonstrator_0", "demonstrator_1", "demonstrator_2"]
-    assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, _ in rows)  # against the labels
+    assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, *_ in rows)  # against the labels
+    assert re.search(r"^(TRUSTED|UNTRUSTED: .+)$", run.stdout, re.MULTILINE)  # the topic's verdict, printed
     assert "trainer: iteration 1, 250 env steps, true return" in run.stdout
     assert DemonstratorPolicy.load(tmp_path / "run" / "trainer" / POLICY).metadata["stage2_iteration"] == 1
     assert "not a clean stop" not in run.stderr  # every node exited 0 on SIGTERM

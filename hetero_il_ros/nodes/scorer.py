@@ -4,7 +4,7 @@ Topics: /scorer/status (phase, restart k of R, epoch, dispersion, ETA), /scorer/
 (latched), /scorer/scores (score chunks, replayed to late subscribers). Services:
 /scorer/alignment_query, /scorer/alignment_verdict, /scorer/get_scores. The executor thread only
 adapts messages; training runs in its own thread, so services answer while EM trains.
-Results go to `output_dir` (model/, scores.npz, expertise.json); finished EM restarts are kept in
+Results go to `output_dir` (model/, scores.npz, expertise.json, trust.json); finished EM restarts are kept in
 `output_dir/restarts`, so a restarted scorer with the same inputs resumes instead of retraining.
 """
 
@@ -32,9 +32,11 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, decid
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+from hetero_il_ros.core.trust import LEVEL, Trust, assess
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
+from hetero_il_ros.tables import verdict_line
 
 STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/expertise", "/scorer/scores"
 QUERY_SRV, VERDICT_SRV, SCORES_SRV = "/scorer/alignment_query", "/scorer/alignment_verdict", "/scorer/get_scores"
@@ -144,7 +146,7 @@ class ScorerNode(Node):
                 self._deadline = time.monotonic() + self.verdict_timeout_s
                 self.phase = "awaiting_verdict"
                 self.message = f"call {QUERY_SRV} and answer on {VERDICT_SRV} within {self.verdict_timeout_s:g} s"
-                save_run(result, self.output_dir, {"run_id": self.run_id}, dataset=self.dataset)
+                self._save({"run_id": self.run_id})
             else:
                 self._publish_results()
                 self.phase, self.message = "done", "orientation not verified by an expert"
@@ -156,13 +158,18 @@ class ScorerNode(Node):
     def _on_progress(self, p: Stage1Progress) -> None:
         self.progress = p
 
+    def _save(self, extra: dict) -> tuple[Path, Trust]:
+        """Write the run with its trust verdict, assessed on the result as it stands (after any flip)."""
+        trust = assess(self.result, self.dataset)
+        return save_run(self.result, self.output_dir, extra, dataset=self.dataset, trust=trust), trust
+
     def _publish_results(self) -> None:
         """Save and publish expertise and scores (caller holds the lock)."""
         res = self.result
         self.revision += 1
-        model_dir = save_run(
-            res, self.output_dir, {"run_id": self.run_id, "revision": self.revision}, dataset=self.dataset
-        )
+        model_dir, trust = self._save({"run_id": self.run_id, "revision": self.revision})
+        if not trust.trusted:
+            self.get_logger().warning(verdict_line(trust.trusted, trust.reasons))
         msg = FleetExpertise(
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,
@@ -174,11 +181,20 @@ class ScorerNode(Node):
             dispersion=float(np.var(res.alpha)),
             alignment=res.alignment.status,
             model_dir=str(model_dir.resolve()),
+            model=self.config.model,
+            trusted=trust.trusted,
+            trust_reasons=list(trust.reasons),
+            interval_level=LEVEL,
             demonstrators=[
                 DemonstratorExpertise(
-                    demonstrator_id=i, alpha=float(a), num_samples=len(s), num_dropped=res.dropped.get(i, 0)
+                    demonstrator_id=i,
+                    alpha=float(a),
+                    num_samples=len(s),
+                    num_dropped=res.dropped.get(i, 0),
+                    alpha_low=float(lo),
+                    alpha_high=float(hi),
                 )
-                for i, a, s in zip(res.ids, res.alpha, res.scores, strict=True)
+                for i, a, s, lo, hi in zip(res.ids, res.alpha, res.scores, trust.low, trust.high, strict=True)
             ],
         )
         msg.header.stamp = self.get_clock().now().to_msg()
