@@ -1,5 +1,5 @@
 # Two entry points, each doing its own set-up (scripts/setup.sh is idempotent).
-.PHONY: setup demo test lint
+.PHONY: setup demo test lint lerobot-env
 
 setup:
 	bash scripts/setup.sh
@@ -10,3 +10,6 @@ demo: setup
 test: setup
 	.venv/bin/ruff check .
 	.venv/bin/python -m pytest -q tests
+
+lerobot-env:
+	bash scripts/setup_lerobot.sh

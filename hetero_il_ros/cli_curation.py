@@ -21,11 +21,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hetero_il_ros.cli import EXIT_OK, EXIT_USAGE
+from hetero_il_ros.curation import WEIGHTS
 
 if TYPE_CHECKING:
     from hetero_il_ros.core.trust import Trust
 
 SCORED_DIR = "scored"
+EXPORT_FORMATS = ("bags", "lerobot", "minari")
 
 
 class InputError(ValueError):
@@ -160,6 +162,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     try:
         if rule is None and not args.scored_bags:
             raise InputError("nothing to export: give --top-k K or --threshold T, and/or --scored-bags")
+        if rule is None and args.format != "bags":
+            raise InputError(f"--format {args.format} writes the kept samples: give --top-k K or --threshold T")
         if out.exists():
             raise InputError(f"{out} already exists: refusing to write over an export; choose a new folder")
         run = load_run(args.run)
@@ -168,6 +172,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             _check_scored_bags_possible(read)
         demos = scored_demonstrators(dataset, read.recordings, run)
         selection = select([d.scores for d in demos], rule, parameter) if rule else None
+        loading = None
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
         if selection is not None:
@@ -180,7 +185,8 @@ def cmd_export(args: argparse.Namespace) -> int:
                 "arguments": {k: v for k, v in vars(args).items() if k != "func"},
             }
             with tqdm(total=selection.kept, desc="curated bags", unit="sample", file=sys.stderr) as bar:
-                export_curated(staging, demos, selection, provenance, progress=bar.update)
+                export_curated(staging, demos, selection, provenance, progress=bar.update, weights=args.weights)
+            loading = _export_format(args, staging, out, demos, selection, run, read)
         if args.scored_bags:
             with tqdm(desc="scored bags", unit="msg", file=sys.stderr, mininterval=0.5) as bar:
                 for d in demos:
@@ -202,8 +208,36 @@ def cmd_export(args: argparse.Namespace) -> int:
         shutil.rmtree(staging, ignore_errors=True)
     if selection is not None:
         print(f"kept {selection.kept} of {dataset.num_samples} samples ({rule} {parameter})")
+    if loading:
+        print(f"load it with: {loading}")
     print(f"wrote {out}" + (f" (scored bags in {out / SCORED_DIR})" if args.scored_bags else ""))
     return EXIT_OK
+
+
+def _export_format(args: argparse.Namespace, staging: Path, out: Path, demos, selection, run: ScoringRun, read):
+    """OUT/lerobot or OUT/minari beside the native files, for --format lerobot | minari; how to load it."""
+    from tqdm import tqdm
+
+    from hetero_il_ros.run_output import TRUST_JSON
+
+    if args.format == "lerobot":
+        from hetero_il_ros.lerobot_export import LEROBOT_DIR, export_lerobot, segments
+
+        trust = json.loads((run.path / TRUST_JSON).read_text())
+        episodes = sum(len(segments(d, k)) for d, k in zip(demos, selection.keep, strict=True))
+        with tqdm(total=episodes, desc="lerobot episodes", unit="episode", file=sys.stderr) as bar:
+            export_lerobot(staging, demos, selection, args.weights, trust, {}, out.name, progress=bar.update)
+        return f"LeRobotDataset('hetero_il/{out.name}', root='{out / LEROBOT_DIR}')"
+    elif args.format == "minari":
+        from hetero_il_ros.minari_export import MINARI_DIR, export_minari
+
+        env_id = args.env or read.fleet.recording.get("env_id")
+        if not env_id:
+            raise InputError("--format minari needs the gymnasium task: the fleet does not name one, pass --env")
+        description = f"samples of fleet {args.fleet} kept by hetero-il export ({selection.rule} {selection.parameter})"
+        dataset_id = export_minari(staging, demos, selection, args.weights, env_id, out.name, description)
+        return f"MINARI_DATASETS_PATH={out / MINARI_DIR} ... minari.load_dataset('{dataset_id}')"
+    return None
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -317,6 +351,20 @@ def add_curation_commands(sub: argparse._SubParsersAction) -> None:
     )
     rule.add_argument("--threshold", type=float, metavar="T", help="keep every sample with score > T (0 <= T < 1)")
     p.add_argument("--scored-bags", action="store_true", help="also write the scored bags into OUT/scored/")
+    p.add_argument(
+        "--format",
+        choices=EXPORT_FORMATS,
+        default="bags",
+        help="besides curated.npz and bags/: lerobot writes OUT/lerobot (a LeRobotDataset, by lerobot in its own "
+        "environment: make lerobot-env), minari OUT/minari (a Minari dataset of a gymnasium task)",
+    )
+    p.add_argument(
+        "--weights",
+        choices=WEIGHTS,
+        default="score",
+        help="each kept sample's weight for weighted cloning: its score or its operator's α̂ (default %(default)s)",
+    )
+    p.add_argument("--env", help="--format minari: the gymnasium task (default: the one the fleet was recorded on)")
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("report", help="one self-contained HTML page on a scored fleet", description=cmd_report.__doc__)
     _add_inputs(p)

@@ -26,6 +26,7 @@ import yaml
 from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
 
 RULES = ("threshold", "top_k")
+WEIGHTS = ("score", "alpha")  # what each exported sample's weight is: its own score, or its operator's α̂
 CURATED_NPZ = "curated.npz"
 MANIFEST_JSON = "manifest.json"
 BAGS_DIR = "bags"
@@ -86,6 +87,15 @@ def select(scores: Sequence[np.ndarray], rule: str, parameter: float) -> Selecti
     return selection
 
 
+def sample_weights(demo: ScoredDemonstrator, rule: str) -> np.ndarray:
+    """Per sample, the weight for weighted cloning (loss_i · w_i): its score, or its operator's α̂."""
+    if rule == "score":
+        return np.asarray(demo.scores, np.float32)
+    if rule == "alpha":
+        return np.full(len(demo.scores), demo.alpha, np.float32)
+    raise ValueError(f"weights must be one of {WEIGHTS}, got {rule!r}")
+
+
 def top_k_count(k: float, n: int) -> int:
     """floor(k·n), with k·n rounded to 9 decimals first so that 0.29 · 100 keeps 29, not 28."""
     return math.floor(round(k * n, 9))
@@ -97,9 +107,11 @@ def export_curated(
     selection: Selection,
     provenance: dict,
     progress: Callable[[int], None] | None = None,
+    weights: str = "score",
 ) -> dict:
     """Write the kept samples into the new or empty `out_dir`; returns the manifest.
 
+    `weights` (WEIGHTS) names what curated.npz's `weights` holds per kept sample.
     `provenance` (model dir, run dir, fleet, command, ...) goes into the manifest as it is.
     `progress(n)` is called after each demonstrator's bag with the samples it holds.
     """
@@ -127,9 +139,10 @@ def export_curated(
         out / BAGS_DIR / MANIFEST,
         yaml.safe_dump({"version": VERSION, "demonstrators": bags, "curation": curation}, sort_keys=False),
     )
-    atomic_savez(out / CURATED_NPZ, _curated_arrays(demos, selection))
+    atomic_savez(out / CURATED_NPZ, _curated_arrays(demos, selection, weights))
     manifest = {
         **curation,
+        "weights": weights,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         **provenance,
         "thresholds": _thresholds(demos, selection),
@@ -163,10 +176,11 @@ def _thresholds(demos: Sequence[ScoredDemonstrator], selection: Selection) -> di
     }
 
 
-def _curated_arrays(demos: Sequence[ScoredDemonstrator], selection: Selection) -> dict[str, np.ndarray]:
+def _curated_arrays(demos: Sequence[ScoredDemonstrator], selection: Selection, weights: str) -> dict[str, np.ndarray]:
     """Kept rows in fleet order; demonstrators as an index into `demonstrator_ids` (no pickled strings)."""
     pairs = list(zip(demos, selection.keep, strict=True))
     return {
+        "weights": np.concatenate([sample_weights(d, weights)[k] for d, k in pairs]),
         "states": np.concatenate([d.states[k] for d, k in pairs]).astype(np.float32),
         "actions": np.concatenate([d.actions[k] for d, k in pairs]).astype(np.float32),
         "scores": np.concatenate([d.scores[k] for d, k in pairs]).astype(np.float32),
