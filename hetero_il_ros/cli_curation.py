@@ -287,6 +287,8 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         skipped=list(skipped),
         trust=_aligned_trust(run, ids),
         interval_level=run.interval_level,
+        homogeneity=meta["homogeneity"],
+        pooled=meta["pooled"],
     )
 
 

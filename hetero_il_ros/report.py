@@ -11,7 +11,7 @@ import base64
 import html
 import io
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -22,12 +22,20 @@ from matplotlib.figure import Figure
 from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentQuery
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.trust import LEVEL, Trust
-from hetero_il_ros.tables import verdict_line
+from hetero_il_ros.tables import verdict_word
 
 if TYPE_CHECKING:
     from hetero_il_ros.core.em import Stage1Result
 
-EPISODES_SHOWN = 3  # episodes per demonstrator in the score-along-episode figure
+STRIP_EPISODES = 12  # episodes per demonstrator in the score strips
+KEEP_SCORE = 0.5  # the episode table suggests keeping an episode whose mean f is above this
+
+DEFINITIONS = {
+    "alpha": "α̂ (expertise) is the estimated fraction of an operator's samples that are optimal.",
+    "f": "f(s, a), the score, is the learned probability that a state-action pair is optimal.",
+    "heldout": "The held-out test: f is trained without 10 % of each operator's samples, then must predict "
+    "them better than the operators' α̂ alone; a restart that fails it has learned nothing usable.",
+}
 PANEL_COLUMNS = 3
 
 ALIGNMENT_VERDICTS = {
@@ -62,6 +70,8 @@ class ReportData:
     skipped: Sequence[dict[str, str]] = ()  # bags left out of the fleet: demonstrator, bag, reason
     trust: Trust | None = None  # the verdict and intervals (trust.json); None: not assessed
     interval_level: float = LEVEL
+    homogeneity: float | None = None  # nats/sample for whole-episode skill (core/pooling.py); None: no episodes
+    pooled: bool = False  # f was pooled over episodes
 
     @classmethod
     def from_result(
@@ -93,6 +103,8 @@ class ReportData:
             labels=labels,
             sources=sources or {},
             trust=trust,
+            homogeneity=result.homogeneity,
+            pooled=result.pooled,
         )
 
 
@@ -101,7 +113,13 @@ def write_report(
 ) -> Path:
     """Render the page to `path` atomically; the learning-curve section appears only when curves are given."""
     sections = [
-        _section("Estimated expertise", _expertise_table(data), _figure(_expertise_figure(data))),
+        _section(
+            "Estimated expertise",
+            f"<p>{DEFINITIONS['alpha']} Operators are ranked by α̂; the interval is a nominal "
+            f"{data.interval_level:.0%} range for each α̂ (core/trust.py).</p>",
+            _expertise_table(data),
+            _figure(_expertise_figure(data)),
+        ),
         _section(
             "Scores per demonstrator",
             "<p>Distribution of f(s, a) over each demonstrator's scored samples"
@@ -111,12 +129,16 @@ def write_report(
         ),
         _section(
             "Scores along episodes",
-            f"<p>f along the first {EPISODES_SHOWN} episodes of each demonstrator"
-            + ("; dots mark truly optimal steps." if data.labels is not None else ".")
-            + "</p>",
+            f"<p>Each row is one episode (the first {STRIP_EPISODES} of each operator), each column one step, "
+            "coloured by f: green optimal, red not"
+            + ("; beside it the ground truth in the same colours." if data.labels is not None else ".")
+            + " Click a column of the table to sort it: keep the episodes on top, review those at the bottom.</p>",
             _figure(_episode_figure(data)),
+            _episode_table(data),
         ),
-        _section("EM restarts", _restart_table(data), _figure(_restart_figure(data))),
+        _section(
+            "EM restarts", f"<p>{DEFINITIONS['heldout']}</p>", _restart_table(data), _figure(_restart_figure(data))
+        ),
         _section("Alignment", _alignment_html(data)),
     ]
     if data.skipped:
@@ -148,9 +170,22 @@ table {{ border-collapse: collapse; margin: 0.6em 0; }}
 th, td {{ border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }}
 th {{ background: #f2f2f2; }} td:first-child, th:first-child {{ text-align: left; }}
 td.text {{ text-align: left; }} .ok {{ color: #1a7f37; }} .bad {{ color: #b3261e; }}
-.verdict {{ font-size: 1.1em; padding: 0.5em 0.8em; border-left: 0.4em solid; background: #f7f7f7; }}
-img {{ max-width: 100%; }}
-</style></head><body>
+.verdict {{ padding: 0.3em 0.9em; border-left: 0.4em solid #888; background: #f7f7f7; }}
+.verdict.ok, .verdict.bad {{ color: #222; }} .verdict.ok {{ border-left-color: #1a7f37; }}
+.verdict.bad {{ border-left-color: #b3261e; }} .verdict p.ok, .verdict p.bad {{ font-size: 1.25em; margin: 0.4em 0; }}
+.terms {{ color: #444; font-size: 0.95em; }}
+img {{ max-width: 100%; }} .verdict ul {{ margin: 0.3em 0; }} th.sort {{ cursor: pointer; }}
+.scroll {{ max-height: 24em; overflow-y: auto; display: inline-block; }}
+</style>
+<script>
+function sortTable(th) {{
+  const table = th.closest("table"), col = [...th.parentNode.children].indexOf(th);
+  const rows = [...table.querySelectorAll("tr")].slice(1), asc = th.dataset.asc !== "1";
+  const key = r => {{ const t = r.children[col].textContent; const n = parseFloat(t); return isNaN(n) ? t : n; }};
+  rows.sort((a, b) => (key(a) > key(b) ? 1 : key(a) < key(b) ? -1 : 0) * (asc ? 1 : -1));
+  th.dataset.asc = asc ? "1" : "0"; rows.forEach(r => table.appendChild(r));
+}}
+</script></head><body>
 <h1>Fleet report</h1>
 {verdict}
 <p>{summary}</p>
@@ -161,12 +196,50 @@ img {{ max-width: 100%; }}
 
 
 def _verdict_html(data: ReportData) -> str:
-    """The first thing on the page: can α̂ be acted on, and if not, why (core/trust.py's reasons)."""
+    """The first thing on the page: can α̂ be acted on, why, and what to do when not."""
+    accepted = sum(r["accepted"] for r in data.restarts)
+    selected = next((r for r in data.restarts if r["restart"] == data.selected_restart), None)
+    checks = [
+        f"{accepted} of {len(data.restarts)} EM restarts passed the spread and held-out checks",
+        f"alignment: {ALIGNMENT_VERDICTS.get(data.alignment_status, data.alignment_status)}",
+    ]
+    if selected is not None:
+        checks.insert(
+            1,
+            f"held-out test: f predicts unseen samples better than α̂ alone by t = {selected['heldout_t']:.1f} "
+            f"(needs more than {data.min_heldout_t:g})",
+        )
+    if data.homogeneity is not None:
+        checks.append(
+            f"skill within episodes looks {'constant' if data.homogeneity > 0 else 'mixed'} "
+            f"({data.homogeneity:+.3f} nats/sample); scores were "
+            + ("pooled over episodes" if data.pooled else "per sample")
+        )
     if data.trust is None:
-        return "<p class='verdict'>Trust not assessed: this report was given no verdict.</p>"
-    css = "ok" if data.trust.trusted else "bad"
-    line = verdict_line(data.trust.trusted, data.trust.reasons)
-    return f"<p class='verdict {css}' id='verdict'>{html.escape(line)}</p>"
+        head, css, advice = "Trust not assessed: this report was given no verdict.", "", ""
+    else:
+        widest = int(np.argmax(data.trust.high - data.trust.low))
+        checks.append(
+            f"uncertainty: the widest interval is {data.ids[widest]}'s, "
+            f"{data.trust.low[widest]:.2f}–{data.trust.high[widest]:.2f}"
+        )
+        head = verdict_word(data.trust.trusted)
+        css = "ok" if data.trust.trusted else "bad"
+        advice = (
+            ""
+            if data.trust.trusted
+            else "<p><b>Do not act on α̂ or the scores yet.</b> Each reason above says what to change: more "
+            "samples or episodes per operator, more restarts, more alignment queries, or the other pooling rule; "
+            "then score again.</p>"
+        )
+    reasons = "" if data.trust is None else "".join(f"<li>{html.escape(r)}</li>" for r in data.trust.reasons)
+    items = "".join(f"<li>{html.escape(c)}</li>" for c in checks)
+    terms = " ".join(DEFINITIONS[k] for k in ("alpha", "f", "heldout"))
+    return (
+        f"<div class='verdict {css}' id='verdict'><p class='{css}'><b>{html.escape(head)}</b></p>"
+        + (f"<ul class='{css}'>{reasons}</ul>" if reasons else "")
+        + f"<p>Checks:</p><ul>{items}</ul>{advice}</div><p class='terms'><i>Terms.</i> {html.escape(terms)}</p>"
+    )
 
 
 def _skipped_table(data: ReportData) -> str:
@@ -204,15 +277,23 @@ def _panels(n: int, title: str, height: float = 2.6) -> tuple[Figure, list]:
     return fig, list(axes[:n])
 
 
+def _ranking(data: ReportData) -> list[int]:
+    return sorted(range(len(data.ids)), key=lambda i: -float(data.alpha[i]))
+
+
 def _expertise_table(data: ReportData) -> str:
-    head = "<tr><th>demonstrator</th><th>scored samples</th><th>α̂</th>"
+    head = "<tr><th>rank</th><th>demonstrator</th><th>scored samples</th><th>episodes</th><th>α̂</th>"
     if data.trust is not None:
         head += f"<th>{data.interval_level:.0%} interval</th>"
     if data.true_alpha is not None:
         head += "<th>α true</th><th>|error|</th>"
     rows = [head + "</tr>"]
-    for i, demo_id in enumerate(data.ids):
-        row = f"<tr><td>{html.escape(demo_id)}</td><td>{len(data.scores[i])}</td><td>{data.alpha[i]:.3f}</td>"
+    for rank, i in enumerate(_ranking(data), 1):
+        episodes = len(np.unique(data.episodes[i]))
+        row = (
+            f"<tr><td>{rank}</td><td>{html.escape(data.ids[i])}</td><td>{len(data.scores[i])}</td>"
+            f"<td>{episodes}</td><td>{data.alpha[i]:.3f}</td>"
+        )
         if data.trust is not None:
             row += f"<td>{data.trust.low[i]:.3f}–{data.trust.high[i]:.3f}</td>"
         if data.true_alpha is not None:
@@ -221,7 +302,46 @@ def _expertise_table(data: ReportData) -> str:
     return "<table>" + "".join(rows) + "</table>"
 
 
+def _episode_table(data: ReportData) -> str:
+    """Every episode by mean score, sortable: which to keep, which to look at."""
+    head = "<tr><th class='sort' onclick='sortTable(this)'>demonstrator ⇅</th>"
+    head += "".join(
+        f"<th class='sort' onclick='sortTable(this)'>{h} ⇅</th>"
+        for h in ["episode", "samples", "mean f", "share f > 0.5"]
+        + (["truly optimal"] if data.labels is not None else [])
+    )
+    rows = []
+    for i, demo_id in enumerate(data.ids):
+        for ep in np.unique(data.episodes[i]):
+            mask = data.episodes[i] == ep
+            f = data.scores[i][mask]
+            row = (
+                f"<tr><td>{html.escape(demo_id)}</td><td>{int(ep)}</td><td>{int(mask.sum())}</td>"
+                f"<td>{f.mean():.3f}</td><td>{(f > 0.5).mean():.2f}</td>"
+            )
+            if data.labels is not None:
+                row += f"<td>{data.labels[i][mask].mean():.2f}</td>"
+            verdict = "keep" if f.mean() > KEEP_SCORE else "review"
+            rows.append(
+                (float(f.mean()), row + f"<td class='text {'ok' if verdict == 'keep' else 'bad'}'>{verdict}</td></tr>")
+            )
+    rows.sort(key=lambda r: -r[0])
+    caveat = "" if data.trust is not None and data.trust.trusted else " (untrusted fit: check before acting)"
+    table = f"<table id='episodes'>{head}<th class='sort' onclick='sortTable(this)'>suggested{caveat} ⇅</th></tr>"
+    return f"<div class='scroll'>{table}{''.join(r for _, r in rows)}</table></div>"
+
+
 def _expertise_figure(data: ReportData) -> Figure:
+    order = _ranking(data)
+    data = replace(
+        data,
+        ids=[data.ids[i] for i in order],
+        alpha=data.alpha[order],
+        true_alpha=None if data.true_alpha is None else data.true_alpha[order],
+        trust=None
+        if data.trust is None
+        else replace(data.trust, low=data.trust.low[order], high=data.trust.high[order]),
+    )
     fig = Figure(figsize=(max(6.0, 1.1 * len(data.ids) + 2), 3.6), layout="constrained")
     ax = fig.subplots()
     x = np.arange(len(data.ids))
@@ -240,10 +360,11 @@ def _expertise_figure(data: ReportData) -> Figure:
     if data.true_alpha is not None:
         ax.bar(x + width / 2, data.true_alpha, width, label="true α", color="0.6")
     ax.set_xticks(x, data.ids, rotation=30 if len(data.ids) > 6 else 0)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("demonstrator")
+    ax.set_ylim(0, 1.22)  # headroom: the legend sits above the bars
+    ax.set_yticks(np.linspace(0, 1, 6))
+    ax.set_xlabel("demonstrator (ranked by α̂)")
     ax.set_ylabel("expertise (fraction of optimal samples)")
-    ax.legend(loc="upper left")
+    ax.legend(loc="upper center", ncols=2, frameon=False)
     fig.suptitle("Expertise per demonstrator")
     return fig
 
@@ -272,23 +393,41 @@ def _histogram_figure(data: ReportData) -> Figure:
     return fig
 
 
+def _episode_strips(data: ReportData, i: int, values: np.ndarray) -> np.ndarray:
+    """The first STRIP_EPISODES episodes of demonstrator i as rows of `values` by step (NaN past an episode's end)."""
+    episodes = list(dict.fromkeys(data.episodes[i].tolist()))[:STRIP_EPISODES]
+    steps = data.steps[i]
+    width = int(max(steps[np.isin(data.episodes[i], episodes)].max(initial=0) + 1, 1))
+    grid = np.full((len(episodes), width), np.nan)
+    for row, ep in enumerate(episodes):
+        mask = data.episodes[i] == ep
+        grid[row, steps[mask].astype(int)] = values[mask]
+    return grid
+
+
 def _episode_figure(data: ReportData) -> Figure:
-    fig, axes = _panels(len(data.ids), "Score along episodes")
-    for i, ax in enumerate(axes):
-        episodes = data.episodes[i]
-        for ep in list(dict.fromkeys(episodes.tolist()))[:EPISODES_SHOWN]:
-            rows = np.flatnonzero(episodes == ep)
-            rows = rows[np.argsort(data.steps[i][rows], kind="stable")]
-            (line,) = ax.plot(data.steps[i][rows], data.scores[i][rows], lw=1, label=f"episode {ep}")
-            if data.labels is not None:
-                good = rows[data.labels[i][rows]]
-                ax.plot(data.steps[i][good], data.scores[i][good], "o", ms=2.5, color=line.get_color())
-        ax.axhline(0.5, color="0.5", lw=0.8, ls="--")
-        ax.set_ylim(-0.02, 1.02)
-        ax.set_title(data.ids[i], fontsize=10)
-        ax.set_xlabel("step")
-        ax.set_ylabel("score f(s, a)")
-        ax.legend(fontsize=7, loc="lower right")
+    from matplotlib import colormaps
+
+    cmap = colormaps["RdYlGn"].with_extremes(bad="white")
+    columns = 2 if data.labels is not None else 1
+    fig = Figure(figsize=(11 if columns == 2 else 8, 1.2 + 0.95 * len(data.ids)), layout="constrained")
+    axes = fig.subplots(len(data.ids), columns, squeeze=False, sharex=True)
+    image = None
+    for i, demo_id in enumerate(data.ids):
+        panels = [(data.scores[i], "score f")]
+        if data.labels is not None:
+            panels.append((data.labels[i].astype(float), "ground truth (1 = optimal)"))
+        for ax, (values, what) in zip(axes[i], panels, strict=True):
+            grid = _episode_strips(data, i, values)
+            image = ax.imshow(grid, aspect="auto", cmap=cmap, vmin=0, vmax=1, interpolation="nearest")
+            ax.set_yticks([0, len(grid) - 1], ["1st", f"{len(grid)}th"] if len(grid) > 1 else ["1st", ""])
+            ax.set_ylabel(f"{demo_id}\nepisode", fontsize=8)
+            if i == 0:
+                ax.set_title(what, fontsize=10)
+    for ax in axes[-1]:
+        ax.set_xlabel("step within episode")
+    fig.colorbar(image, ax=axes, shrink=0.6, label="f (or truth): 0 suboptimal → 1 optimal")
+    fig.suptitle("Scores along episodes")
     return fig
 
 

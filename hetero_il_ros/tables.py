@@ -5,9 +5,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 
+def verdict_word(trusted: bool) -> str:
+    return "TRUSTED" if trusted else "UNTRUSTED"
+
+
 def verdict_line(trusted: bool, reasons: Sequence[str]) -> str:
-    """The one wording of a trust verdict, for the terminal, the report and logs."""
-    return "TRUSTED" if trusted else "UNTRUSTED: " + "; ".join(reasons)
+    """The one wording of a trust verdict, for the terminal and logs (the report lists the reasons)."""
+    return verdict_word(trusted) + ("" if trusted else ": " + "; ".join(reasons))
 
 
 def expertise_table(

@@ -295,11 +295,23 @@ def test_report_renders_every_figure_and_learning_curves_only_when_given(scored_
     text = (tmp_path / "plain.html").read_text()
     assert "α true" in text and "answer (ground truth)" in text  # a simulated fleet: the truth is beside
     trust = json.loads((run / "trust.json").read_text())
-    verdict = text.split("<p class='verdict ", 1)[1].split("</p>", 1)[0]
-    assert verdict.startswith("bad' id='verdict'>UNTRUSTED: ") and trust["trusted"] is False  # a tiny fit
+    verdict = text.split("<div class='verdict ", 1)[1].split("</div>", 1)[0]
+    assert verdict.startswith("bad' id='verdict'><p class='bad'><b>UNTRUSTED</b>") and not trust["trusted"]  # tiny fit
+    assert "Do not act on α̂" in verdict and "EM restarts passed" in verdict and "held-out test" in verdict
     assert all(html.escape(r) in verdict for r in trust["reasons"])
     for low, high in trust["intervals"].values():  # the interval column, as trust.json has it
         assert f"<td>{low:.3f}–{high:.3f}</td>" in text
+    with np.load(run / "scores.npz") as npz:  # the episode table: one row per episode, best mean f first
+        means = sorted(
+            (float(npz[f"scores/{d}"][npz[f"episodes/{d}"] == e].mean()), d, int(e))
+            for d in trust["intervals"]
+            for e in np.unique(npz[f"episodes/{d}"])
+        )[::-1]
+    rows = text.split("<table id='episodes'>", 1)[1].split("</table>", 1)[0].split("<tr>")[2:]
+    assert len(rows) == len(means) and "onclick='sortTable(this)'" in text
+    assert (
+        rows[0].startswith(f"<td>{means[0][1]}</td><td>{means[0][2]}</td>") and f"<td>{means[0][0]:.3f}</td>" in rows[0]
+    )
 
     curves = {"episode return": [[i * 100, float(i)] for i in range(20)], "actor loss": [[0, 2.0], [100, 1.0]]}
     (tmp_path / "curves.json").write_text(json.dumps(curves))
