@@ -221,10 +221,11 @@ def _export_format(args: argparse.Namespace, staging: Path, out: Path, demos, se
     from hetero_il_ros.run_output import TRUST_JSON
 
     if args.format == "lerobot":
-        from hetero_il_ros.lerobot_export import LEROBOT_DIR, export_lerobot, segments
+        from hetero_il_ros.curation import kept_runs
+        from hetero_il_ros.lerobot_export import LEROBOT_DIR, export_lerobot
 
         trust = json.loads((run.path / TRUST_JSON).read_text())
-        episodes = sum(len(segments(d, k)) for d, k in zip(demos, selection.keep, strict=True))
+        episodes = sum(len(kept_runs(d, k)) for d, k in zip(demos, selection.keep, strict=True))
         with tqdm(total=episodes, desc="lerobot episodes", unit="episode", file=sys.stderr) as bar:
             export_lerobot(staging, demos, selection, args.weights, trust, {}, out.name, progress=bar.update)
         return f"LeRobotDataset('hetero_il/{out.name}', root='{out / LEROBOT_DIR}')"

@@ -96,6 +96,18 @@ def sample_weights(demo: ScoredDemonstrator, rule: str) -> np.ndarray:
     raise ValueError(f"weights must be one of {WEIGHTS}, got {rule!r}")
 
 
+def kept_runs(demo: ScoredDemonstrator, keep: np.ndarray) -> list[np.ndarray]:
+    """Rows of `demo` kept, split into runs of consecutive steps of one episode: the episodes of formats
+    whose learners read consecutive frames (LeRobot, Minari), so that a cut is never bridged."""
+    rows = np.flatnonzero(keep)
+    rows = rows[np.lexsort((demo.steps[rows], demo.episodes[rows]))]
+    if not len(rows):
+        return []
+    ep, st = demo.episodes[rows].astype(np.int64), demo.steps[rows].astype(np.int64)
+    breaks = np.flatnonzero((ep[1:] != ep[:-1]) | (st[1:] != st[:-1] + 1)) + 1
+    return np.split(rows, breaks)
+
+
 def top_k_count(k: float, n: int) -> int:
     """floor(k·n), with k·n rounded to 9 decimals first so that 0.29 · 100 keeps 29, not 28."""
     return math.floor(round(k * n, 9))

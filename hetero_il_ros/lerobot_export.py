@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
-from hetero_il_ros.curation import ScoredDemonstrator, Selection, sample_weights
+from hetero_il_ros.curation import ScoredDemonstrator, Selection, kept_runs, sample_weights
 
 LEROBOT_DIR = "lerobot"
 SIDECAR = "meta/hetero_il.json"
@@ -44,17 +44,6 @@ def lerobot_python() -> Path:
     if os.environ.get(PYTHON_ENV):
         return Path(os.environ[PYTHON_ENV])
     return Path(__file__).resolve().parents[1] / ".venv-lerobot" / "bin" / "python"
-
-
-def segments(demo: ScoredDemonstrator, keep: np.ndarray) -> list[np.ndarray]:
-    """Rows of `demo` kept, split into runs of consecutive steps of one episode."""
-    rows = np.flatnonzero(keep)
-    rows = rows[np.lexsort((demo.steps[rows], demo.episodes[rows]))]
-    if not len(rows):
-        return []
-    ep, st = demo.episodes[rows].astype(np.int64), demo.steps[rows].astype(np.int64)
-    breaks = np.flatnonzero((ep[1:] != ep[:-1]) | (st[1:] != st[:-1] + 1)) + 1
-    return np.split(rows, breaks)
 
 
 def fps_of(demos: Sequence[ScoredDemonstrator]) -> int:
@@ -99,7 +88,7 @@ def export_lerobot(
     episodes = []
     for i, (d, keep) in enumerate(zip(demos, selection.keep, strict=True)):
         w = sample_weights(d, weights)
-        for rows in segments(d, keep):
+        for rows in kept_runs(d, keep):
             columns["observation.state"].append(d.states[rows])
             columns["action"].append(d.actions[rows])
             columns["score"].append(d.scores[rows])

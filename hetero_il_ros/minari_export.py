@@ -21,8 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hetero_il_ros.curation import ScoredDemonstrator, Selection, sample_weights
-from hetero_il_ros.lerobot_export import segments
+from hetero_il_ros.curation import ScoredDemonstrator, Selection, kept_runs, sample_weights
 
 MINARI_DIR = "minari"
 
@@ -59,7 +58,7 @@ def episode_buffers(demos: Sequence[ScoredDemonstrator], selection: Selection, w
     for d, keep in zip(demos, selection.keep, strict=True):
         w = sample_weights(d, weights)
         index = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(d.episodes, d.steps, strict=True))}
-        for rows in segments(d, keep):
+        for rows in kept_runs(d, keep):
             following = index.get((int(d.episodes[rows[-1]]), int(d.steps[rows[-1]]) + 1))
             if following is None:  # the recording ends here: its last step has no next state
                 following, rows = int(rows[-1]), rows[:-1]
