@@ -341,7 +341,8 @@ def add_curation_commands(sub: argparse._SubParsersAction) -> None:
         description=cmd_export.__doc__
         + f"\n\nOUT (a new folder) gets: curated.npz, manifest.json and bags/ (one bag of kept samples per "
         f"demonstrator, with a fleet.yaml) for --top-k/--threshold; {SCORED_DIR}/<id>/ (each input bag, "
-        f"unchanged, plus a SampleScore per scored sample, MCAP with zstd and CRCs) for --scored-bags.",
+        f"unchanged, plus a SampleScore per scored sample, MCAP with zstd and CRCs) for --scored-bags; "
+        "lerobot/ (a LeRobotDataset) for --format lerobot; minari/ (a Minari dataset) for --format minari.",
     )
     _add_inputs(p)
     p.add_argument("--out", required=True, help="new folder for the export (refused if it exists)")
