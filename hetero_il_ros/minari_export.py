@@ -15,6 +15,7 @@ Load with: MINARI_DATASETS_PATH=OUT/minari python -c "import minari; minari.load
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,7 +41,7 @@ def dataset_id_for(name: str) -> str:
 def _datasets_path(path: Path):
     """Minari finds its datasets through MINARI_DATASETS_PATH only: point it at `path` while writing."""
     before = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    os.environ["MINARI_DATASETS_PATH"] = str(path.resolve())  # minari mangles relative ones
     try:
         yield
     finally:
@@ -117,11 +118,14 @@ def export_minari(
     finally:
         env.close()
     dataset_id = dataset_id_for(name)
-    with _datasets_path(out / MINARI_DIR):
+    with _datasets_path(out / MINARI_DIR), warnings.catch_warnings():
+        # minari recommends a code link and an e-mail address for published datasets; a local export has neither
+        warnings.filterwarnings("ignore", message=r"`(code_permalink|author_email)` is set to None")
         minari.create_dataset_from_buffers(
             dataset_id,
             buffers,
             env=spec,
+            eval_env=spec,
             description=description,
             algorithm_name="hetero_il curation",
             author="hetero-il export",

@@ -140,10 +140,11 @@ def test_minari_export_loads_with_minari_and_plays_against_the_env(hopper_run, t
     import minari
 
     fleet, run = hopper_run
-    out = tmp_path / "hopper_best"
+    monkeypatch.chdir(tmp_path)
+    out = Path("hopper_best")  # relative, as typed
     argv = ["export", "--fleet", str(fleet), "--run", str(run), "--out", str(out), "--top-k", "0.6"]
     assert main([*argv, "--format", "minari"]) == 0
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out / "minari"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / out / "minari"))
     dataset = minari.load_dataset("hetero_il/hopper-best-v0")
     with np.load(out / "curated.npz") as npz:
         kept = {
