@@ -30,6 +30,7 @@ import yaml
 from hetero_il_ros.cli import EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, _add_stage1_args
 
 EXIT_INTERRUPTED = 130
+LEARNING_CURVES = "learning_curves.json"  # in OUT/trainer
 
 
 class PipelineError(RuntimeError):
@@ -306,6 +307,21 @@ class Pipeline:
             f"stable {p.stable_iterations}, frozen {p.early_stopped})\n  {p.message}"
         )
 
+    def save_learning_curves(self) -> Path | None:
+        """The trainer's progress as `hetero-il report --learning-curves` reads it: {name: [[iteration, value]]}."""
+        from hetero_il_ros.core.atomic import atomic_write_text
+        from hetero_il_ros.nodes.trainer import FAILED
+
+        reports = [p for p in self.progress if not p.message.startswith(FAILED)]
+        if not reports:
+            return None
+        fields = {"true return": "eval_return", "surrogate reward": "surrogate_reward", "D_opt size": "dopt_size"}
+        curves = {
+            name: [[p.iteration, float(getattr(p, f))] for p in reports if math.isfinite(getattr(p, f))]
+            for name, f in fields.items()
+        }
+        return atomic_write_text(self.out / "trainer" / LEARNING_CURVES, json.dumps(curves, indent=2))
+
 
 def _truth(args: argparse.Namespace, out: Path) -> dict[str, float] | None:
     """Realised expertise per demonstrator from the fleet's labels (None for a fleet without them);
@@ -365,6 +381,9 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     finally:
         bad = pipeline.stop()
     pipeline.print_trainer()
+    curves = pipeline.save_learning_curves()
+    if curves is not None:
+        say(f"learning curves in {curves} (hetero-il report --learning-curves)")
     for line in bad:
         say(f"not a clean stop: {line}")
     if reason:

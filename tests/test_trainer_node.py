@@ -28,6 +28,7 @@ isolate_ros()
 from hetero_il_msgs.msg import DemonstrationChunk, DemonstratorExpertise, FleetExpertise, TrainerProgress  # noqa: E402
 
 from hetero_il_ros.cli import main as hetero_il  # noqa: E402
+from hetero_il_ros.cli_curation import load_learning_curves  # noqa: E402
 from hetero_il_ros.core.dataset import FleetDataset  # noqa: E402
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy  # noqa: E402
 from hetero_il_ros.core.em import Stage1Config, train_scoring_model  # noqa: E402
@@ -186,6 +187,13 @@ def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fl
     assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, *_ in rows)  # against the labels
     assert re.search(r"^(TRUSTED|UNTRUSTED: .+)$", run.stdout, re.MULTILINE)  # the topic's verdict, printed
     assert "trainer: iteration 1, 250 env steps, true return" in run.stdout
+    curves = load_learning_curves(tmp_path / "run" / "trainer" / "learning_curves.json")  # as report reads them
+    assert {k: [i for i, _ in v] for k, v in curves.items()} == {
+        "true return": [1],
+        "surrogate reward": [1],
+        "D_opt size": [1],
+    }
+    assert re.search(rf"true return {curves['true return'][0][1]:.1f}, surrogate reward", run.stdout)
     assert DemonstratorPolicy.load(tmp_path / "run" / "trainer" / POLICY).metadata["stage2_iteration"] == 1
     assert "not a clean stop" not in run.stderr  # every node exited 0 on SIGTERM
 
