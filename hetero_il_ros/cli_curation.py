@@ -250,7 +250,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         run = load_run(args.run)
         dataset, read, truth = load_scored_fleet(args.fleet, run, args)
         sources = {"fleet": str(args.fleet), "run": str(args.run)}
-        data = report_data(dataset, read.recordings, truth, run, sources, [s.as_dict() for s in read.skipped])
+        skipped = [s.as_dict() for s in read.skipped]
+        data = report_data(dataset, read.recordings, truth, run, sources, skipped, read.fleet.recording.get("env_id"))
         path = write_report(args.out, data, learning_curves=curves)
     except _input_errors() as err:
         print(f"hetero-il report: {err}", file=sys.stderr)
@@ -259,8 +260,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=()):
-    """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below)."""
+def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=(), env_id=None):
+    """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below);
+    `env_id` (a simulated fleet's task) adds clips of the best- and worst-scored episodes."""
     from hetero_il_ros.report import ReportData
 
     meta, config = run.meta, run.meta["config"]
@@ -290,7 +292,41 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         interval_level=run.interval_level,
         homogeneity=meta["homogeneity"],
         pooled=meta["pooled"],
+        **(_episode_clips(dataset, recordings, scores, env_id) if env_id else {}),
     )
+
+
+MIN_CLIP_STEPS = 20  # shorter episodes are not shown as clips
+
+
+def _episode_clips(dataset, recordings, scores: list[np.ndarray], env_id: str) -> dict:
+    """ReportData's clips (best and worst episode by mean f), or its clip_note saying why there are none."""
+    from hetero_il_ros.episode_clips import ClipError, render_gif
+
+    episodes = []  # (mean f, demonstrator index, rows of the episode in step order)
+    for i, d in enumerate(dataset):
+        rec = recordings[d.demonstrator_id]
+        ep, st = rec.episodes[d.source_index], rec.steps[d.source_index]
+        for e in np.unique(ep):
+            rows = np.flatnonzero(ep == e)
+            if len(rows) >= MIN_CLIP_STEPS:
+                episodes.append((float(scores[i][rows].mean()), i, rows[np.argsort(st[rows], kind="stable")]))
+    if len(episodes) < 2:
+        return {"clip_note": f"no two episodes of {MIN_CLIP_STEPS} steps or more"}
+    episodes.sort(key=lambda x: x[0])
+    clips = []
+    for label, (mean, i, rows) in (("best", episodes[-1]), ("worst", episodes[0])):
+        d = list(dataset)[i]
+        stamps = recordings[d.demonstrator_id].stamps_ns[d.source_index][rows]
+        gaps = np.diff(stamps.astype(np.int64))
+        fps = 1e9 / float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 50.0
+        try:
+            gif = render_gif(env_id, d.states[rows], fps)
+        except ClipError as err:
+            return {"clip_note": str(err)}
+        episode = int(recordings[d.demonstrator_id].episodes[d.source_index][rows[0]])
+        clips.append((f"{label}: {d.demonstrator_id}, episode {episode}, mean f {mean:.2f}", gif))
+    return {"clips": clips}
 
 
 def _aligned_trust(run: ScoringRun, ids: list[str]):

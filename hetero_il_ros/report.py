@@ -72,6 +72,8 @@ class ReportData:
     interval_level: float = LEVEL
     homogeneity: float | None = None  # nats/sample for whole-episode skill (core/pooling.py); None: no episodes
     pooled: bool = False  # f was pooled over episodes
+    clips: Sequence[tuple[str, bytes]] = ()  # (caption, GIF) of the best- and worst-scored episodes
+    clip_note: str = ""  # why there are no clips, when a simulated fleet has none
 
     @classmethod
     def from_result(
@@ -136,6 +138,7 @@ def write_report(
             _figure(_episode_figure(data)),
             _episode_table(data),
         ),
+        *_clip_section(data),
         _section(
             "EM restarts", f"<p>{DEFINITIONS['heldout']}</p>", _restart_table(data), _figure(_restart_figure(data))
         ),
@@ -240,6 +243,22 @@ def _verdict_html(data: ReportData) -> str:
         + (f"<ul class='{css}'>{reasons}</ul>" if reasons else "")
         + f"<p>Checks:</p><ul>{items}</ul>{advice}</div><p class='terms'><i>Terms.</i> {html.escape(terms)}</p>"
     )
+
+
+def _clip_section(data: ReportData) -> list[str]:
+    """The best- and worst-scored episodes as animations (simulated fleets), or why there are none."""
+    if not data.clips and not data.clip_note:
+        return []
+    if not data.clips:
+        return [_section("Best and worst episodes", f"<p>No clips: {html.escape(data.clip_note)}</p>")]
+    cells = "".join(
+        f"<figure style='display:inline-block;margin:0 1em 0 0'><img alt='{html.escape(caption)}' "
+        f"src='data:image/gif;base64,{base64.b64encode(gif).decode()}'><figcaption>{html.escape(caption)}"
+        "</figcaption></figure>"
+        for caption, gif in data.clips
+    )
+    text = "<p>What the scores mean: the episode with the highest mean f next to the one with the lowest.</p>"
+    return [_section("Best and worst episodes", text, cells)]
 
 
 def _skipped_table(data: ReportData) -> str:

@@ -180,3 +180,31 @@ def test_minari_export_loads_with_minari_and_plays_against_the_env(hopper_run, t
             env.step(action)
     finally:
         env.close()
+
+
+def test_report_of_a_simulated_fleet_shows_its_best_and_worst_episodes(hopper_run, tmp_path):
+    import base64
+    import io
+    import re
+
+    from PIL import Image
+
+    from hetero_il_ros.episode_clips import CLIP_STEPS, SIZE, STRIDE
+
+    fleet, run = hopper_run
+    assert main(["report", "--fleet", str(fleet), "--run", str(run), "--out", str(tmp_path / "r.html")]) == 0
+    text = (tmp_path / "r.html").read_text()
+    assert "<h2>Best and worst episodes</h2>" in text and "No clips" not in text
+    gifs = re.findall(
+        r"<img alt='(best|worst): (\w+), episode (\d+), mean f ([\d.]+)' src='data:image/gif;base64,([^']+)'", text
+    )
+    assert [g[0] for g in gifs] == ["best", "worst"] and float(gifs[0][3]) >= float(gifs[1][3])
+    with np.load(run / "scores.npz") as npz:
+        for _, demo, episode, mean, data in gifs:
+            in_episode = npz[f"episodes/{demo}"] == int(episode)
+            assert float(mean) == pytest.approx(float(npz[f"scores/{demo}"][in_episode].mean()), abs=0.005)
+            clip = Image.open(io.BytesIO(base64.b64decode(data)))
+            assert clip.size == SIZE and clip.n_frames == len(range(0, min(int(in_episode.sum()), CLIP_STEPS), STRIDE))
+            first = clip.convert("RGB").tobytes()
+            clip.seek(clip.n_frames - 1)
+            assert clip.convert("RGB").tobytes() != first  # the body moves: each frame is its own step's pose
