@@ -102,7 +102,7 @@ def assert_trust_published(msg: FleetExpertise, out: Path) -> None:
     trust = json.loads((out / "trust.json").read_text())
     assert (msg.trusted, list(msg.trust_reasons)) == (trust["trusted"], trust["reasons"])
     assert msg.trusted == (not msg.trust_reasons) and msg.interval_level == trust["level"] == 0.9
-    assert msg.model == trust["model"] == "paper"
+    assert msg.model == trust["model"] == json.loads((out / "model" / "model.json").read_text())["model"]
     for d in msg.demonstrators:
         assert [d.alpha_low, d.alpha_high] == trust["intervals"][d.demonstrator_id]
         assert 0.0 <= d.alpha_low <= d.alpha <= d.alpha_high <= 1.0

@@ -181,7 +181,7 @@ class ScorerNode(Node):
             dispersion=float(np.var(res.alpha)),
             alignment=res.alignment.status,
             model_dir=str(model_dir.resolve()),
-            model=self.config.model,
+            model=res.config.model,  # the model fitted (a choosing setting resolves to one)
             trusted=trust.trusted,
             trust_reasons=list(trust.reasons),
             interval_level=LEVEL,
