@@ -1,7 +1,7 @@
 """`hetero-il export` and `hetero-il report`: what a team acts on after `hetero-il score`.
 
 Both read a fleet and the run folder `hetero-il score --out RUN` wrote (model/model.json,
-scores.npz, expertise.json) and check that the two belong together (same demonstrators, same
+scores.npz, expertise.json, trust.json) and check that the two belong together (same demonstrators, same
 number of scored samples) before anything is written. Exit codes as in cli.py: 0 done, 2 bad
 arguments or input, with a message naming the file.
 """
@@ -16,12 +16,18 @@ import sys
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hetero_il_ros.cli import EXIT_OK, EXIT_USAGE
+from hetero_il_ros.curation import WEIGHTS
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.trust import Trust
 
 SCORED_DIR = "scored"
+EXPORT_FORMATS = ("bags", "lerobot", "minari")
 
 
 class InputError(ValueError):
@@ -35,6 +41,8 @@ class ScoringRun:
     path: Path
     meta: dict  # model/model.json
     scores: dict[str, np.ndarray]
+    trust: Trust  # trust.json, aligned with meta["demonstrators"]
+    interval_level: float
 
     @property
     def model_dir(self) -> Path:
@@ -42,11 +50,13 @@ class ScoringRun:
 
 
 def load_run(run_dir: str | Path) -> ScoringRun:
+    from hetero_il_ros.run_output import TRUST_JSON, read_trust
+
     run = Path(run_dir)
     if not run.is_dir():
         raise InputError(f"run folder {run} does not exist (give the --out folder of hetero-il score)")
-    meta_path, scores_path = run / "model" / "model.json", run / "scores.npz"
-    for p in (meta_path, scores_path):
+    meta_path, scores_path, trust_path = run / "model" / "model.json", run / "scores.npz", run / TRUST_JSON
+    for p in (meta_path, scores_path, trust_path):
         if not p.is_file():
             raise InputError(f"{p} is missing: {run} is not a complete hetero-il score output")
     try:
@@ -63,7 +73,14 @@ def load_run(run_dir: str | Path) -> ScoringRun:
     missing = [d for d in meta["demonstrators"] if d not in scores]
     if missing:
         raise InputError(f"{scores_path}: no scores for {', '.join(missing)}")
-    return ScoringRun(run, meta, scores)
+    try:
+        trust, level = read_trust(trust_path, meta["demonstrators"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise InputError(
+            f"{trust_path}: not a trust verdict for demonstrators {meta['demonstrators']} "
+            f"({type(err).__name__}: {err}); rescore with hetero-il score --out"
+        ) from err
+    return ScoringRun(run, meta, scores, trust, level)
 
 
 def load_scored_fleet(fleet: str | Path, run: ScoringRun, args: argparse.Namespace):
@@ -145,6 +162,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     try:
         if rule is None and not args.scored_bags:
             raise InputError("nothing to export: give --top-k K or --threshold T, and/or --scored-bags")
+        if rule is None and args.format != "bags":
+            raise InputError(f"--format {args.format} writes the kept samples: give --top-k K or --threshold T")
         if out.exists():
             raise InputError(f"{out} already exists: refusing to write over an export; choose a new folder")
         run = load_run(args.run)
@@ -153,6 +172,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             _check_scored_bags_possible(read)
         demos = scored_demonstrators(dataset, read.recordings, run)
         selection = select([d.scores for d in demos], rule, parameter) if rule else None
+        loading = None
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
         if selection is not None:
@@ -165,7 +185,8 @@ def cmd_export(args: argparse.Namespace) -> int:
                 "arguments": {k: v for k, v in vars(args).items() if k != "func"},
             }
             with tqdm(total=selection.kept, desc="curated bags", unit="sample", file=sys.stderr) as bar:
-                export_curated(staging, demos, selection, provenance, progress=bar.update)
+                export_curated(staging, demos, selection, provenance, progress=bar.update, weights=args.weights)
+            loading = _export_format(args, staging, out, demos, selection, run, read)
         if args.scored_bags:
             with tqdm(desc="scored bags", unit="msg", file=sys.stderr, mininterval=0.5) as bar:
                 for d in demos:
@@ -187,8 +208,37 @@ def cmd_export(args: argparse.Namespace) -> int:
         shutil.rmtree(staging, ignore_errors=True)
     if selection is not None:
         print(f"kept {selection.kept} of {dataset.num_samples} samples ({rule} {parameter})")
+    if loading:
+        print(f"load it with: {loading}")
     print(f"wrote {out}" + (f" (scored bags in {out / SCORED_DIR})" if args.scored_bags else ""))
     return EXIT_OK
+
+
+def _export_format(args: argparse.Namespace, staging: Path, out: Path, demos, selection, run: ScoringRun, read):
+    """OUT/lerobot or OUT/minari beside the native files, for --format lerobot | minari; how to load it."""
+    from tqdm import tqdm
+
+    from hetero_il_ros.run_output import TRUST_JSON
+
+    if args.format == "lerobot":
+        from hetero_il_ros.curation import kept_runs
+        from hetero_il_ros.lerobot_export import LEROBOT_DIR, export_lerobot
+
+        trust = json.loads((run.path / TRUST_JSON).read_text())
+        episodes = sum(len(kept_runs(d, k)) for d, k in zip(demos, selection.keep, strict=True))
+        with tqdm(total=episodes, desc="lerobot episodes", unit="episode", file=sys.stderr) as bar:
+            export_lerobot(staging, demos, selection, args.weights, trust, {}, out.name, progress=bar.update)
+        return f"LeRobotDataset('hetero_il/{out.name}', root='{out / LEROBOT_DIR}')"
+    elif args.format == "minari":
+        from hetero_il_ros.minari_export import MINARI_DIR, export_minari
+
+        env_id = args.env or read.fleet.recording.get("env_id")
+        if not env_id:
+            raise InputError("--format minari needs the gymnasium task: the fleet does not name one, pass --env")
+        description = f"samples of fleet {args.fleet} kept by hetero-il export ({selection.rule} {selection.parameter})"
+        dataset_id = export_minari(staging, demos, selection, args.weights, env_id, out.name, description)
+        return f"MINARI_DATASETS_PATH={out / MINARI_DIR} ... minari.load_dataset('{dataset_id}')"
+    return None
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -200,7 +250,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         run = load_run(args.run)
         dataset, read, truth = load_scored_fleet(args.fleet, run, args)
         sources = {"fleet": str(args.fleet), "run": str(args.run)}
-        data = report_data(dataset, read.recordings, truth, run, sources, [s.as_dict() for s in read.skipped])
+        skipped = [s.as_dict() for s in read.skipped]
+        data = report_data(dataset, read.recordings, truth, run, sources, skipped, read.fleet.recording.get("env_id"))
         path = write_report(args.out, data, learning_curves=curves)
     except _input_errors() as err:
         print(f"hetero-il report: {err}", file=sys.stderr)
@@ -209,8 +260,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=()):
-    """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below)."""
+def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=(), env_id=None):
+    """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below);
+    `env_id` (a simulated fleet's task) adds clips of the best- and worst-scored episodes."""
     from hetero_il_ros.report import ReportData
 
     meta, config = run.meta, run.meta["config"]
@@ -236,7 +288,53 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         labels=truth.aligned(dataset) if truth is not None else None,
         sources=sources,
         skipped=list(skipped),
+        trust=_aligned_trust(run, ids),
+        interval_level=run.interval_level,
+        homogeneity=meta["homogeneity"],
+        pooled=meta["pooled"],
+        **(_episode_clips(dataset, recordings, scores, env_id) if env_id else {}),
     )
+
+
+MIN_CLIP_STEPS = 20  # shorter episodes are not shown as clips
+
+
+def _episode_clips(dataset, recordings, scores: list[np.ndarray], env_id: str) -> dict:
+    """ReportData's clips (best and worst episode by mean f), or its clip_note saying why there are none."""
+    from hetero_il_ros.episode_clips import ClipError, render_gif
+
+    episodes = []  # (mean f, demonstrator index, rows of the episode in step order)
+    for i, d in enumerate(dataset):
+        rec = recordings[d.demonstrator_id]
+        ep, st = rec.episodes[d.source_index], rec.steps[d.source_index]
+        for e in np.unique(ep):
+            rows = np.flatnonzero(ep == e)
+            if len(rows) >= MIN_CLIP_STEPS:
+                episodes.append((float(scores[i][rows].mean()), i, rows[np.argsort(st[rows], kind="stable")]))
+    if len(episodes) < 2:
+        return {"clip_note": f"no two episodes of {MIN_CLIP_STEPS} steps or more"}
+    episodes.sort(key=lambda x: x[0])
+    clips = []
+    for label, (mean, i, rows) in (("best", episodes[-1]), ("worst", episodes[0])):
+        d = list(dataset)[i]
+        stamps = recordings[d.demonstrator_id].stamps_ns[d.source_index][rows]
+        gaps = np.diff(stamps.astype(np.int64))
+        fps = 1e9 / float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 50.0
+        try:
+            gif = render_gif(env_id, d.states[rows], fps)
+        except ClipError as err:
+            return {"clip_note": str(err)}
+        episode = int(recordings[d.demonstrator_id].episodes[d.source_index][rows[0]])
+        clips.append((f"{label}: {d.demonstrator_id}, episode {episode}, mean f {mean:.2f}", gif))
+    return {"clips": clips}
+
+
+def _aligned_trust(run: ScoringRun, ids: list[str]):
+    """The run's Trust with its intervals in the order of `ids` (the fleet's, not necessarily the run's)."""
+    from hetero_il_ros.core.trust import Trust
+
+    order = [run.meta["demonstrators"].index(i) for i in ids]
+    return Trust(run.trust.trusted, run.trust.reasons, run.trust.low[order], run.trust.high[order])
 
 
 def _alignment_queries(dataset, truth, scores: list[np.ndarray], status: str, config: dict):
@@ -279,7 +377,8 @@ def add_curation_commands(sub: argparse._SubParsersAction) -> None:
         description=cmd_export.__doc__
         + f"\n\nOUT (a new folder) gets: curated.npz, manifest.json and bags/ (one bag of kept samples per "
         f"demonstrator, with a fleet.yaml) for --top-k/--threshold; {SCORED_DIR}/<id>/ (each input bag, "
-        f"unchanged, plus a SampleScore per scored sample, MCAP with zstd and CRCs) for --scored-bags.",
+        f"unchanged, plus a SampleScore per scored sample, MCAP with zstd and CRCs) for --scored-bags; "
+        "lerobot/ (a LeRobotDataset) for --format lerobot; minari/ (a Minari dataset) for --format minari.",
     )
     _add_inputs(p)
     p.add_argument("--out", required=True, help="new folder for the export (refused if it exists)")
@@ -292,6 +391,20 @@ def add_curation_commands(sub: argparse._SubParsersAction) -> None:
     )
     rule.add_argument("--threshold", type=float, metavar="T", help="keep every sample with score > T (0 <= T < 1)")
     p.add_argument("--scored-bags", action="store_true", help="also write the scored bags into OUT/scored/")
+    p.add_argument(
+        "--format",
+        choices=EXPORT_FORMATS,
+        default="bags",
+        help="besides curated.npz and bags/: lerobot writes OUT/lerobot (a LeRobotDataset, by lerobot in its own "
+        "environment: make lerobot-env), minari OUT/minari (a Minari dataset of a gymnasium task)",
+    )
+    p.add_argument(
+        "--weights",
+        choices=WEIGHTS,
+        default="score",
+        help="each kept sample's weight for weighted cloning: its score or its operator's α̂ (default %(default)s)",
+    )
+    p.add_argument("--env", help="--format minari: the gymnasium task (default: the one the fleet was recorded on)")
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("report", help="one self-contained HTML page on a scored fleet", description=cmd_report.__doc__)
     _add_inputs(p)

@@ -34,6 +34,7 @@ from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
 from hetero_il_ros.supervision import PARENT_ENV
 
 EXIT_INTERRUPTED = 130
+LEARNING_CURVES = "learning_curves.json"  # in OUT/trainer
 
 
 class PipelineError(RuntimeError):
@@ -293,13 +294,19 @@ class Pipeline:
         self.wait(lambda: self.progress and self.progress[-1].message.startswith(DONE), "the trainer", deadline)
 
     def print_expertise(self) -> None:
-        from hetero_il_ros.tables import expertise_table
+        from hetero_il_ros.tables import expertise_table, verdict_line
 
         e = self.expertise
         ids = [d.demonstrator_id for d in e.demonstrators]
         truth = [self.truth.get(i, math.nan) for i in ids] if self.truth is not None else None
+        interval = ([d.alpha_low for d in e.demonstrators], [d.alpha_high for d in e.demonstrators], e.interval_level)
         print(f"expertise {e.run_id} (alignment {e.alignment}, model {e.model_dir}):")
-        print(expertise_table(ids, [d.alpha for d in e.demonstrators], [d.num_samples for d in e.demonstrators], truth))
+        print(
+            expertise_table(
+                ids, [d.alpha for d in e.demonstrators], [d.num_samples for d in e.demonstrators], truth, interval
+            )
+        )
+        print(verdict_line(e.trusted, e.trust_reasons))
         sys.stdout.flush()
 
     def print_trainer(self) -> None:
@@ -315,6 +322,21 @@ class Pipeline:
             f"surrogate reward {p.surrogate_reward:.3f}, D_opt {p.dopt_size} ({p.dopt_changes} changed, "
             f"stable {p.stable_iterations}, frozen {p.early_stopped})\n  {p.message}"
         )
+
+    def save_learning_curves(self) -> Path | None:
+        """The trainer's progress as `hetero-il report --learning-curves` reads it: {name: [[iteration, value]]}."""
+        from hetero_il_ros.core.atomic import atomic_write_text
+        from hetero_il_ros.nodes.trainer import FAILED
+
+        reports = [p for p in self.progress if not p.message.startswith(FAILED)]
+        if not reports:
+            return None
+        fields = {"true return": "eval_return", "surrogate reward": "surrogate_reward", "D_opt size": "dopt_size"}
+        curves = {
+            name: [[p.iteration, float(getattr(p, f))] for p in reports if math.isfinite(getattr(p, f))]
+            for name, f in fields.items()
+        }
+        return atomic_write_text(self.out / "trainer" / LEARNING_CURVES, json.dumps(curves, indent=2))
 
 
 def _truth(args: argparse.Namespace) -> tuple[dict[str, float] | None, dict]:
@@ -393,6 +415,9 @@ def _run_pipeline(
     finally:
         bad = pipeline.stop()
     pipeline.print_trainer()
+    curves = pipeline.save_learning_curves()
+    if curves is not None:
+        say(f"learning curves in {curves} (hetero-il report --learning-curves)")
     for line in bad:
         say(f"not a clean stop: {line}")
     if reason:

@@ -28,6 +28,7 @@ isolate_ros()
 from hetero_il_msgs.msg import DemonstrationChunk, DemonstratorExpertise, FleetExpertise, TrainerProgress  # noqa: E402
 
 from hetero_il_ros.cli import main as hetero_il  # noqa: E402
+from hetero_il_ros.cli_curation import load_learning_curves  # noqa: E402
 from hetero_il_ros.core.dataset import FleetDataset  # noqa: E402
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy  # noqa: E402
 from hetero_il_ros.core.em import Stage1Config, train_scoring_model  # noqa: E402
@@ -74,8 +75,13 @@ class FakeUpstream:
                 run_id=run_id,
                 alignment="verified",
                 model_dir=str(self.model_dir),
+                model="paper",
+                trusted=True,
+                interval_level=0.9,
                 demonstrators=[
-                    DemonstratorExpertise(demonstrator_id=d.demonstrator_id, alpha=a, num_samples=len(d))
+                    DemonstratorExpertise(
+                        demonstrator_id=d.demonstrator_id, alpha=a, num_samples=len(d), alpha_low=a, alpha_high=a
+                    )
                     for d, a in zip(self.dataset, ALPHAS, strict=True)
                 ],
             )
@@ -178,8 +184,16 @@ def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fl
     assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout)  # the oracle settled it
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
     assert [r[0] for r in rows] == ["demonstrator_0", "demonstrator_1", "demonstrator_2"]
-    assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, _ in rows)  # against the labels
+    assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, *_ in rows)  # against the labels
+    assert re.search(r"^(TRUSTED|UNTRUSTED: .+)$", run.stdout, re.MULTILINE)  # the topic's verdict, printed
     assert "trainer: iteration 1, 250 env steps, true return" in run.stdout
+    curves = load_learning_curves(tmp_path / "run" / "trainer" / "learning_curves.json")  # as report reads them
+    assert {k: [i for i, _ in v] for k, v in curves.items()} == {
+        "true return": [1],
+        "surrogate reward": [1],
+        "D_opt size": [1],
+    }
+    assert re.search(rf"true return {curves['true return'][0][1]:.1f}, surrogate reward", run.stdout)
     assert DemonstratorPolicy.load(tmp_path / "run" / "trainer" / POLICY).metadata["stage2_iteration"] == 1
     assert "not a clean stop" not in run.stderr  # every node exited 0 on SIGTERM
 

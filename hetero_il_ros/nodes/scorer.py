@@ -4,7 +4,7 @@ Topics: /scorer/status (phase, restart k of R, epoch, dispersion, ETA), /scorer/
 (latched), /scorer/scores (score chunks, replayed to late subscribers). Services:
 /scorer/alignment_query, /scorer/alignment_verdict, /scorer/get_scores. The executor thread only
 adapts messages; training runs in its own thread, so services answer while EM trains.
-Results go to `output_dir` (model/, scores.npz, expertise.json); finished EM restarts are kept in
+Results go to `output_dir` (model/, scores.npz, expertise.json, trust.json); finished EM restarts are kept in
 `output_dir/restarts`, so a restarted scorer with the same inputs resumes instead of retraining.
 `output_dir` takes one scorer at a time (a lock file names the holder).
 
@@ -51,9 +51,11 @@ from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fi
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
 from hetero_il_ros.core.folder_lock import FolderLock
 from hetero_il_ros.core.screening import screen_demonstrators
+from hetero_il_ros.core.trust import LEVEL, Trust, assess
 from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, declare, f32, run
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
+from hetero_il_ros.tables import verdict_line
 
 STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/expertise", "/scorer/scores"
 QUERY_SRV, VERDICT_SRV, SCORES_SRV = "/scorer/alignment_query", "/scorer/alignment_verdict", "/scorer/get_scores"
@@ -210,7 +212,7 @@ class ScorerNode(Node):
                 self._deadline = time.monotonic() + self.verdict_timeout_s
                 self.phase = "awaiting_verdict"
                 self.message = f"call {QUERY_SRV} and answer on {VERDICT_SRV} within {self.verdict_timeout_s:g} s"
-                save_run(result, self.output_dir, self._run_record(), dataset=self.dataset)
+                self._save(self._run_record())
             else:
                 self._publish_results()
                 self.phase, self.message = "done", "orientation not verified by an expert"
@@ -248,13 +250,18 @@ class ScorerNode(Node):
         """What model.json records about this run besides the fit: its id and the demonstrators skipped."""
         return {"run_id": self.run_id, "skipped_demonstrators": self.skipped}
 
+    def _save(self, extra: dict) -> tuple[Path, Trust]:
+        """Write the run with its trust verdict, assessed on the result as it stands (after any flip)."""
+        trust = assess(self.result, self.dataset)
+        return save_run(self.result, self.output_dir, extra, dataset=self.dataset, trust=trust), trust
+
     def _publish_results(self) -> None:
         """Save and publish expertise and scores (caller holds the lock)."""
         res = self.result
         self.revision += 1
-        model_dir = save_run(
-            res, self.output_dir, {**self._run_record(), "revision": self.revision}, dataset=self.dataset
-        )
+        model_dir, trust = self._save({**self._run_record(), "revision": self.revision})
+        if not trust.trusted:
+            self.get_logger().warning(verdict_line(trust.trusted, trust.reasons))
         msg = FleetExpertise(
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,
@@ -266,11 +273,20 @@ class ScorerNode(Node):
             dispersion=float(np.var(res.alpha)),
             alignment=res.alignment.status,
             model_dir=str(model_dir.resolve()),
+            model=res.config.model,  # the model fitted (a choosing setting resolves to one)
+            trusted=trust.trusted,
+            trust_reasons=list(trust.reasons),
+            interval_level=LEVEL,
             demonstrators=[
                 DemonstratorExpertise(
-                    demonstrator_id=i, alpha=float(a), num_samples=len(s), num_dropped=res.dropped.get(i, 0)
+                    demonstrator_id=i,
+                    alpha=float(a),
+                    num_samples=len(s),
+                    num_dropped=res.dropped.get(i, 0),
+                    alpha_low=float(lo),
+                    alpha_high=float(hi),
                 )
-                for i, a, s in zip(res.ids, res.alpha, res.scores, strict=True)
+                for i, a, s, lo, hi in zip(res.ids, res.alpha, res.scores, trust.low, trust.high, strict=True)
             ],
         )
         msg.header.stamp = self.get_clock().now().to_msg()
