@@ -684,3 +684,25 @@ def test_unusable_demonstrators_in_a_fleet_do_not_stop_the_pipeline(tmp_path):
     assert any("ingest: all_nan failed" in x for _, x in run.lines)  # ingest already refuses a bag of NaN
     assert f"demonstrator skipped: 'other_robot': state/action dims {dataset.state_dim + 3}/" in log
     assert {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()} == before
+
+
+def test_unusable_demonstrators_are_skipped_by_score_with_their_reason(tmp_path, capsys):
+    from hetero_il_ros.cli import main as cli
+
+    dataset, _ = write_fleet(tmp_path / "fleet")
+    with DemoBagWriter(tmp_path / "fleet" / "all_nan", "all_nan") as w:
+        for i in range(200):
+            w.write(i // 50, i % 50, 10**9 + i, np.full(dataset.state_dim, np.nan), np.zeros(dataset.action_dim))
+    with DemoBagWriter(tmp_path / "fleet" / "other_robot", "other_robot") as w:
+        for i in range(200):
+            w.write(i // 50, i % 50, 10**9 + i, np.zeros(dataset.state_dim + 3), np.zeros(dataset.action_dim))
+    before = {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()}
+    args = ["score", "--fleet", str(tmp_path / "fleet"), "--model", "paper", "--restarts", "1", "--epochs", "5"]
+    code = cli([*args, "--lr", "1e-3", "--out", str(tmp_path / "run"), "--accept-untrusted"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "all_nan" in err and "0 usable of 200 samples" in err
+    assert f"state/action dims {dataset.state_dim + 3}/{dataset.action_dim}" in err
+    scored = json.loads((tmp_path / "run" / "expertise.json").read_text())
+    assert set(scored) == set(dataset.ids)  # the usable ones, scored; the others named, not scored
+    assert {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()} == before
