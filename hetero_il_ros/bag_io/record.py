@@ -51,14 +51,12 @@ class GenericBagWriter(DemoBagWriter):
     """A robot-style bag: JointState states and Float64MultiArray commands (staged and renamed like
     every bag we write)."""
 
-    def __enter__(self) -> GenericBagWriter:
-        self._writer.open()
-        self._state = self._writer.add_connection(STATE_TOPIC, JOINT_STATE, typestore=self._store)
-        self._command = self._writer.add_connection(COMMAND_TOPIC, FLOAT64_ARRAY, typestore=self._store)
+    def _open_topics(self) -> None:
+        self._state = self._add_topic(STATE_TOPIC, JOINT_STATE)
+        self._command = self._add_topic(COMMAND_TOPIC, FLOAT64_ARRAY)
         t = self._store.types
         self._js, self._array = t[JOINT_STATE], t[FLOAT64_ARRAY]
         self._layout = t["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
-        return self
 
     def write_step(self, stamp_ns: int, state: np.ndarray, action: np.ndarray) -> None:
         header = self._header(
@@ -67,11 +65,9 @@ class GenericBagWriter(DemoBagWriter):
         state = np.asarray(state, np.float64)
         names = [f"obs_{i}" for i in range(len(state))]
         msg = self._js(header=header, name=names, position=state, velocity=np.zeros(0), effort=np.zeros(0))
-        self._writer.write(self._state, stamp_ns, self._store.serialize_cdr(msg, JOINT_STATE))
+        self._put(self._state, stamp_ns, bytes(self._store.serialize_cdr(msg, JOINT_STATE)))
         command = self._array(layout=self._layout, data=np.asarray(action, np.float64))
-        self._writer.write(
-            self._command, stamp_ns + COMMAND_DELAY_NS, self._store.serialize_cdr(command, FLOAT64_ARRAY)
-        )
+        self._put(self._command, stamp_ns + COMMAND_DELAY_NS, bytes(self._store.serialize_cdr(command, FLOAT64_ARRAY)))
         self.count += 1
 
 

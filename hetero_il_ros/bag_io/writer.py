@@ -172,16 +172,24 @@ class DemoBagWriter:
             self._file_name = f"{self.path.name}.mcap"
             self._stream = open(self._tmp / self._file_name, "wb")
             self._mcap = Rosbag2McapWriter(self._stream, "hetero_il_ros recorder (mcap-python)")
-            self._samples = self._mcap.add_topic(schema_topic(SAMPLE_TOPIC, DEMO_SAMPLE))
-            self._labels = self._mcap.add_topic(schema_topic(LABEL_TOPIC, OPTIMALITY_LABEL))
             self._put = self._mcap.write
         else:
             self._writer = RosbagsWriter(self._tmp, version=9, storage_plugin=StoragePlugin.SQLITE3)
             self._writer.open()
-            self._samples = self._writer.add_connection(SAMPLE_TOPIC, DEMO_SAMPLE, typestore=self._store)
-            self._labels = self._writer.add_connection(LABEL_TOPIC, OPTIMALITY_LABEL, typestore=self._store)
             self._put = self._writer.write
+        self._open_topics()
         return self
+
+    def _open_topics(self) -> None:
+        """The topics this bag carries (a subclass writing other messages names its own)."""
+        self._samples = self._add_topic(SAMPLE_TOPIC, DEMO_SAMPLE)
+        self._labels = self._add_topic(LABEL_TOPIC, OPTIMALITY_LABEL)
+
+    def _add_topic(self, name: str, msgtype: str):
+        """A handle for `_put`, on whichever storage this bag uses."""
+        if self.storage == "mcap":
+            return self._mcap.add_topic(schema_topic(name, msgtype))
+        return self._writer.add_connection(name, msgtype, typestore=self._store)
 
     def write(
         self, episode: int, step: int, stamp_ns: int, state: np.ndarray, action: np.ndarray, optimal: bool | None = None

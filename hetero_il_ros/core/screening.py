@@ -31,9 +31,7 @@ def screen_demonstrators(
     return usable, skipped
 
 
-def screen(
-    arrays: Mapping[str, tuple[np.ndarray, np.ndarray]], min_samples: int
-) -> tuple[list[str], dict[str, str]]:
+def screen(arrays: Mapping[str, tuple[np.ndarray, np.ndarray]], min_samples: int) -> tuple[list[str], dict[str, str]]:
     """(usable ids in the given order, {skipped id: reason}); never raises. The fleet's dims are the
     most common ones; a usable demonstrator has them and at least `min_samples` finite samples."""
     dims = [(np.shape(s)[1], np.shape(a)[1]) for s, a in arrays.values() if np.ndim(s) == np.ndim(a) == 2]
