@@ -665,14 +665,19 @@ def test_a_node_failure_reaches_the_user_within_5_s(tmp_path):
     assert 0 <= delay < 5.0
 
 
+def _fleet_with_unusable_demonstrators(folder: Path):
+    """The test fleet plus a bag of NaN states and a bag of another robot's (wider) states."""
+    dataset, _ = write_fleet(folder)
+    bad = {"all_nan": np.full(dataset.state_dim, np.nan), "other_robot": np.zeros(dataset.state_dim + 3)}
+    for name, state in bad.items():
+        with DemoBagWriter(folder / name, name) as w:
+            for i in range(200):
+                w.write(i // 50, i % 50, 10**9 + i, state, np.zeros(dataset.action_dim))
+    return dataset
+
+
 def test_unusable_demonstrators_in_a_fleet_do_not_stop_the_pipeline(tmp_path):
-    dataset, _ = write_fleet(tmp_path / "fleet")
-    with DemoBagWriter(tmp_path / "fleet" / "all_nan", "all_nan") as w:
-        for i in range(200):
-            w.write(i // 50, i % 50, 10**9 + i, np.full(dataset.state_dim, np.nan), np.zeros(dataset.action_dim))
-    with DemoBagWriter(tmp_path / "fleet" / "other_robot", "other_robot") as w:
-        for i in range(200):
-            w.write(i // 50, i % 50, 10**9 + i, np.zeros(dataset.state_dim + 3), np.zeros(dataset.action_dim))
+    dataset = _fleet_with_unusable_demonstrators(tmp_path / "fleet")
     before = {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()}
     run = _Pipeline(tmp_path / "fleet", tmp_path / "out")
     try:
@@ -689,13 +694,7 @@ def test_unusable_demonstrators_in_a_fleet_do_not_stop_the_pipeline(tmp_path):
 def test_unusable_demonstrators_are_skipped_by_score_with_their_reason(tmp_path, capsys):
     from hetero_il_ros.cli import main as cli
 
-    dataset, _ = write_fleet(tmp_path / "fleet")
-    with DemoBagWriter(tmp_path / "fleet" / "all_nan", "all_nan") as w:
-        for i in range(200):
-            w.write(i // 50, i % 50, 10**9 + i, np.full(dataset.state_dim, np.nan), np.zeros(dataset.action_dim))
-    with DemoBagWriter(tmp_path / "fleet" / "other_robot", "other_robot") as w:
-        for i in range(200):
-            w.write(i // 50, i % 50, 10**9 + i, np.zeros(dataset.state_dim + 3), np.zeros(dataset.action_dim))
+    dataset = _fleet_with_unusable_demonstrators(tmp_path / "fleet")
     before = {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()}
     args = ["score", "--fleet", str(tmp_path / "fleet"), "--model", "paper", "--restarts", "1", "--epochs", "5"]
     code = cli([*args, "--lr", "1e-3", "--out", str(tmp_path / "run"), "--accept-untrusted"])
