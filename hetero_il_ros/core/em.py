@@ -33,27 +33,41 @@ import json
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, QueryCallback, decide, select_queries
+from hetero_il_ros.core.alignment import AlignmentOutcome, QueryCallback, decide
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.components import components_loss, log_posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.pooling import POOLS, homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.stage1_base import (
+    CONSENSUS_FOLDS,
+    Plan,
+    RestartResult,
+    Stage1Progress,
+    Stage1Result,
+    acceptance,
+    accepted_restarts,
+    dispersion_check,
+    heldout_check,
+    new_classifier,
+    tagged_job,
+    train_epoch,
+)
+from hetero_il_ros.core.stage1_consensus import consensus_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
 E_STEPS = ("hard", "soft", "posterior", "hybrid")
 # the paper's T | core/components.py | core/consensus.py | auto: paper or consensus, whichever fits (fit_stage1)
 MODELS = ("paper", "components", "consensus", "auto")
-CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
 # classifier's: then one shared π_sub explains who recorded what as well as an unconstrained model
 ADEQUACY = 0.9
@@ -118,141 +132,6 @@ class Stage1Config:
         return d
 
 
-@dataclass(frozen=True)
-class Stage1Progress:
-    restart: int  # 0-based
-    restarts: int
-    epoch: int  # 1-based, within the restart
-    epochs: int
-    loss: float
-    alpha: np.ndarray
-    dispersion: float
-    eta_s: float
-
-
-@dataclass
-class RestartResult:
-    restart: int
-    seed: int
-    alpha_init: np.ndarray
-    alpha: np.ndarray
-    loss_curve: list[float]
-    alpha_trajectory: list[list[float]]
-    dispersion: float
-    accepted: bool
-    reason: str
-    seconds: float
-    heldout_gain: float  # nats per held-out sample gained over predicting by the priors (nan: no holdout)
-    heldout_t: float  # that gain in standard errors
-    state_dict: dict[str, torch.Tensor] = field(repr=False)
-    sigma: np.ndarray | None = None  # components: each demonstrator's share of the shared suboptimal component
-
-    def __post_init__(self) -> None:
-        self.alpha_init, self.alpha = np.asarray(self.alpha_init, float), np.asarray(self.alpha, float)
-        self.sigma = 1.0 - self.alpha if self.sigma is None else np.asarray(self.sigma, float)
-
-    def summary(self) -> dict:
-        """Diagnostics as plain JSON-able values (no weights)."""
-        return {
-            "restart": self.restart,
-            "seed": self.seed,
-            "alpha_init": self.alpha_init.tolist(),
-            "alpha": self.alpha.tolist(),
-            "sigma": self.sigma.tolist(),
-            "loss_curve": self.loss_curve,
-            "alpha_trajectory": self.alpha_trajectory,
-            "dispersion": self.dispersion,
-            "accepted": self.accepted,
-            "reason": self.reason,
-            "seconds": self.seconds,
-            "heldout_gain": self.heldout_gain,
-            "heldout_t": self.heldout_t,
-        }
-
-
-@dataclass
-class Stage1Result:
-    ids: list[str]
-    alpha: np.ndarray  # aligned with ids, after the alignment criterion
-    model: ScoringModel
-    scores: list[np.ndarray]  # each accepted sample's optimality: f, pooled over its episode if `pooled`
-    restarts: list[RestartResult]
-    selected: int
-    alignment: AlignmentOutcome
-    config: Stage1Config
-    timing: dict[str, float]
-    dropped: dict[str, int]
-    pooled: bool = False  # scores and E-steps pooled f over episodes
-    homogeneity: float | None = None  # nats/sample for whole-episode skill over per-sample (pooling.py)
-    model_choice: dict | None = None  # model "auto": which model was kept, and the evidence
-    sigma: np.ndarray | None = None  # the alternative's share per demonstrator (paper: 1 - alpha)
-    alt_scores: list[np.ndarray] | None = None  # each sample's posterior of that alternative
-
-    def __post_init__(self) -> None:
-        if self.sigma is None:
-            self.sigma = 1.0 - self.alpha
-        if self.alt_scores is None:
-            self.alt_scores = [1.0 - s for s in self.scores]
-
-    def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
-        """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
-        n = self.config.n_queries if n is None else n
-        return select_queries(dataset, self.scores, n, np.random.default_rng(self.config.seed))
-
-    def apply_alignment(self, outcome: AlignmentOutcome) -> None:
-        """Record the expert's verdict; on a majority inversion what was called optimal trades places with
-        its alternative (the paper's model: alpha -> 1 - alpha, f -> 1 - f) in f, alpha and every score."""
-        if outcome.flipped and self.model.head == "consensus":
-            # π* is what the operators share: there is no alternative to call optimal instead
-            outcome = AlignmentOutcome("inconsistent", outcome.queries, outcome.label_correct)
-        if outcome.flipped:
-            self.model.flip()
-            self.alpha, self.sigma = self.sigma, self.alpha
-            self.scores, self.alt_scores = self.alt_scores, self.scores
-        self.alignment = outcome
-
-    def pooling_advice(self) -> str | None:
-        """A warning when the recordings contradict the pooling choice (homogeneity evidence), else None."""
-        h = self.homogeneity
-        if h is None:
-            return None
-        if self.pooled and h < 0:
-            return (
-                f"skill looks mixed inside episodes: scoring each sample apart explains the recordings better "
-                f"by {-h:.3f} nats/sample, so pooling over episodes may bias the expertise; if operators change "
-                "skill within an episode, rerun with pool = sample"
-            )
-        if not self.pooled and h > 0:
-            return (
-                f"skill looks constant within episodes (by {h:.3f} nats/sample): pool = episode would label "
-                "ambiguous samples by their episode and estimate expertise more accurately"
-            )
-        return None
-
-    def expertise(self) -> dict[str, float]:
-        return dict(zip(self.ids, map(float, self.alpha), strict=False))
-
-    def metadata(self) -> dict:
-        """What a saved model needs beside its weights to be interpreted and trusted."""
-        return {
-            "demonstrators": self.ids,
-            "alpha": self.alpha.tolist(),
-            "model": self.config.model,
-            "model_choice": self.model_choice,
-            "alternative_share": self.sigma.tolist(),
-            "alpha_prime": self.config.alpha_prime,
-            "e_step": self.config.e_step,
-            "pooled": self.pooled,
-            "homogeneity": self.homogeneity,
-            "selected_restart": self.selected,
-            "alignment": self.alignment.status,
-            "config": asdict(self.config),
-            "restarts": [r.summary() for r in self.restarts],
-            "timing": self.timing,
-            "dropped_nonfinite": self.dropped,
-        }
-
-
 def e_step(scores: list[np.ndarray], alpha: np.ndarray, mode: str, alpha_prime: float = 0.5) -> np.ndarray:
     """New expertise estimates from f's scores on each demonstrator's samples."""
     if mode == "hard":
@@ -287,26 +166,15 @@ def m_step_epoch(
     """One pass of minibatch descent on the surrogate risk (Eq. 6, or the components model's); returns its mean.
 
     `sigma`: the components model's shared-suboptimal shares (default 1 - alpha, the paper's case).
-
-    Samples stay where they are (host memory, or a memmap) and only one minibatch at a time
-    moves to the device, so the fleet's size is bounded by host memory, not the device's.
     """
-    model.train()
-    perm = torch.randperm(len(x), generator=gen)
-    total = 0.0
-    for start in range(0, len(perm), config.batch_size):
-        idx = perm[start : start + config.batch_size]
-        xb, zb = x[idx].to(config.device), z[idx].to(config.device)
+    def loss_of(xb: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
         if config.model == "components":
-            loss = components_loss(model.raw(xb), zb, alpha, 1.0 - alpha if sigma is None else sigma, mu, config.occam)
-        else:
-            loss = surrogate_loss(model(xb), zb, alpha, mu, config.alpha_prime)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        total += loss.item() * len(idx)
+            return components_loss(model.raw(xb), zb, alpha, 1.0 - alpha if sigma is None else sigma, mu, config.occam)
+        return surrogate_loss(model(xb), zb, alpha, mu, config.alpha_prime)
+
+    loss = train_epoch(model, opt, x, z, config, gen, loss_of)
     model.eval()
-    return total / len(perm)
+    return loss
 
 
 def train_scoring_model(
@@ -317,20 +185,13 @@ def train_scoring_model(
     x, z = dataset.features()
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
-    model = _new_model(dataset, x, config)
+    model = new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
     mu = _priors(dataset, config)
     for _ in range(config.epochs):
         m_step_epoch(model, opt, torch.from_numpy(x), torch.from_numpy(z), alpha_t, mu, config, gen)
     return model
-
-
-def _new_model(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
-    outputs = {"paper": 1, "components": len(dataset) + 2, "consensus": len(dataset)}[config.model]
-    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden, outputs, config.model)
-    model.set_normalisation(x)
-    return model.to(config.device)
 
 
 def _priors(dataset: FleetDataset, config: Stage1Config) -> torch.Tensor:
@@ -361,23 +222,61 @@ def _fit(
     cache_dir: str | Path | None,
     started: float,
 ) -> Stage1Result:
-    if config.model == "auto":
-        return _fit_auto(dataset, config, progress, cache_dir, started)
-    if config.model == "consensus":
-        from hetero_il_ros.core.stage1_consensus import fit_consensus  # it builds on this module
+    """Train the configured model (for auto: both, their jobs side by side in one pool) and finish it."""
+    if config.model != "auto":
+        plan = _plan(dataset, config, cache_dir)
+        outputs = _train(dataset, [plan], config, progress, started)[0]
+        return plan.finish(outputs, time.monotonic() - started)
+    plans = [_plan(dataset, replace(config, model=name), cache_dir) for name in ("paper", "consensus")]
+    outputs = _train(dataset, plans, config, progress, started)
+    train_s = time.monotonic() - started
+    fits: dict[str, Stage1Result | NotIdentifiableError] = {}
+    for plan, out in zip(plans, outputs, strict=True):
+        try:
+            fits[plan.name] = plan.finish(out, train_s)
+        except NotIdentifiableError as err:
+            fits[plan.name] = err
+    return _choose(fits)
 
-        return fit_consensus(dataset, config, progress, started)
-    return _fit_em(dataset, config, progress, cache_dir, started)
+
+def _plan(dataset: FleetDataset, config: Stage1Config, cache_dir: str | Path | None) -> Plan:
+    return consensus_plan(dataset, config) if config.model == "consensus" else _em_plan(dataset, config, cache_dir)
 
 
-def _fit_auto(
+def _train(
     dataset: FleetDataset,
+    plans: list[Plan],
     config: Stage1Config,
     progress: Callable[[Stage1Progress], None] | None,
-    cache_dir: str | Path | None,
     started: float,
-) -> Stage1Result:
-    """Both the paper's model and the consensus model; the paper's is kept where it is adequate.
+) -> list[list]:
+    """Every plan's jobs in one pool of worker processes; each plan's outputs, in its jobs' order.
+
+    One pool, not one per model: auto's 5 restarts and 3 classifier folds are 8 jobs of about the
+    same length, which two workers finish in 4 rounds where two pools in turn take 3 + 2.
+    """
+    total = sum(len(p.jobs) for p in plans) * config.epochs
+    done = [0]
+    nan_alpha = np.full(len(dataset), np.nan)
+
+    def on_event(event: tuple[int, tuple]) -> None:
+        which, (unit, epoch, loss, *alpha) = event
+        done[0] += 1
+        if progress is not None:
+            a = alpha[0] if alpha else nan_alpha
+            eta = (time.monotonic() - started) / done[0] * (total - done[0])
+            progress(Stage1Progress(unit, plans[which].units, epoch, config.epochs, loss, a, float(np.var(a)), eta))
+
+    jobs = [(i, plan.fn, job) for i, plan in enumerate(plans) for job in plan.jobs]
+    results = run_jobs(tagged_job, jobs, config.workers or default_workers(len(jobs)), on_event)
+    outputs: list[list] = [[] for _ in plans]
+    for (i, _, _), out in zip(jobs, results, strict=True):
+        outputs[i].append(out)
+    return outputs
+
+
+def _choose(fits: dict[str, Stage1Result | NotIdentifiableError]) -> Stage1Result:
+    """auto: the paper's model where it is adequate, else the consensus model.
 
     Adequate: its held-out gain (nats per sample by which it predicts who recorded a sample better
     than the priors) is at least ADEQUACY x the cross-fitted classifier's, which assumes nothing
@@ -385,19 +284,6 @@ def _fit_auto(
     model falls far short of that, and the consensus model is kept. A model that refuses the fleet
     (not identifiable) is out; both refusing is a refusal.
     """
-    from hetero_il_ros.core.stage1_consensus import fit_consensus
-
-    fits: dict[str, Stage1Result | NotIdentifiableError] = {}
-    for name in ("paper", "consensus"):
-        cfg = replace(config, model=name)
-        try:
-            fits[name] = (
-                fit_consensus(dataset, cfg, progress, started)
-                if name == "consensus"
-                else _fit_em(dataset, cfg, progress, cache_dir, started)
-            )
-        except NotIdentifiableError as err:
-            fits[name] = err
     usable = {k: v for k, v in fits.items() if isinstance(v, Stage1Result)}
     if not usable:
         raise NotIdentifiableError(f"neither model identifies this fleet. The paper's model: {fits['paper']}")
@@ -418,65 +304,45 @@ def _fit_auto(
     return result
 
 
-def _fit_em(
-    dataset: FleetDataset,
-    config: Stage1Config,
-    progress: Callable[[Stage1Progress], None] | None,
-    cache_dir: str | Path | None,
-    started: float,
-) -> Stage1Result:
-    """R restarts of Algorithm 1 (the paper's T, or the components model), the best accepted one."""
+def _em_plan(dataset: FleetDataset, config: Stage1Config, cache_dir: str | Path | None) -> Plan:
+    """R restarts of Algorithm 1 (the paper's T, or the components model); finished: the best accepted one."""
     x, _ = dataset.features()
     mu = _priors(dataset, config)
     heldout = _holdout_mask(dataset, config)
     cache = _RestartCache(cache_dir, _fingerprint(dataset, config)) if cache_dir is not None else None
-
     found = {r: cache.load(r) if cache else None for r in range(config.restarts)}
     todo = [r for r, res in found.items() if res is None]
-    epochs_done = [0]
 
-    def on_epoch(event: tuple[int, int, float, np.ndarray]) -> None:
-        r, epoch, loss, alpha = event
-        epochs_done[0] += 1
-        if progress is not None:
-            done = epochs_done[0] / config.epochs
-            eta = (time.monotonic() - started) / done * (len(todo) - done)
-            progress(Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta))
+    def finish(trained: list[RestartResult], train_s: float) -> Stage1Result:
+        for result in trained:
+            if cache:
+                cache.store(result)
+            found[result.restart] = result
+        results = [found[r] for r in range(config.restarts)]
+        accepted = accepted_restarts(results)
+        # the best fit among the accepted: on held-out data when there is some, else on the training data
+        best = max(accepted, key=lambda res: -res.loss_curve[-1] if np.isnan(res.heldout_gain) else res.heldout_gain)
+        model, raw, scores, alt_scores = restart_scores(best, dataset, x, config)
+        priors = best.alpha if config.model == "components" else config.alpha_prime
+        return Stage1Result(
+            dataset.ids,
+            best.alpha.copy(),
+            model,
+            scores,
+            results,
+            best.restart,
+            AlignmentOutcome("not_requested"),
+            config,
+            {"train_s": train_s, "restart_s": [res.seconds for res in results]},
+            dataset.dropped,
+            config.pool != "sample" and dataset.has_episodes,
+            homogeneity_evidence(raw, [d.episodes for d in dataset], priors) if dataset.has_episodes else None,
+            sigma=best.sigma.copy(),
+            alt_scores=alt_scores,
+        )
 
-    workers = config.workers or default_workers(len(todo))
     jobs = [(r, dataset, x, heldout, mu, config) for r in todo]
-    for result in run_jobs(_restart_job, jobs, workers, on_epoch):
-        if cache:
-            cache.store(result)
-        found[result.restart] = result
-    results = [found[r] for r in range(config.restarts)]
-    train_s = time.monotonic() - started
-
-    accepted = accepted_restarts(results)
-    # the best fit among the accepted: on held-out data when there is some, else on the training data
-    best = max(accepted, key=lambda res: -res.loss_curve[-1] if np.isnan(res.heldout_gain) else res.heldout_gain)
-    model, raw, scores, alt_scores = restart_scores(best, dataset, x, config)
-    alpha = best.alpha.copy()
-    pooled = config.pool != "sample" and dataset.has_episodes
-    priors = alpha if config.model == "components" else config.alpha_prime
-
-    result = Stage1Result(
-        dataset.ids,
-        alpha,
-        model,
-        scores,
-        results,
-        best.restart,
-        AlignmentOutcome("not_requested"),
-        config,
-        {"train_s": train_s, "restart_s": [res.seconds for res in results]},
-        dataset.dropped,
-        pooled,
-        homogeneity_evidence(raw, [d.episodes for d in dataset], priors) if dataset.has_episodes else None,
-        sigma=best.sigma.copy(),
-        alt_scores=alt_scores,
-    )
-    return result
+    return Plan(config.model, _run_restart, jobs, finish, config.restarts)
 
 
 def _align(
@@ -492,26 +358,12 @@ def _align(
     return result
 
 
-def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
-    """The restarts that passed both checks; NotIdentifiableError, with every restart's reason, when none did."""
-    accepted = [res for res in results if res.accepted]
-    if not accepted:
-        details = "; ".join(f"restart {res.restart}: {res.reason}" for res in results)
-        raise NotIdentifiableError(
-            f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
-            f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
-            "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
-            "dispersion_eps / min_heldout_t if small differences are expected."
-        )
-    return accepted
-
-
 def restart_scores(
     result: RestartResult, dataset: FleetDataset, x: np.ndarray, config: Stage1Config
 ) -> tuple[ScoringModel, list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """A restart's f; its per-sample scores per demonstrator; those scores as labelled (pooled as
     configured); and the labelled posteriors of the alternative to optimal (what a flip makes optimal)."""
-    model = _new_model(dataset, x, config)
+    model = new_classifier(dataset, x, config)
     model.load_state_dict(result.state_dict)
     model.eval()
     mu = _priors(dataset, config)
@@ -560,7 +412,7 @@ def posteriors(
     return opt, alt
 
 
-def _restart_job(
+def _run_restart(
     r: int,
     dataset: FleetDataset,
     x: np.ndarray,
@@ -569,20 +421,7 @@ def _restart_job(
     config: Stage1Config,
     report: Callable[[tuple[int, int, float, np.ndarray]], None],
 ) -> RestartResult:
-    """One restart as a job of core/workers.py: its epochs are reported as (restart, epoch, loss, alpha)."""
-    return _run_restart(r, dataset, x, heldout, mu, config, lambda e, loss, a: report((r, e, loss, a)))
-
-
-def _run_restart(
-    r: int,
-    dataset: FleetDataset,
-    x: np.ndarray,
-    heldout: np.ndarray,
-    mu: torch.Tensor,
-    config: Stage1Config,
-    on_epoch: Callable[[int, float, np.ndarray], None],
-) -> RestartResult:
-    """One run of Algorithm 1 from a random expertise initialisation."""
+    """One run of Algorithm 1 from a random expertise initialisation, each epoch reported as (r, epoch, loss, alpha)."""
     t0 = time.monotonic()
     seed = config.seed * 1000 + r
     rng = np.random.default_rng(seed)
@@ -590,7 +429,7 @@ def _run_restart(
     gen = torch.Generator().manual_seed(seed)
     z = _labels(dataset)
     x_t, z_t = torch.from_numpy(x[~heldout]), torch.from_numpy(z[~heldout])
-    model = _new_model(dataset, x, config)
+    model = new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     alpha = rng.uniform(*config.alpha_init, size=len(dataset))
     alpha_init = alpha.copy()
@@ -615,23 +454,15 @@ def _run_restart(
                 alpha = e_step(scores, alpha, mode, config.alpha_prime)
                 sigma = 1.0 - alpha
             trajectory.append(alpha.tolist())
-        on_epoch(epoch, losses[-1], alpha.copy())
+        report((r, epoch, losses[-1], alpha.copy()))
     alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
     sigma_t = torch.as_tensor(sigma, dtype=torch.float32, device=config.device)
     gain, t_stat = _heldout_gain(model, x[heldout], z[heldout], alpha_t, sigma_t, mu, config)
     dispersion = float(np.var(alpha))
-    checks = [
-        (dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"),
-    ]
+    checks = [dispersion_check(alpha, config)]
     if heldout.any():
-        checks.append(
-            (
-                t_stat > config.min_heldout_t,
-                f"held-out gain {gain:.2e} nats/sample, t = {t_stat:.1f} vs {config.min_heldout_t:g}",
-            )
-        )
-    accepted = all(ok for ok, _ in checks)
-    reason = "; ".join(("ok: " if ok else "FAILED: ") + text for ok, text in checks)
+        checks.append(heldout_check(gain, t_stat, config))
+    accepted, reason = acceptance(checks)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     return RestartResult(
         r,

@@ -14,47 +14,57 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from torch.nn.functional import cross_entropy
 
 from hetero_il_ros.core.alignment import AlignmentOutcome
 from hetero_il_ros.core.consensus import calibrate_temperature, fit_weights, posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
-from hetero_il_ros.core.workers import default_workers, run_jobs
+from hetero_il_ros.core.stage1_base import (
+    CONSENSUS_FOLDS,
+    Plan,
+    RestartResult,
+    Stage1Result,
+    acceptance,
+    accepted_restarts,
+    dispersion_check,
+    heldout_check,
+    new_classifier,
+    train_epoch,
+)
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.em import Stage1Config
 
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
 
 
-def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, started: float):
-    """A Stage1Result (alignment not yet asked) of the consensus model; see the module docstring."""
-    from hetero_il_ros.core.em import (
-        CONSENSUS_FOLDS,
-        RestartResult,
-        Stage1Progress,
-        Stage1Result,
-        _new_model,
-        accepted_restarts,
-    )
-
+def consensus_plan(dataset: FleetDataset, config: Stage1Config) -> Plan:
+    """The consensus model as jobs (one classifier copy per fold) and its finish; see the module docstring."""
     x, z = dataset.features()
     fold_of = _folds(dataset, config)
-    epochs_done = [0]
-    total = CONSENSUS_FOLDS * config.epochs
-
-    def on_epoch(event: tuple[int, int, float]) -> None:
-        k, epoch, loss = event
-        epochs_done[0] += 1
-        if progress is not None:
-            eta = (time.monotonic() - started) / epochs_done[0] * (total - epochs_done[0])
-            alpha = np.full(len(dataset), np.nan)
-            progress(Stage1Progress(k, CONSENSUS_FOLDS, epoch, config.epochs, loss, alpha, float("nan"), eta))
-
-    workers = config.workers or default_workers(CONSENSUS_FOLDS)
     jobs = [(k, dataset, x, z, fold_of, config) for k in range(CONSENSUS_FOLDS)]
-    folds = run_jobs(_train_fold, jobs, workers, on_epoch)
-    train_s = time.monotonic() - started
+
+    def finish(folds: list[dict], train_s: float) -> Stage1Result:
+        return _finish(dataset, config, x, z, fold_of, folds, train_s)
+
+    return Plan("consensus", _train_fold, jobs, finish, CONSENSUS_FOLDS)
+
+
+def _finish(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    x: np.ndarray,
+    z: np.ndarray,
+    fold_of: np.ndarray,
+    folds: list[dict],
+    train_s: float,
+) -> Stage1Result:
+    """The calibrated out-of-fold classifier, the shares W fitted to it, and f from the best fold's copy."""
     logits = np.empty((len(x), len(dataset)), np.float64)
     for k, fold in enumerate(folds):
         logits[fold_of == k] = fold["logits"]
@@ -75,14 +85,7 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
     restarts = []
     for i, run in enumerate(fit.starts):
         alpha = fit.alpha if i == fit.best else np.array(run["alpha"])
-        dispersion = float(np.var(alpha))
-        checks = [
-            (dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"),
-            (
-                t_stat > config.min_heldout_t,
-                f"held-out gain {gain:.2e} nats/sample, t = {t_stat:.1f} vs {config.min_heldout_t:g}",
-            ),
-        ]
+        accepted, reason = acceptance([dispersion_check(alpha, config), heldout_check(gain, t_stat, config)])
         restarts.append(
             RestartResult(
                 i,
@@ -91,9 +94,9 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
                 alpha,
                 folds[best_fold]["loss_curve"],
                 [run["init"], run["weights"]],
-                dispersion,
-                all(ok for ok, _ in checks),
-                "; ".join(("ok: " if ok else "FAILED: ") + text for ok, text in checks),
+                float(np.var(alpha)),
+                accepted,
+                reason,
                 train_s / len(fit.starts),
                 gain,
                 t_stat,
@@ -105,7 +108,7 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
     selected = fit.best
     alpha = fit.alpha.copy()
     weights = np.array(fit.starts[selected]["weights"])
-    model = _new_model(dataset, x, config)
+    model = new_classifier(dataset, x, config)
     model.load_state_dict({**folds[best_fold]["state_dict"], **_head(model, weights, temperature)})
     model.eval()
     raw = dataset.split(posteriors(q, z, weights).astype(np.float32))
@@ -135,8 +138,6 @@ def _head(model, weights: np.ndarray, temperature: float) -> dict[str, torch.Ten
 
 def _folds(dataset: FleetDataset, config) -> np.ndarray:
     """Each sample's fold: whole episodes per fold when episodes are recorded, else single samples."""
-    from hetero_il_ros.core.em import CONSENSUS_FOLDS
-
     rng = np.random.default_rng(config.seed + 104_729)
     out = []
     for d in dataset:
@@ -161,29 +162,17 @@ def _train_fold(
     report: Callable[[tuple[int, int, float]], None],
 ) -> dict:
     """One copy of the classifier, trained without fold k; its logits and NLL on fold k."""
-    from hetero_il_ros.core.em import _new_model
-
     t0 = time.monotonic()
     seed = config.seed * 1000 + k
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     train, test = fold_of != k, fold_of == k
     xt, zt = torch.from_numpy(x[train]), torch.from_numpy(z[train])
-    model = _new_model(dataset, x, config)
+    model = new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     losses = []
     for epoch in range(1, config.epochs + 1):
-        model.train()
-        perm = torch.randperm(len(xt), generator=gen)
-        total = 0.0
-        for start in range(0, len(perm), config.batch_size):
-            idx = perm[start : start + config.batch_size]
-            loss = torch.nn.functional.cross_entropy(model.raw(xt[idx].to(config.device)), zt[idx].to(config.device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-        losses.append(total / len(perm))
+        losses.append(train_epoch(model, opt, xt, zt, config, gen, lambda xb, zb: cross_entropy(model.raw(xb), zb)))
         report((k, epoch, losses[-1]))
     model.eval()
     with torch.no_grad():

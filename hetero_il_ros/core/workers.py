@@ -15,6 +15,7 @@ from queue import Empty
 from typing import Any
 
 _EVENTS: Any = None  # the worker's end of the progress queue, set by _init
+_STARTED = "worker started"  # a worker's first message on the queue, with its pid: what a stop kills
 
 
 def default_workers(jobs: int) -> int:
@@ -37,45 +38,56 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], workers: int, on_eve
     # computes: it never touches the threads (DDS, the caller's) that it did not inherit.
     ctx = mp.get_context("fork")
     events = ctx.Queue()
+    pids: set[int] = set()
     pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_init, initargs=(events,))
     try:
         futures = [pool.submit(_call, fn, job) for job in jobs]
         pending = set(futures)
         while pending:
             _, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
-            _drain(events, on_event)
+            _drain(events, on_event, pids)
             if any(f.exception() for f in futures if f.done()):
                 break
-        _drain(events, on_event)
+        _drain(events, on_event, pids)
         results = [f.result() for f in futures]
     except BaseException:
-        _kill(pool)
+        _kill(pool, events, pids)
         raise
     pool.shutdown(wait=True)
     return results
 
 
-def _kill(pool: ProcessPoolExecutor) -> None:
-    """Stop every worker now (the executor itself would wait for their running jobs)."""
-    processes = list((pool._processes or {}).values())  # no public way to reach them
+def _kill(pool: ProcessPoolExecutor, events, pids: set[int]) -> None:
+    """Stop every worker now: the executor itself would wait for their running jobs to end."""
+    try:
+        _drain(events, lambda _: None, pids)  # pids of workers that started since the last look
+    except Exception:  # a stop is under way: an event that fails to unpickle must not hide it
+        pass
     pool.shutdown(wait=False, cancel_futures=True)
-    for p in processes:
+    workers = [p for p in mp.active_children() if p.pid in pids]
+    for p in workers:
         p.kill()
-    for p in processes:
+    for p in workers:
         p.join(timeout=5)
+    pool.shutdown(wait=True)
 
 
-def _drain(events, on_event: Callable[[Any], None]) -> None:
+def _drain(events, on_event: Callable[[Any], None], pids: set[int]) -> None:
     while True:
         try:
-            on_event(events.get_nowait())
+            event = events.get_nowait()
         except Empty:
             return
+        if isinstance(event, tuple) and len(event) == 2 and event[0] == _STARTED:
+            pids.add(event[1])
+        else:
+            on_event(event)
 
 
 def _init(events) -> None:
     global _EVENTS
     _EVENTS = events
+    events.put((_STARTED, os.getpid()))
     import torch
 
     torch.set_num_threads(1)

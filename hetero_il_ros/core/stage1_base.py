@@ -1,0 +1,248 @@
+"""What every Stage 1 model builds on: the result types, the acceptance checks, the classifier and
+its minibatch pass.
+
+The paper's EM (core/em.py) and the consensus model (core/stage1_consensus.py) both train copies of
+one classifier and report each copy as a RestartResult accepted or not by the same checks; keeping
+those pieces here lets either model module use them without importing the other.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, select_queries
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.scoring_model import ScoringModel
+
+if TYPE_CHECKING:
+    from hetero_il_ros.core.em import Stage1Config
+
+CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
+
+
+@dataclass(frozen=True)
+class Stage1Progress:
+    restart: int  # 0-based
+    restarts: int
+    epoch: int  # 1-based, within the restart
+    epochs: int
+    loss: float
+    alpha: np.ndarray
+    dispersion: float
+    eta_s: float
+
+
+@dataclass
+class RestartResult:
+    restart: int
+    seed: int
+    alpha_init: np.ndarray
+    alpha: np.ndarray
+    loss_curve: list[float]
+    alpha_trajectory: list[list[float]]
+    dispersion: float
+    accepted: bool
+    reason: str
+    seconds: float
+    heldout_gain: float  # nats per held-out sample gained over predicting by the priors (nan: no holdout)
+    heldout_t: float  # that gain in standard errors
+    state_dict: dict[str, torch.Tensor] = field(repr=False)
+    sigma: np.ndarray | None = None  # components: each demonstrator's share of the shared suboptimal component
+
+    def __post_init__(self) -> None:
+        self.alpha_init, self.alpha = np.asarray(self.alpha_init, float), np.asarray(self.alpha, float)
+        self.sigma = 1.0 - self.alpha if self.sigma is None else np.asarray(self.sigma, float)
+
+    def summary(self) -> dict:
+        """Diagnostics as plain JSON-able values (no weights)."""
+        return {
+            "restart": self.restart,
+            "seed": self.seed,
+            "alpha_init": self.alpha_init.tolist(),
+            "alpha": self.alpha.tolist(),
+            "sigma": self.sigma.tolist(),
+            "loss_curve": self.loss_curve,
+            "alpha_trajectory": self.alpha_trajectory,
+            "dispersion": self.dispersion,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "seconds": self.seconds,
+            "heldout_gain": self.heldout_gain,
+            "heldout_t": self.heldout_t,
+        }
+
+
+@dataclass
+class Stage1Result:
+    ids: list[str]
+    alpha: np.ndarray  # aligned with ids, after the alignment criterion
+    model: ScoringModel
+    scores: list[np.ndarray]  # each accepted sample's optimality: f, pooled over its episode if `pooled`
+    restarts: list[RestartResult]
+    selected: int
+    alignment: AlignmentOutcome
+    config: Stage1Config
+    timing: dict[str, float]
+    dropped: dict[str, int]
+    pooled: bool = False  # scores and E-steps pooled f over episodes
+    homogeneity: float | None = None  # nats/sample for whole-episode skill over per-sample (pooling.py)
+    model_choice: dict | None = None  # model "auto": which model was kept, and the evidence
+    sigma: np.ndarray | None = None  # the alternative's share per demonstrator (paper: 1 - alpha)
+    alt_scores: list[np.ndarray] | None = None  # each sample's posterior of that alternative
+
+    def __post_init__(self) -> None:
+        if self.sigma is None:
+            self.sigma = 1.0 - self.alpha
+        if self.alt_scores is None:
+            self.alt_scores = [1.0 - s for s in self.scores]
+
+    def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
+        """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
+        n = self.config.n_queries if n is None else n
+        return select_queries(dataset, self.scores, n, np.random.default_rng(self.config.seed))
+
+    def apply_alignment(self, outcome: AlignmentOutcome) -> None:
+        """Record the expert's verdict; on a majority inversion what was called optimal trades places with
+        its alternative (the paper's model: alpha -> 1 - alpha, f -> 1 - f) in f, alpha and every score."""
+        if outcome.flipped and self.model.head == "consensus":
+            # π* is what the operators share: there is no alternative to call optimal instead
+            outcome = AlignmentOutcome("inconsistent", outcome.queries, outcome.label_correct)
+        if outcome.flipped:
+            self.model.flip()
+            self.alpha, self.sigma = self.sigma, self.alpha
+            self.scores, self.alt_scores = self.alt_scores, self.scores
+        self.alignment = outcome
+
+    def pooling_advice(self) -> str | None:
+        """A warning when the recordings contradict the pooling choice (homogeneity evidence), else None."""
+        h = self.homogeneity
+        if h is None:
+            return None
+        if self.pooled and h < 0:
+            return (
+                f"skill looks mixed inside episodes: scoring each sample apart explains the recordings better "
+                f"by {-h:.3f} nats/sample, so pooling over episodes may bias the expertise; if operators change "
+                "skill within an episode, rerun with pool = sample"
+            )
+        if not self.pooled and h > 0:
+            return (
+                f"skill looks constant within episodes (by {h:.3f} nats/sample): pool = episode would label "
+                "ambiguous samples by their episode and estimate expertise more accurately"
+            )
+        return None
+
+    def expertise(self) -> dict[str, float]:
+        return dict(zip(self.ids, map(float, self.alpha), strict=False))
+
+    def metadata(self) -> dict:
+        """What a saved model needs beside its weights to be interpreted and trusted."""
+        return {
+            "demonstrators": self.ids,
+            "alpha": self.alpha.tolist(),
+            "model": self.config.model,
+            "model_choice": self.model_choice,
+            "alternative_share": self.sigma.tolist(),
+            "alpha_prime": self.config.alpha_prime,
+            "e_step": self.config.e_step,
+            "pooled": self.pooled,
+            "homogeneity": self.homogeneity,
+            "selected_restart": self.selected,
+            "alignment": self.alignment.status,
+            "config": asdict(self.config),
+            "restarts": [r.summary() for r in self.restarts],
+            "timing": self.timing,
+            "dropped_nonfinite": self.dropped,
+        }
+
+
+def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
+    """The restarts that passed both checks; NotIdentifiableError, with every restart's reason, when none did."""
+    accepted = [res for res in results if res.accepted]
+    if not accepted:
+        details = "; ".join(f"restart {res.restart}: {res.reason}" for res in results)
+        raise NotIdentifiableError(
+            f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
+            f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
+            "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
+            "dispersion_eps / min_heldout_t if small differences are expected."
+        )
+    return accepted
+
+
+def new_classifier(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
+    """An untrained f of the configured model, normalised to the fleet, on the configured device."""
+    outputs = {"paper": 1, "components": len(dataset) + 2, "consensus": len(dataset)}[config.model]
+    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden, outputs, config.model)
+    model.set_normalisation(x)
+    return model.to(config.device)
+
+
+def acceptance(checks: list[tuple[bool, str]]) -> tuple[bool, str]:
+    """(all checks passed, each check's text marked ok / FAILED): a restart's verdict as it is reported."""
+    return all(ok for ok, _ in checks), "; ".join(("ok: " if ok else "FAILED: ") + text for ok, text in checks)
+
+
+def dispersion_check(alpha: np.ndarray, config: Stage1Config) -> tuple[bool, str]:
+    """The paper's dispersion criterion: estimates that collapsed onto one value identify nothing."""
+    dispersion = float(np.var(alpha))
+    return dispersion > config.dispersion_eps, f"Var(alpha) = {dispersion:.3g} vs eps = {config.dispersion_eps:g}"
+
+
+def heldout_check(gain: float, t_stat: float, config: Stage1Config) -> tuple[bool, str]:
+    """A model that does not predict who recorded held-out samples better than the priors learnt nothing."""
+    text = f"held-out gain {gain:.2e} nats/sample, t = {t_stat:.1f} vs {config.min_heldout_t:g}"
+    return t_stat > config.min_heldout_t, text
+
+
+def train_epoch(
+    model: ScoringModel,
+    opt: torch.optim.Optimizer,
+    x: torch.Tensor,
+    z: torch.Tensor,
+    config: Stage1Config,
+    gen: torch.Generator,
+    loss_of: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+) -> float:
+    """One pass of minibatch descent on `loss_of(x_batch, z_batch)` in a seeded order; returns the mean loss.
+
+    Samples stay where they are (host memory, or a memmap) and only one minibatch at a time
+    moves to the device, so the fleet's size is bounded by host memory, not the device's.
+    """
+    model.train()
+    perm = torch.randperm(len(x), generator=gen)
+    total = 0.0
+    for start in range(0, len(perm), config.batch_size):
+        idx = perm[start : start + config.batch_size]
+        loss = loss_of(x[idx].to(config.device), z[idx].to(config.device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += loss.item() * len(idx)
+    return total / len(perm)
+
+
+@dataclass
+class Plan:
+    """One model's training as independent jobs, and how to make a Stage1Result of their outputs.
+
+    A job is `fn(*job, report)`, reporting each epoch as (unit, epoch, loss[, alpha]);
+    `finish(outputs, train_s)` builds the result or raises NotIdentifiableError. Plans let the
+    fit run several models' jobs in one pool of workers.
+    """
+
+    name: str
+    fn: Callable
+    jobs: list[tuple]
+    finish: Callable[[list, float], Stage1Result]
+    units: int  # the restarts or folds the model has, as progress reports count them (cached ones too)
+
+
+def tagged_job(which: int, fn: Callable, job: tuple, report: Callable) -> object:
+    """`fn(*job)` with its reports tagged by the plan they belong to (a job of core/workers.py)."""
+    return fn(*job, lambda event: report((which, event)))
