@@ -73,12 +73,12 @@ def _stage1_config(args: argparse.Namespace):
 def _progress_bar(config):
     from tqdm import tqdm
 
-    bar = tqdm(total=config.restarts * config.epochs, desc="Stage 1 EM", unit="epoch", file=sys.stderr, mininterval=0.5)
+    bar = tqdm(total=config.total_epochs(), desc="Stage 1", unit="epoch", file=sys.stderr, mininterval=0.5)
 
     def update(ev) -> None:
         bar.update(1)
         bar.set_postfix(restart=f"{ev.restart + 1}/{ev.restarts}", loss=f"{ev.loss:.4f}", var=f"{ev.dispersion:.2e}")
-        if ev.restart + 1 == ev.restarts and ev.epoch == ev.epochs:
+        if bar.n >= bar.total:  # every model's every epoch (auto runs both models' jobs side by side)
             bar.close()
 
     return update
