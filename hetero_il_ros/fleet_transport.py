@@ -161,10 +161,17 @@ class FleetAssembler:
     def episodes(self, demonstrator_id: str) -> np.ndarray:
         return np.concatenate([b.episodes for b in self._ordered(demonstrator_id)])
 
+    def steps(self, demonstrator_id: str) -> np.ndarray:
+        return np.concatenate([b.steps for b in self._ordered(demonstrator_id)])
+
     def dataset(self, ids: Sequence[str] | None = None) -> FleetDataset:
         """These demonstrators in this order, or every complete one sorted by id (so runs are reproducible)."""
         ids = self.complete() if ids is None else list(ids)
-        return FleetDataset.from_arrays({d: self.arrays(d) for d in ids}, episodes={d: self.episodes(d) for d in ids})
+        return FleetDataset.from_arrays(
+            {d: self.arrays(d) for d in ids},
+            episodes={d: self.episodes(d) for d in ids},
+            steps={d: self.steps(d) for d in ids},
+        )
 
     def checksum(self) -> int:
         """CRC over every complete demonstrator's samples in order: equal fleets, equal checksums."""

@@ -11,10 +11,12 @@ import torch
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, train_scoring_model
+from hetero_il_ros.core.errors import FleetError
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator
 from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
 from hetero_il_ros.core.stage2.actor import StandardisedStates, scaled_actions
+from hetero_il_ros.core.stage2.demo_replay import successor_rows
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
@@ -43,12 +45,12 @@ def fleet():
     optimal = DemonstratorPolicy.load(POLICIES / "optimal.safetensors")
     sub = DemonstratorPolicy.load(POLICIES / "suboptimal.safetensors")
     env, rng = gym.make("Hopper-v5"), np.random.default_rng(0)
-    arrays, labels, episodes = {}, {}, {}
+    arrays, labels, episodes, steps = {}, {}, {}, {}
     for i, alpha in enumerate(ALPHAS):
         traj = mixture_demonstrator(env, optimal, sub, float(alpha), 300, rng, seed=1000 * i)
         arrays[f"demo_{i}"], labels[f"demo_{i}"] = (traj.states, traj.actions), traj.optimal
-        episodes[f"demo_{i}"] = traj.episodes
-    dataset = FleetDataset.from_arrays(arrays, episodes=episodes)
+        episodes[f"demo_{i}"], steps[f"demo_{i}"] = traj.episodes, traj.steps
+    dataset = FleetDataset.from_arrays(arrays, episodes=episodes, steps=steps)
     model = train_scoring_model(dataset, ALPHAS, Stage1Config(hidden=(64, 64), lr=1e-3, batch_size=200, epochs=20))
     return dataset, GroundTruth(labels), model
 
@@ -117,7 +119,7 @@ def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
     np.testing.assert_array_equal(before, np.flatnonzero(pooled > 0.5))  # Stage 1's f, pooled over episodes
 
 
-@pytest.mark.parametrize("name", ["scoring", "bc_d_opt"])
+@pytest.mark.parametrize("name", ["scoring", "bc_d_opt", "scoring_rlpd"])
 def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, name):
     config = tiny(name)
     straight = trainer(fleet, config, checkpoint_dir=tmp_path / "a")
@@ -225,3 +227,39 @@ def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet):
         if weight:  # the cloning term's MSE is logged per iteration, the clone's apart from it
             assert all(np.isfinite(r.bc_loss) for r in records) and np.isfinite(records[0].bc_init_loss)
     assert errors[0.4] < 0.5 * errors[0.0]
+
+
+def test_demonstration_replay_fills_its_share_of_every_minibatch_with_d_opts_transitions(fleet):
+    t = trainer(fleet, tiny("scoring_rlpd"))
+    [record] = t.run(1)
+    assert isinstance(t.sac.critic.qf0[1], torch.nn.LayerNorm)
+    assert isinstance(t.sac.critic_target.qf1[4], torch.nn.LayerNorm)
+    buf = t.sac.replay_buffer
+    successor = successor_rows(fleet[0])
+    starts = np.intersect1d(t.positives, np.flatnonzero(successor >= 0))
+    assert record.demo_transitions == len(starts) > 0
+    batch = buf.sample(64)
+    assert len(batch.observations) == 64
+    demo_obs = batch.observations[32:].numpy()
+    states = t._split(t.x)[0]
+    rows = [int(np.flatnonzero((states == o).all(axis=1))[0]) for o in demo_obs]
+    assert set(rows) <= set(starts.tolist())  # only D_opt's transitions
+    np.testing.assert_array_equal(batch.next_observations[32:].numpy(), states[successor[rows]])
+    assert not batch.dones[32:].any()
+    expected = log_score(t.f, *t._split(t.x[rows]), t.config.log_f_floor, t.config.shift_reward)
+    np.testing.assert_allclose(batch.rewards[32:, 0].numpy(), expected, rtol=1e-6)
+
+
+def test_successor_rows_follow_steps_inside_episodes_only():
+    states = np.arange(14, dtype=np.float32).reshape(7, 2)
+    states[3, 0] = np.nan  # dropped: step 3 of episode 0 has no recorded successor
+    actions = np.zeros((7, 1), np.float32)
+    dataset = FleetDataset.from_arrays(
+        {"a": (states, actions), "b": (states[:2] + 100, actions[:2])},
+        episodes={"a": np.array([0, 0, 0, 0, 0, 1, 1]), "b": np.array([4, 4])},
+        steps={"a": np.array([0, 1, 2, 3, 4, 0, 2]), "b": np.array([7, 8])},
+    )
+    # a keeps input rows 0,1,2,4,5,6 (steps 0,1,2 | 4 | episode 1: 0, 2); b's two rows follow on
+    np.testing.assert_array_equal(successor_rows(dataset), [1, 2, -1, -1, -1, -1, 7, -1])
+    with pytest.raises(FleetError, match="episode and step numbers"):
+        successor_rows(FleetDataset.from_arrays({"a": (states, actions), "b": (states, actions)}))

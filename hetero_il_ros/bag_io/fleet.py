@@ -161,6 +161,7 @@ def dataset_of(read: FleetRead) -> FleetDataset:
     return FleetDataset.from_arrays(
         {k: (r.states, r.actions) for k, r in read.recordings.items()},
         episodes={k: r.episodes for k, r in read.recordings.items()},
+        steps={k: r.steps for k, r in read.recordings.items()},
     )
 
 

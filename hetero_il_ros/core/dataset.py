@@ -22,7 +22,8 @@ class Demonstration:
 
     `episodes` (when the recording has them) says which episode each row belongs to: an
     operator's skill is constant within an episode far more often than between samples, and
-    Stage 1 can pool its evidence there.
+    Stage 1 can pool its evidence there. `steps`, each row's step within its episode, says which
+    rows follow one another: (s, a, s') transitions for Stage 2's demonstration replay.
     """
 
     demonstrator_id: str
@@ -31,6 +32,7 @@ class Demonstration:
     source_index: np.ndarray
     dropped_nonfinite: int = 0
     episodes: np.ndarray | None = None
+    steps: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
@@ -50,14 +52,19 @@ class FleetDataset:
         arrays: Mapping[str, tuple[np.ndarray, np.ndarray]],
         min_demonstrators: int = 2,
         episodes: Mapping[str, np.ndarray] | None = None,
+        steps: Mapping[str, np.ndarray] | None = None,
     ) -> FleetDataset:
         """Validate `{demonstrator_id: (states, actions)}`; rows with NaN/inf are dropped and counted.
 
-        `episodes`, optional, gives every demonstrator's per-row episode numbers (all or none).
+        `episodes`, optional, gives every demonstrator's per-row episode numbers (all or none);
+        `steps`, optional with them, each row's step within its episode.
         """
-        if episodes is not None and set(episodes) != set(arrays):
-            missing = sorted(set(arrays) ^ set(episodes))
-            raise FleetError(f"episodes must be given for every demonstrator or none; they differ for {missing}")
+        for name, given in (("episodes", episodes), ("steps", steps)):
+            if given is not None and set(given) != set(arrays):
+                missing = sorted(set(arrays) ^ set(given))
+                raise FleetError(f"{name} must be given for every demonstrator or none; they differ for {missing}")
+        if steps is not None and episodes is None:
+            raise FleetError("steps number rows within episodes: give episodes with them")
         if len(arrays) < min_demonstrators:
             raise FleetError(
                 f"a fleet needs at least {min_demonstrators} demonstrators to compare, got {len(arrays)}"
@@ -89,14 +96,15 @@ class FleetDataset:
             if not finite.any():
                 raise FleetError(f"demonstrator {demo_id!r}: all {len(finite)} samples contain NaN or inf")
             index = np.flatnonzero(finite)
-            demo_episodes = None
-            if episodes is not None:
-                demo_episodes = np.asarray(episodes[demo_id])
-                if demo_episodes.shape != (states.shape[0],):
-                    raise FleetError(
-                        f"demonstrator {demo_id!r}: {demo_episodes.shape} episode numbers for {states.shape[0]} samples"
-                    )
-                demo_episodes = np.ascontiguousarray(demo_episodes[index])
+            per_row = {}
+            for name, given in (("episode", episodes), ("step", steps)):
+                if given is not None:
+                    values = np.asarray(given[demo_id])
+                    if values.shape != (states.shape[0],):
+                        raise FleetError(
+                            f"demonstrator {demo_id!r}: {values.shape} {name} numbers for {states.shape[0]} samples"
+                        )
+                    per_row[name] = np.ascontiguousarray(values[index])
             demos.append(
                 Demonstration(
                     demonstrator_id=str(demo_id),
@@ -104,7 +112,8 @@ class FleetDataset:
                     actions=np.ascontiguousarray(actions[index]),
                     source_index=index,
                     dropped_nonfinite=int(len(finite) - len(index)),
-                    episodes=demo_episodes,
+                    episodes=per_row.get("episode"),
+                    steps=per_row.get("step"),
                 )
             )
         assert dims is not None

@@ -72,7 +72,12 @@ class Stage2Config:
                   begins near the demonstrators' best behaviour instead of at random.
     bc_weight     and keeps cloning them inside SAC's actor loss, TD3+BC's way: + w · mean|Q| · MSE
                   (w = 0.4 is TD3+BC's α = 2.5). Without it SAC's untrained critic pulls a cloned
-                  actor back to random within the first iteration (BENCHMARKS.md, session 4).
+                  actor back to random within the first iteration.
+    demo_ratio    RL methods: this share of every SAC minibatch is the positive set's own
+                  transitions (s, a, s'), rewarded by the same learned reward (RLPD's symmetric
+                  sampling is 0.5; demo_replay.py). Needs the fleet's episode and step numbers.
+    critic_layer_norm  SAC's critics with LayerNorm after each hidden layer (critics.py), which keeps
+                  Q bounded on the actions demonstration replay shows the critic but the agent never takes.
     """
 
     reward_model: str = "scoring"
@@ -101,6 +106,8 @@ class Stage2Config:
     bc_batch: int = 256
     bc_init_steps: int = 0  # RL methods: actor updates of behaviour cloning on the positive set before SAC starts
     bc_weight: float = 0.0  # RL methods: + bc_weight · mean|Q| · MSE on the positives in SAC's actor loss (actor.py)
+    demo_ratio: float = 0.0  # RL methods: share of each SAC minibatch drawn from the positives' transitions
+    critic_layer_norm: bool = False  # RL methods: LayerNorm critics (critics.py)
     standardise_states: bool = True
     eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
     sac: SACConfig = field(default_factory=SACConfig)
@@ -124,6 +131,11 @@ class Stage2Config:
             "bc_init_steps and bc_weight are for RL methods (BC is all BC)",
         )
         check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
+        check(0.0 <= self.demo_ratio < 1.0, f"demo_ratio must lie in [0, 1), got {self.demo_ratio}")
+        check(
+            (self.demo_ratio == 0 and not self.critic_layer_norm) or self.learns_from_reward,
+            "demo_ratio and critic_layer_norm shape SAC: they need a reward model",
+        )
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
         budgets = (self.env_steps, self.f_steps, self.f_batch, self.bc_steps, self.bc_batch, self.eval_episodes)
@@ -169,4 +181,7 @@ METHODS: dict[str, Stage2Config] = {
     "bc_d_opt": Stage2Config(reward_model="none"),  # BC on Stage 1's D_opt (never relabelled: f is not refined)
     "scoring_bc_init": Stage2Config(bc_init_steps=5000),  # the actor first cloned on D_opt, then plain SAC
     "scoring_bc": Stage2Config(bc_init_steps=5000, bc_weight=0.4),  # ours + D_opt cloned throughout (TD3+BC)
+    # ours with D_opt's transitions in half of every minibatch and LayerNorm critics (RLPD's recipe)
+    "scoring_rlpd": Stage2Config(demo_ratio=0.5, critic_layer_norm=True),
+    "scoring_rlpd_bc_init": Stage2Config(demo_ratio=0.5, critic_layer_norm=True, bc_init_steps=5000),
 }

@@ -51,6 +51,8 @@ from hetero_il_ros.core.stage2.checkpoint import (
     write_checkpoint,
 )
 from hetero_il_ros.core.stage2.config import Stage2Config
+from hetero_il_ros.core.stage2.critics import LayerNormSACPolicy
+from hetero_il_ros.core.stage2.demo_replay import DemoReplayBuffer, successor_rows
 from hetero_il_ros.core.stage2.refinement import Refiner, wgail_weights
 from hetero_il_ros.core.stage2.reward import LogScoreReward, buffer_transitions, log_score, relabel_replay_buffer
 from hetero_il_ros.core.stage2.sac_state import CheckpointError, load_sac, save_sac
@@ -91,6 +93,7 @@ class IterationRecord:
     bc_loss: float | None  # BC: mean MSE of this iteration's updates; bc_weight: of the cloning term in SAC
     timing: dict[str, float] = field(default_factory=dict)  # seconds per phase, SAC env steps/s
     bc_init_loss: float | None = None  # bc_init_steps: mean MSE of the clone SAC starts from (iteration 1)
+    demo_transitions: int | None = None  # demo_ratio: the positives' transitions SAC's minibatches draw from
 
 
 Progress = Callable[[IterationRecord], None]
@@ -202,7 +205,15 @@ class Stage2Trainer:
         kwargs = config.sac.kwargs()
         if config.standardise_states:
             kwargs["policy_kwargs"].update(standardisation_kwargs(self._split(self.x)[0]))
-        self.sac = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
+        if config.demo_ratio:
+            kwargs["replay_buffer_class"] = DemoReplayBuffer
+            kwargs["replay_buffer_kwargs"] = {"demo_ratio": config.demo_ratio}
+        policy = LayerNormSACPolicy if config.critic_layer_norm else "MlpPolicy"
+        self.sac = SAC(policy, env, seed=config.seed, device="cpu", verbose=0, **kwargs)
+        if config.demo_ratio:
+            states, actions = self._split(self.x)
+            demos = self.sac.replay_buffer
+            demos.set_demonstrations(states, scaled_actions(self.sac, actions), successor_rows(dataset))
         self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
         if config.bc_weight:
             cloning = CloningActorOptimizer(
@@ -300,6 +311,8 @@ class Stage2Trainer:
         timing["f_s"] = time.monotonic() - t0
         t0 = time.monotonic()
         relabel_replay_buffer(self.sac, self._reward)
+        if cfg.demo_ratio:
+            measured["demo_transitions"] = self._refresh_demonstrations()
         timing["relabel_s"] = time.monotonic() - t0
         t0 = time.monotonic()
         self._learn(cfg.env_steps)
@@ -309,6 +322,12 @@ class Stage2Trainer:
             measured["bc_loss"] = self.sac.actor.optimizer.take_losses()
         measured["surrogate_reward"] = _mean(self._reward(*buffer_transitions(self.sac, cfg.env_steps)))
         return measured
+
+    def _refresh_demonstrations(self) -> int:
+        """Demonstration replay follows D_opt and f: sample the positives' transitions, rewarded by the current f."""
+        buf = self.sac.replay_buffer
+        buf.set_rewards(self._reward(*self._split(self.x[buf.rows])))
+        return buf.set_rows(self.positives)
 
     def _demo_scores(self, scores: np.ndarray) -> np.ndarray:
         """f on the demonstrations as D_opt ranks it: pooled over each episode when configured and known."""

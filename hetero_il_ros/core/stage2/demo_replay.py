@@ -1,0 +1,105 @@
+"""The demonstrations in SAC's replay: a fixed share of every minibatch is the fleet's own transitions.
+
+SAC on log f alone learns only from its own early, poor experience, and at this machine's ~100 env
+steps/s a run cannot wait for it. RLPD (Ball et al. 2023) samples offline transitions beside the
+agent's in every minibatch — half and half — with layer-normalised critics (critics.py), and
+reaches expert returns in a small fraction of plain SAC's steps. Here the offline data are the
+demonstrations Stage 1 trusts: bags are sequential, so within an episode the row of step t + 1 is
+the successor of step t, and (s, a, s') is known. An episode's last recorded row has no successor,
+and whether the episode ended there by termination is not recorded, so it is left out; no
+demonstration transition is ever terminal.
+
+Which rows: D_opt, the positive set Stage 2 keeps (`set_rows` when it is relabelled), so the
+critic learns the value of what f calls optimal. Rewards: the same log f as the agent's, recomputed
+whenever f changes (`set_rewards`) — nothing reads the recorded reward.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.errors import FleetError
+
+
+def successor_rows(dataset: FleetDataset) -> np.ndarray:
+    """For every row in `features()` order, the row of its next step in the same episode, or -1.
+
+    Needs each demonstration's episode and step numbers (bags and the fleet transport carry them);
+    a row whose next step was not recorded, or was dropped as non-finite, has no successor.
+    """
+    if not all(d.episodes is not None and d.steps is not None for d in dataset):
+        raise FleetError(
+            "demonstration replay needs each sample's episode and step numbers, and this fleet has none: "
+            "record the fleet as bags (or through the fleet transport), or train with demo_ratio = 0"
+        )
+    out = []
+    for d, start in zip(dataset, dataset.offsets()[:-1], strict=True):
+        episodes, steps = np.asarray(d.episodes, np.int64), np.asarray(d.steps, np.int64)
+        follows = (episodes[1:] == episodes[:-1]) & (steps[1:] == steps[:-1] + 1)
+        nxt = np.full(len(d), -1, np.int64)
+        nxt[:-1][follows] = start + np.flatnonzero(follows) + 1
+        out.append(nxt)
+    return np.concatenate(out)
+
+
+class DemoReplayBuffer(ReplayBuffer):
+    """SB3's replay buffer whose `sample` draws `demo_ratio` of each batch from demonstration transitions.
+
+    The agent's part is SB3's own buffer, unchanged (saved and loaded as always); the demonstration
+    part is rebuilt from the fleet by the trainer (`set_demonstrations`), so a checkpoint need not
+    hold it. Until demonstrations are set, or when the chosen rows have no transitions, every
+    sample is the agent's.
+    """
+
+    def __init__(self, *args, demo_ratio: float = 0.5, **kwargs):
+        super().__init__(*args, **kwargs)
+        if not 0.0 <= demo_ratio < 1.0:
+            raise ValueError(f"demo_ratio must lie in [0, 1), got {demo_ratio}")
+        self.demo_ratio = demo_ratio
+        self._obs = self._next_obs = self._actions = np.empty((0, 0), np.float32)
+        self._rewards = np.empty(0, np.float32)
+        self._rows = self._active = np.empty(0, np.int64)
+
+    def set_demonstrations(self, states: np.ndarray, actions: np.ndarray, successor: np.ndarray) -> None:
+        """Every demonstration row: raw states, actions in SAC's [-1, 1] units, each row's successor (-1: none)."""
+        has_next = successor >= 0
+        self._rows = np.flatnonzero(has_next)  # demonstration rows that are transitions
+        self._obs = np.asarray(states[self._rows], np.float32)
+        self._next_obs = np.asarray(states[successor[self._rows]], np.float32)
+        self._actions = np.asarray(actions[self._rows], np.float32)
+        self._rewards = np.zeros(len(self._rows), np.float32)
+        self._active = np.arange(len(self._rows))
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The dataset row each demonstration transition starts at (what its reward is computed from)."""
+        return self._rows
+
+    def set_rows(self, rows: np.ndarray) -> int:
+        """Sample only the transitions that start at these dataset rows (D_opt); returns how many there are."""
+        self._active = np.flatnonzero(np.isin(self._rows, rows))
+        return len(self._active)
+
+    def set_rewards(self, rewards: np.ndarray) -> None:
+        self._rewards = np.asarray(rewards, np.float32).reshape(-1)
+
+    def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
+        n_demo = round(self.demo_ratio * batch_size) if len(self._active) else 0
+        agent = super().sample(batch_size - n_demo, env)
+        if n_demo == 0:
+            return agent
+        pick = self._active[np.random.randint(0, len(self._active), size=n_demo)]
+        demo = ReplayBufferSamples(
+            self.to_torch(self._normalize_obs(self._obs[pick], env)),
+            self.to_torch(self._actions[pick]),
+            self.to_torch(self._normalize_obs(self._next_obs[pick], env)),
+            torch.zeros((n_demo, 1), dtype=agent.dones.dtype, device=agent.dones.device),
+            self.to_torch(self._normalize_reward(self._rewards[pick].reshape(-1, 1), env)),
+        )
+        return ReplayBufferSamples(
+            *(None if a is None else torch.cat([a, d]) for a, d in zip(agent, demo, strict=True))
+        )
