@@ -128,6 +128,7 @@ class Stage1Progress:
     alpha: np.ndarray
     dispersion: float
     eta_s: float
+    model: str  # which model this epoch trains: auto runs the paper's restarts, then the consensus folds
 
 
 @dataclass
@@ -441,7 +442,11 @@ def _fit_em(
         if progress is not None:
             done = epochs_done[0] / config.epochs
             eta = (time.monotonic() - started) / done * (len(todo) - done)
-            progress(Stage1Progress(r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta))
+            progress(
+                Stage1Progress(
+                    r, config.restarts, epoch, config.epochs, loss, alpha, float(np.var(alpha)), eta, config.model
+                )
+            )
 
     workers = config.workers or default_workers(len(todo))
     jobs = [(r, dataset, x, heldout, mu, config) for r in todo]

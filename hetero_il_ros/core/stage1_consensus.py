@@ -49,7 +49,9 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
         if progress is not None:
             eta = (time.monotonic() - started) / epochs_done[0] * (total - epochs_done[0])
             alpha = np.full(len(dataset), np.nan)
-            progress(Stage1Progress(k, CONSENSUS_FOLDS, epoch, config.epochs, loss, alpha, float("nan"), eta))
+            progress(
+                Stage1Progress(k, CONSENSUS_FOLDS, epoch, config.epochs, loss, alpha, float("nan"), eta, "consensus")
+            )
 
     workers = config.workers or default_workers(CONSENSUS_FOLDS)
     jobs = [(k, dataset, x, z, fold_of, config) for k in range(CONSENSUS_FOLDS)]
