@@ -14,6 +14,12 @@ def shipped_data() -> list[tuple[str, list[str]]]:
     return list(groups.items())
 
 
+def requirements(name: str) -> list[str]:
+    """The pinned requirements of one file, for an extra (the file stays the one list of them)."""
+    lines = (line.split("#")[0].strip() for line in Path(name).read_text().splitlines())
+    return [line for line in lines if line]
+
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -24,6 +30,7 @@ setup(
         *shipped_data(),
     ],
     install_requires=["setuptools"],
+    extras_require={"viewer": requirements("requirements-viewer.txt")},  # the live view, hetero_il_ros/viewer.py
     zip_safe=False,
     maintainer="hetero_il_ros developers",
     maintainer_email="dev@hetero-il-ros.local",

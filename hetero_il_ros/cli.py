@@ -111,6 +111,7 @@ def _score(args: argparse.Namespace) -> int:
     from hetero_il_ros.core.trust import LEVEL, assess
     from hetero_il_ros.run_output import save_run
     from hetero_il_ros.tables import expertise_table, verdict_line
+    from hetero_il_ros.viewer import FleetView, ViewerError, open_viewer
 
     torch.set_num_threads(args.threads)
     try:
@@ -128,15 +129,26 @@ def _score(args: argparse.Namespace) -> int:
         if n:
             print(f"warning: demonstrator {demo_id!r}: dropped {n} samples with NaN/inf", file=sys.stderr)
     oracle = GroundTruthOracle(dataset, truth) if (truth is not None and args.oracle) else None
+    stamps = {k: r.stamps_ns for k, r in read.recordings.items()} if read else None
+    try:
+        viewer = open_viewer(vars(args), args.out, FleetView.of(dataset, stamps))
+    except ViewerError as err:
+        print(f"hetero-il score: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    bar = _progress_bar(config)
     try:
         result = fit_stage1(
             dataset,
             config,
             query=oracle,
-            progress=_progress_bar(config),
+            progress=bar if viewer is None else lambda ev: (bar(ev), viewer.on_progress(ev)),
             cache_dir=Path(args.out) / "restarts" if args.out else None,
         )
-    except NotIdentifiableError as err:
+    except BaseException as err:  # the recording keeps what the fit showed, and why it ended
+        if viewer is not None:
+            viewer.close(f"{type(err).__name__}: {err}")
+        if not isinstance(err, NotIdentifiableError):
+            raise
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_UNSCORABLE
     advice = result.pooling_advice()
@@ -154,6 +166,9 @@ def _score(args: argparse.Namespace) -> int:
         f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
     )
     print(verdict_line(trust.trusted, trust.reasons))
+    if viewer is not None:
+        viewer.on_result(result, trust)
+        print(f"wrote {viewer.close()} (open it with: rerun {viewer.path})", file=sys.stderr)
     if args.out:
         save_run(result, args.out, dataset=dataset, fleet=read.description() if read else None, trust=trust)
         print(f"wrote {args.out}/model, scores.npz, expertise.json, trust.json", file=sys.stderr)
@@ -323,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_fleet_arguments(p)
     _add_stage1_args(p)
+    from hetero_il_ros.viewer import add_viewer_arguments
+
+    add_viewer_arguments(p)
     p.set_defaults(func=cmd_score)
     p = sub.add_parser("record", help="record a simulated fleet into bags", description=cmd_record.__doc__)
     p.add_argument("--policies", required=True, help="folder with optimal.safetensors and suboptimal.safetensors")

@@ -25,6 +25,7 @@ receive time) for the scores: scrubbing either shows every operator's score at t
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -71,6 +72,37 @@ class FleetView:
         return cls(dataset.ids, episodes, stamps)
 
 
+DEFAULT_RECORDING = "stage1.rrd"  # in the run's output folder, when no path is given
+# the sink's settings, one definition for the scorer's parameters and `hetero-il score`'s flags (--viewer-out, ...)
+SETTINGS = {
+    "viewer": ("none", f"live view of the fit: {' | '.join(VIEWERS)} (a .rrd recording: open it with `rerun FILE`)"),
+    "viewer_out": (
+        "",
+        f"the recording's path, ending in {RRD_SUFFIX} (default: {DEFAULT_RECORDING} in the output folder)",
+    ),
+    "viewer_url": (
+        "",
+        "also stream the recording while it is made to a running viewer at this gRPC address, "
+        "e.g. rerun+http://127.0.0.1:9876/proxy (what a plain `rerun` listens on)",
+    ),
+}
+
+
+def add_viewer_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--viewer`, `--viewer-out`, `--viewer-url`: SETTINGS as flags."""
+    g = parser.add_argument_group("live view")
+    for name, (default, text) in SETTINGS.items():
+        choices = VIEWERS if name == "viewer" else None
+        g.add_argument(f"--{name.replace('_', '-')}", default=default, choices=choices, help=text)
+
+
+def recording_path(given: str, output_dir: str | Path | None) -> Path | None:
+    """The recording's path: `given`, else DEFAULT_RECORDING in `output_dir` (None when there is neither)."""
+    if given:
+        return Path(given)
+    return Path(output_dir) / DEFAULT_RECORDING if output_dir else None
+
+
 def check_output(path: str | Path) -> Path:
     """`path` as a recording's destination; ViewerError when it is no .rrd name or would replace another file."""
     path = Path(path)
@@ -89,17 +121,22 @@ def check_output(path: str | Path) -> Path:
 
 
 def open_viewer(
-    kind: str, path: str | Path | None, fleet: FleetView, run_id: str = "", url: str = ""
+    settings: Mapping[str, Any], output_dir: str | Path | None, fleet: FleetView, run_id: str = ""
 ) -> RerunViewer | None:
-    """The sink `kind` names, started (None for "none"); ViewerError for an unknown kind or a bad path."""
+    """The sink that `settings` (SETTINGS by name: parameters, or the flags' namespace as a dict) ask for,
+    started; None for "none". ViewerError for an unknown viewer, a missing or bad path, or no rerun-sdk."""
+    kind = settings["viewer"]
     if kind in ("", "none"):
         return None
     if kind != "rerun":
         raise ViewerError(f"viewer {kind!r} is not one of {VIEWERS}")
-    if not path:
-        raise ViewerError("viewer rerun needs an output path for its recording (viewer_out / --viewer-out)")
+    path = recording_path(settings["viewer_out"], output_dir)
+    if path is None:
+        raise ViewerError(
+            "viewer rerun needs a path for its recording: give viewer_out (--viewer-out), or an output folder"
+        )
     viewer = RerunViewer()
-    viewer.start(path, fleet, run_id, url)
+    viewer.start(path, fleet, run_id, settings["viewer_url"])
     return viewer
 
 
@@ -136,18 +173,23 @@ class RerunViewer:
         self._rec.log("fleet", rr.TextDocument(_fleet_text(fleet), media_type=rr.MediaType.MARKDOWN), static=True)
 
     def on_progress(self, p: Stage1Progress) -> None:
-        """One epoch of one restart (or consensus fold): its log-likelihood and, for EM, every operator's α̂."""
-        rr = self._rr
+        """One epoch of one restart (or consensus fold): its log-likelihood and, for EM, every operator's α̂.
+        Ignored once closed (a node stopping while its fit still trains)."""
+        rec, rr = self._rec, self._rr  # one reference: close() may run meanwhile in another thread
+        if rec is None:
+            return
         self._epochs_seen += 1
         indexes = [rr.TimeColumn("epoch", sequence=[p.epoch]), rr.TimeColumn("fit_epoch", sequence=[self._epochs_seen])]
         base = f"stage1/{p.model}/restart_{p.restart}"
-        self._rec.send_columns(f"{base}/log_likelihood", indexes, rr.Scalars.columns(scalars=[-p.loss]))
+        rec.send_columns(f"{base}/log_likelihood", indexes, rr.Scalars.columns(scalars=[-p.loss]))
         if np.isfinite(p.alpha).all():  # the consensus folds train a classifier only: no α̂ yet
             for demo_id, a in zip(self._fleet.ids, p.alpha, strict=True):
-                self._rec.send_columns(f"{base}/alpha/{_part(demo_id)}", indexes, rr.Scalars.columns(scalars=[a]))
+                rec.send_columns(f"{base}/alpha/{_part(demo_id)}", indexes, rr.Scalars.columns(scalars=[a]))
 
     def on_result(self, result: Stage1Result, trust: Trust) -> None:
         """A published result: α̂ with its intervals, and the scores when they differ from those logged."""
+        if self._rec is None:
+            return
         rr = self._rr
         self._revision += 1
         revision = rr.TimeColumn("revision", sequence=[self._revision])
@@ -207,7 +249,8 @@ def _part(name: str) -> str:
 
 def _fleet_text(fleet: FleetView) -> str:
     rows = [
-        f"| {demo_id} | {len(ep)} | {len(np.unique(ep))} |" for demo_id, ep in zip(fleet.ids, fleet.episodes, strict=True)
+        f"| {demo_id} | {len(ep)} | {len(np.unique(ep))} |"
+        for demo_id, ep in zip(fleet.ids, fleet.episodes, strict=True)
     ]
     timeline = "`stamp` (bag time) or `sample`" if fleet.stamps_ns is not None else "`sample`"
     return "\n".join(

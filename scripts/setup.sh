@@ -18,6 +18,8 @@ if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(torch.__version__ != '2.
 fi
 echo "[setup] pinned dependencies"
 "$VENV/bin/pip" install -q -r requirements.txt 2>&1 | quiet
+echo "[setup] the live view (rerun-sdk, optional outside this venv)"
+"$VENV/bin/pip" install -q -r requirements-viewer.txt 2>&1 | quiet
 echo "[setup] hetero_il_ros (editable)"
 "$VENV/bin/pip" install -q --no-deps --no-build-isolation -e . 2>&1 | quiet
 echo "[setup] build tools for hetero_il_msgs"

@@ -56,6 +56,8 @@ from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, 
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.run_output import save_run
 from hetero_il_ros.tables import verdict_line
+from hetero_il_ros.viewer import SETTINGS as VIEWER_SETTINGS
+from hetero_il_ros.viewer import FleetView, RerunViewer, ViewerError, open_viewer
 
 STATUS_TOPIC, EXPERTISE_TOPIC, SCORES_TOPIC = "/scorer/status", "/scorer/expertise", "/scorer/scores"
 QUERY_SRV, VERDICT_SRV, SCORES_SRV = "/scorer/alignment_query", "/scorer/alignment_verdict", "/scorer/get_scores"
@@ -101,6 +103,8 @@ class ScorerNode(Node):
             self, "max_open_queries", 8, "unanswered queries kept at once; a new one drops the oldest"
         )
         threads = declare(self, "torch_threads", 1, "torch threads for training (2 cores here: 1)")
+        self.viewer_settings = {k: declare(self, k, default, text) for k, (default, text) in VIEWER_SETTINGS.items()}
+        self.viewer: RerunViewer | None = None  # the live view (viewer.py), opened when training starts
         self.config = Stage1Config(
             model=declare(self, "model", d.model, "auto (paper or consensus, by held-out fit) | paper | consensus"),
             e_step=declare(self, "e_step", d.e_step, "E-step: hard (paper) | soft | posterior | hybrid"),
@@ -161,12 +165,15 @@ class ScorerNode(Node):
     def _tick(self) -> None:
         if self.phase == "waiting" and self._ready():
             self.fleet.started = True
+            self.run_id = f"{self.fleet.assembler.checksum():08x}-s{self.config.seed}"
             try:
                 self.dataset = self._usable_fleet()
-            except FleetError as err:
+                self.viewer = open_viewer(
+                    self.viewer_settings, self.output_dir, FleetView.of(self.dataset), self.run_id
+                )
+            except (FleetError, ViewerError) as err:
                 self._fail(str(err))
                 return
-            self.run_id = f"{self.fleet.assembler.checksum():08x}-s{self.config.seed}"
             self.phase, self.message = (
                 "training",
                 f"{len(self.dataset)} demonstrators, {self.dataset.num_samples} samples",
@@ -231,6 +238,8 @@ class ScorerNode(Node):
     def _on_progress(self, p: Stage1Progress) -> None:
         """Called after every epoch: where a stop request ends the fit."""
         self.progress = p
+        if self.viewer is not None:
+            self.viewer.on_progress(p)
         if self._stop.is_set():
             raise _Stopped
 
@@ -240,6 +249,8 @@ class ScorerNode(Node):
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=STOP_JOIN_S)
+        if self.viewer is not None:
+            self.viewer.close(self.message if self.phase == "failed" else "")
         if not self.training():
             self._folder.release()
 
@@ -262,6 +273,8 @@ class ScorerNode(Node):
         model_dir, trust = self._save({**self._run_record(), "revision": self.revision})
         if not trust.trusted:
             self.get_logger().warning(verdict_line(trust.trusted, trust.reasons))
+        if self.viewer is not None:
+            self.viewer.on_result(res, trust)
         msg = FleetExpertise(
             run_id=f"{self.run_id}-r{self.revision}",
             e_step=self.config.e_step,
