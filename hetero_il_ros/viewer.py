@@ -9,9 +9,10 @@ none; it never replaces a file that is not a Rerun recording (a bag, a manifest:
 `url`, the same recording also streams to a running viewer while the fit trains.
 
 Entity paths in the recording:
-  stage1/<model>/restart_<r>/log_likelihood   mean log-likelihood per sample of who recorded it
+  stage1/log_likelihood/<model>/restart_<r>   mean log-likelihood per sample of who recorded it
                                               (minus the training loss), after every epoch
-  stage1/<model>/restart_<r>/alpha/<id>       α̂ of each operator after every epoch (E-steps move it)
+  stage1/alpha/<model>/restart_<r>/<id>       α̂ of each operator after every epoch (E-steps move it),
+                                              as trained: before the alignment verdict, which may flip it
   expertise/<id>/alpha, low, high             the final α̂ and its interval, one row per result
   expertise/alpha                             the latest α̂ of every operator, as a bar chart
   expertise/summary                           operators ranked by α̂, their intervals and the verdict
@@ -169,7 +170,7 @@ class RerunViewer:
         sinks = [rr.FileSink(tmp)]
         if url:
             sinks.append(rr.GrpcSink(url))
-        self._rec.set_sinks(*sinks)
+        self._rec.set_sinks(*sinks, default_blueprint=_layout(fleet))
         self._rec.log("fleet", rr.TextDocument(_fleet_text(fleet), media_type=rr.MediaType.MARKDOWN), static=True)
 
     def on_progress(self, p: Stage1Progress) -> None:
@@ -180,11 +181,11 @@ class RerunViewer:
             return
         self._epochs_seen += 1
         indexes = [rr.TimeColumn("epoch", sequence=[p.epoch]), rr.TimeColumn("fit_epoch", sequence=[self._epochs_seen])]
-        base = f"stage1/{p.model}/restart_{p.restart}"
-        rec.send_columns(f"{base}/log_likelihood", indexes, rr.Scalars.columns(scalars=[-p.loss]))
+        run = f"{p.model}/restart_{p.restart}"
+        rec.send_columns(f"stage1/log_likelihood/{run}", indexes, rr.Scalars.columns(scalars=[-p.loss]))
         if np.isfinite(p.alpha).all():  # the consensus folds train a classifier only: no α̂ yet
             for demo_id, a in zip(self._fleet.ids, p.alpha, strict=True):
-                rec.send_columns(f"{base}/alpha/{_part(demo_id)}", indexes, rr.Scalars.columns(scalars=[a]))
+                rec.send_columns(f"stage1/alpha/{run}/{_part(demo_id)}", indexes, rr.Scalars.columns(scalars=[a]))
 
     def on_result(self, result: Stage1Result, trust: Trust) -> None:
         """A published result: α̂ with its intervals, and the scores when they differ from those logged."""
@@ -238,6 +239,35 @@ class RerunViewer:
             rec.disconnect()
             self._stack.close()
         return self.path
+
+
+def _layout(fleet: FleetView) -> Any:
+    """What the viewer shows on opening: a tab for the fit (on `fit_epoch`, to watch it train) and one for
+    the scores (pick `stamp` or `sample` in the time panel to scrub them)."""
+    import rerun.blueprint as rrb
+
+    fit = rrb.Horizontal(
+        rrb.Vertical(
+            # a view's contents take `**` only at the end: hence stage1/<quantity>/<model>/<restart>
+            rrb.TimeSeriesView(origin="stage1/log_likelihood", name="log-likelihood per restart"),
+            rrb.TimeSeriesView(origin="stage1/alpha", name="α̂ per restart and operator (before alignment)"),
+        ),
+        rrb.Vertical(
+            rrb.BarChartView(origin="expertise/alpha", name=f"α̂ ({', '.join(fleet.ids)})"),
+            rrb.TextDocumentView(origin="expertise/summary", name="expertise"),
+        ),
+        name="fit",
+    )
+    scores = rrb.Horizontal(
+        rrb.Grid(*(rrb.TimeSeriesView(origin=f"scores/{_part(i)}", name=f"f of {i}, by episode") for i in fleet.ids)),
+        rrb.Vertical(
+            rrb.TextDocumentView(origin="scores/episodes", name="episodes by mean score"),
+            rrb.TextDocumentView(origin="fleet", name="fleet"),
+        ),
+        column_shares=[3, 1],
+        name="scores",
+    )
+    return rrb.Blueprint(rrb.Tabs(fit, scores), rrb.TimePanel(timeline="fit_epoch", play_state="following"))
 
 
 def _part(name: str) -> str:

@@ -311,3 +311,25 @@ def test_restarted_scorer_resumes_from_its_finished_restarts(tmp_path, procs, cl
     client.spin_until(lambda: "Stage 1 finished" in second_log.read_text(), what="the second scorer's log")
     assert [d.alpha for d in expertise.last.demonstrators] == alpha
     assert [p.stat().st_mtime_ns for p in restarts] == stamps  # loaded, not trained again
+
+
+def test_the_scorer_streams_its_fit_to_a_rerun_recording(tmp_path, procs, client):
+    from test_viewer import read_recording, series
+
+    write_fleet(tmp_path / "fleet", samples=400)
+    procs("ingest", {"fleet": tmp_path / "fleet"})
+    params = {"output_dir": tmp_path / "out", **FAST, "wait_for_verdict": False, "viewer": "rerun"}
+    scorer = procs("scorer", params)
+    expertise = Watch(client, FleetExpertise, "/scorer/expertise", LATCHED)
+    wait_for_expertise(client, expertise, Watch(client, ScorerStatus, "/scorer/status", STATUS))
+    assert scorer.stop() == 0  # the recording is finished when the node stops
+    (_, recording_id), rows = read_recording(tmp_path / "out" / "stage1.rrd")
+    msg = expertise.last
+    assert msg.run_id == f"{recording_id}-r1"
+    for d in msg.demonstrators:
+        for name, value in (("alpha", d.alpha), ("low", d.alpha_low), ("high", d.alpha_high)):
+            assert series(rows[f"/expertise/{d.demonstrator_id}/{name}"], "revision") == ([1], [value])
+        scored = [r for k, v in rows.items() if k.startswith(f"/scores/{d.demonstrator_id}/") for r in v]
+        assert sorted(r["sample"] for r in scored) == list(range(d.num_samples))
+    epochs = [k for k in rows if k.startswith("/stage1/log_likelihood/paper/restart_")]
+    assert len(epochs) == FAST["restarts"] and all(len(rows[k]) == FAST["epochs"] for k in epochs)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
+import rerun_cli
 from rerun.chunk import RrdReader
 from test_curation import write_fleet
 
@@ -23,7 +25,9 @@ from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.core.trust import assess
 from hetero_il_ros.viewer import APPLICATION_ID, DEFAULT_RECORDING, FleetView, ViewerError, open_viewer
 
-RERUN = Path(sys.executable).parent / "rerun"  # the CLI the rerun-sdk wheel installs beside python
+# the viewer/server binary of the rerun-sdk wheel itself (its `rerun` script runs it as a child, which a
+# signal to the script would leave running)
+RERUN = Path(rerun_cli.__file__).parent / "rerun"
 SCORE = ["score", "--restarts", "1", "--epochs", "10", "--lr", "1e-3", "--batch-size", "300", "--accept-untrusted"]
 
 
@@ -90,16 +94,16 @@ def test_the_recording_holds_the_fit_epoch_by_epoch(fit):
     assert [p.name for p in out.parent.iterdir()] == [out.name]  # the temporary file was renamed, none is left
     assert len(events) == 2 * 10
     for restart in result.restarts:
-        base = f"/stage1/paper/restart_{restart.restart}"
-        epochs, log_likelihood = series(rows[f"{base}/log_likelihood"], "epoch")
+        run = f"paper/restart_{restart.restart}"
+        epochs, log_likelihood = series(rows[f"/stage1/log_likelihood/{run}"], "epoch")
         assert epochs == list(range(1, 11))
         assert log_likelihood == [-loss for loss in restart.loss_curve]  # what the fit itself recorded
         for i, demo_id in enumerate(dataset.ids):
-            _, alpha = series(rows[f"{base}/alpha/{demo_id}"], "epoch")
+            _, alpha = series(rows[f"/stage1/alpha/{run}/{demo_id}"], "epoch")
             # the fit's trajectory: the initial α̂, then one value per E-step (every e_step_every epochs)
             assert [alpha[e - 1] for e in (5, 10)] == [step[i] for step in restart.alpha_trajectory[1:]]
     # fit_epoch: every epoch of the fit once, in the order they ran
-    counted = sorted(r["fit_epoch"] for k, v in rows.items() if k.endswith("log_likelihood") for r in v)
+    counted = sorted(r["fit_epoch"] for k, v in rows.items() if k.startswith("/stage1/log_likelihood/") for r in v)
     assert counted == list(range(1, 21))
 
 
@@ -222,8 +226,11 @@ def test_score_writes_the_recording_of_a_bag_fleet_beside_the_run(tmp_path, caps
         assert [r["stamp"] for r in logged] == bag.stamps_ns[finite].tolist()
         assert [r["Scalars:scalars"][0] for r in logged] == saved[f"scores/{demo_id}"].astype(np.float64).tolist()
     # auto fits the paper's restarts and the consensus folds: each on its own entities, folds with no α̂
-    assert {k.split("/")[2] for k in rows if k.startswith("/stage1/")} == {"paper", "consensus"} >= {model}
-    assert not [k for k in rows if k.startswith("/stage1/consensus/") and "/alpha/" in k]
+    assert {k.split("/")[3] for k in rows if k.startswith("/stage1/log_likelihood/")} == {"paper", "consensus"}
+    assert {k.split("/")[3] for k in rows if k.startswith("/stage1/alpha/")} == {"paper"} and model in (
+        "paper",
+        "consensus",
+    )
 
 
 def test_score_refuses_to_write_the_recording_over_an_input(tmp_path, capsys):
@@ -263,7 +270,7 @@ def test_a_running_viewer_receives_the_fit_as_it_trains(tmp_path):
         args = ["--synthetic", "general", "--samples", "300", "--model", "paper", "--viewer", "rerun"]
         assert main([*SCORE, *args, "--viewer-out", str(tmp_path / "run.rrd"), "--viewer-url", url]) == 0
     finally:
-        server.terminate()
+        server.send_signal(signal.SIGINT)  # how the server is meant to stop: it finishes the file it saves
         server.wait(10)
         log.close()
     _, sent = read_recording(tmp_path / "run.rrd")
