@@ -169,6 +169,8 @@ def _score(args: argparse.Namespace) -> int:
     if viewer is not None:
         viewer.on_result(result, trust)
         print(f"wrote {viewer.close()} (open it with: rerun {viewer.path})", file=sys.stderr)
+        if viewer.stream_error:
+            print(f"warning: {viewer.stream_error}", file=sys.stderr)
     if args.out:
         save_run(result, args.out, dataset=dataset, fleet=read.description() if read else None, trust=trust)
         print(f"wrote {args.out}/model, scores.npz, expertise.json, trust.json", file=sys.stderr)

@@ -27,11 +27,13 @@ receive time) for the scores: scrubbing either shows every operator's score at t
 from __future__ import annotations
 
 import argparse
+import socket
 from collections.abc import Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -47,7 +49,9 @@ VIEWERS = ("none", "rerun")
 RRD_SUFFIX = ".rrd"
 RRD_MAGIC = b"RRF"  # every Rerun recording begins with it (the format version follows)
 APPLICATION_ID = "hetero_il_ros"
-FLUSH_TIMEOUT_S = 30.0  # longest close() waits for a live viewer to take the rest of the recording
+FLUSH_TIMEOUT_S = 10.0  # longest close() waits for a live viewer to take the rest of the recording
+VIEWER_PORT = 9876  # where a viewer listens when its url names no port
+PROBE_TIMEOUT_S = 2.0
 INSTALL_HINT = ".venv/bin/pip install -r requirements-viewer.txt (or pip install 'hetero_il_ros[viewer]')"
 
 
@@ -110,7 +114,7 @@ def check_output(path: str | Path) -> Path:
     if path.suffix != RRD_SUFFIX:
         raise ViewerError(f"viewer output {path}: give a file name ending in {RRD_SUFFIX} (the files `rerun` opens)")
     if path.is_dir():
-        raise ViewerError(f"viewer output {path} is a folder: give a file name such as {path / 'stage1.rrd'}")
+        raise ViewerError(f"viewer output {path} is a folder: give a file name such as {path / DEFAULT_RECORDING}")
     if path.exists():
         with path.open("rb") as fh:
             if fh.read(len(RRD_MAGIC)) != RRD_MAGIC:
@@ -155,7 +159,9 @@ class RerunViewer:
         self._epochs_seen = 0
         self._revision = 0
         self._logged_scores: list[np.ndarray] | None = None
+        self._url = ""
         self.path: Path | None = None
+        self.stream_error = ""  # set by close() when the live viewer could not be reached
 
     def start(self, path: str | Path, fleet: FleetView, run_id: str = "", url: str = "") -> None:
         """Open the recording at a temporary name beside `path` (and stream it to `url`, a viewer's gRPC address)."""
@@ -164,13 +170,21 @@ class RerunViewer:
             import rerun as rr
         except ImportError as err:
             raise ViewerError(f"viewer rerun needs rerun-sdk, which is not installed: {INSTALL_HINT}") from err
-        self._rr, self._fleet = rr, fleet
-        tmp = self._stack.enter_context(atomic_target(self.path))
-        self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id or None)
-        sinks = [rr.FileSink(tmp)]
+        live = []
         if url:
-            sinks.append(rr.GrpcSink(url))
-        self._rec.set_sinks(*sinks, default_blueprint=_layout(fleet))
+            try:
+                live.append(rr.GrpcSink(url))
+            except RuntimeError as err:  # rerun's word for an address it cannot use
+                raise ViewerError(f"viewer_url {url!r}: {err}") from err
+            _require_listening(url)
+        self._rr, self._fleet, self._url = rr, fleet, url
+        tmp = self._stack.enter_context(atomic_target(self.path))
+        try:
+            self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id or None)
+            self._rec.set_sinks(rr.FileSink(tmp), *live, default_blueprint=_layout(fleet))
+        except (ValueError, RuntimeError) as err:  # a file rerun cannot open
+            self._stack.__exit__(type(err), err, err.__traceback__)  # the temporary file is deleted, not renamed
+            raise ViewerError(f"viewer output {self.path}: rerun could not open the recording: {err}") from err
         self._rec.log("fleet", rr.TextDocument(_fleet_text(fleet), media_type=rr.MediaType.MARKDOWN), static=True)
 
     def on_progress(self, p: Stage1Progress) -> None:
@@ -227,7 +241,10 @@ class RerunViewer:
 
     def close(self, error: str = "") -> Path | None:
         """Finish the recording (with `error`, why the fit ended without a result, when it did) and move it
-        into place; returns its path. A second call does nothing."""
+        into place; returns its path. A second call does nothing.
+
+        A live viewer that cannot be reached does not cost the recording: the file is finished all the
+        same, and why the stream failed is kept in `stream_error` for the caller to warn about."""
         if self._rec is None:
             return None
         rec, self._rec = self._rec, None
@@ -235,10 +252,26 @@ class RerunViewer:
             if error:
                 rec.log("stage1/failure", self._rr.TextLog(error, level="ERROR"), static=True)
             rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as err:  # rerun's word for a sink it could not flush: here only the gRPC one fails
+            self.stream_error = f"the live viewer at {self._url} did not receive the recording: {err}"
         finally:
             rec.disconnect()
             self._stack.close()
         return self.path
+
+
+def _require_listening(url: str) -> None:
+    """ViewerError unless something accepts connections at `url`: rerun would otherwise retry for seconds at
+    the start and again at the end, and the fit's live view would be lost without a word until then."""
+    parts = urlsplit(url)  # one rerun has accepted: it names a host, and a port or none
+    host, port = parts.hostname, parts.port or VIEWER_PORT
+    try:
+        socket.create_connection((host, port), timeout=PROBE_TIMEOUT_S).close()
+    except OSError as err:
+        raise ViewerError(
+            f"viewer_url {url!r}: no viewer listens at {host}:{port} ({err}): start it first (`rerun`), "
+            "or leave viewer_url empty to only write the recording"
+        ) from err
 
 
 def _layout(fleet: FleetView) -> Any:

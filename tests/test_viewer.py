@@ -9,6 +9,8 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -197,6 +199,9 @@ def test_unknown_viewers_missing_paths_and_a_missing_sdk_are_clear_errors(tmp_pa
         open_viewer({**rerun_settings(), "viewer": "foxglove"}, tmp_path, fleet)
     with pytest.raises(ViewerError, match="needs a path for its recording: give viewer_out"):
         open_viewer(rerun_settings(), None, fleet)
+    for url in ("localhost:9876", "http://127.0.0.1:9876/proxy"):
+        with pytest.raises(ViewerError, match=f"viewer_url '{url}': invalid endpoint"):
+            open_viewer(rerun_settings(tmp_path / "x.rrd", url=url), None, fleet)
     monkeypatch.setitem(sys.modules, "rerun", None)  # as on a machine without the optional rerun-sdk
     with pytest.raises(ViewerError, match="rerun-sdk, which is not installed: .*requirements-viewer.txt"):
         open_viewer(rerun_settings(tmp_path / "x.rrd"), None, fleet)
@@ -252,27 +257,33 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@contextmanager
+def rerun_server(received: Path) -> Iterator[str]:
+    """rerun's own gRPC server on a free local port, saving what it receives to `received`: its url, while it runs."""
+    port = free_port()
+    log_path = received.with_suffix(".log")
+    with log_path.open("w") as log:
+        server = subprocess.Popen(
+            [str(RERUN), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)], stdout=log, stderr=log
+        )
+        try:
+            deadline = time.monotonic() + 30
+            while "Listening for gRPC" not in log_path.read_text():
+                assert server.poll() is None and time.monotonic() < deadline, log_path.read_text()
+                time.sleep(0.1)
+            yield f"rerun+http://127.0.0.1:{port}/proxy"
+        finally:
+            server.send_signal(signal.SIGINT)  # how the server is meant to stop: it finishes the file it saves
+            server.wait(10)
+
+
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # what a receiving server saves: a stream, no index
 def test_a_running_viewer_receives_the_fit_as_it_trains(tmp_path):
     """`--viewer-url`: the recording also streams to a viewer; here rerun's own server, saving what it receives."""
-    port = free_port()
     received = tmp_path / "received.rrd"
-    log = (tmp_path / "server.log").open("w")
-    server = subprocess.Popen(
-        [str(RERUN), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)], stdout=log, stderr=log
-    )
-    try:
-        deadline = time.monotonic() + 30
-        while "Listening for gRPC" not in (tmp_path / "server.log").read_text():
-            assert server.poll() is None and time.monotonic() < deadline, (tmp_path / "server.log").read_text()
-            time.sleep(0.1)
-        url = f"rerun+http://127.0.0.1:{port}/proxy"
+    with rerun_server(received) as url:
         args = ["--synthetic", "general", "--samples", "300", "--model", "paper", "--viewer", "rerun"]
         assert main([*SCORE, *args, "--viewer-out", str(tmp_path / "run.rrd"), "--viewer-url", url]) == 0
-    finally:
-        server.send_signal(signal.SIGINT)  # how the server is meant to stop: it finishes the file it saves
-        server.wait(10)
-        log.close()
     _, sent = read_recording(tmp_path / "run.rrd")
     _, got = read_recording(received)
 
@@ -284,3 +295,25 @@ def test_a_running_viewer_receives_the_fit_as_it_trains(tmp_path):
         }
 
     assert len(sent) > 20 and content(got) == content(sent)
+
+
+def test_a_viewer_url_where_nothing_listens_is_refused_before_the_fit(tmp_path, capsys):
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nothing listens there
+    args = ["--synthetic", "general", "--viewer", "rerun", "--out", str(tmp_path / "run"), "--viewer-url", url]
+    assert main([*SCORE, *args]) == EXIT_USAGE
+    assert f"viewer_url '{url}': no viewer listens at 127.0.0.1:" in capsys.readouterr().err
+    assert list((tmp_path / "run").iterdir()) == []  # refused before anything was written (the folder: its lock's)
+
+
+def test_a_viewer_that_goes_away_costs_a_warning_not_the_recording(tmp_path, fit):
+    dataset, result, trust, events, _, _ = fit
+    with rerun_server(tmp_path / "received.rrd") as url:
+        viewer = open_viewer(rerun_settings(tmp_path / "run.rrd", url), None, FleetView.of(dataset))
+    for event in events:  # the server has stopped: the fit goes on
+        viewer.on_progress(event)
+    viewer.on_result(result, trust)
+    assert viewer.close() == tmp_path / "run.rrd"
+    assert viewer.stream_error.startswith(f"the live viewer at {url} did not receive the recording: ")
+    _, rows = read_recording(tmp_path / "run.rrd")
+    assert series(rows["/expertise/demo_0/alpha"], "revision")[1] == [float(result.alpha[0])]
+    assert len(rows["/stage1/log_likelihood/paper/restart_1"]) == 10
