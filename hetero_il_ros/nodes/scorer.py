@@ -251,6 +251,8 @@ class ScorerNode(Node):
             self._worker.join(timeout=STOP_JOIN_S)
         if self.viewer is not None:
             self.viewer.close(self.message if self.phase == "failed" else "")
+            if self.viewer.stream_error:
+                self.get_logger().warning(self.viewer.stream_error)
         if not self.training():
             self._folder.release()
 
