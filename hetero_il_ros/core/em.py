@@ -265,7 +265,8 @@ def _train(
         if progress is not None:
             a = alpha[0] if alpha else nan_alpha
             eta = (time.monotonic() - started) / done[0] * (total - done[0])
-            progress(Stage1Progress(unit, plans[which].units, epoch, config.epochs, loss, a, float(np.var(a)), eta))
+            plan = plans[which]
+            progress(Stage1Progress(unit, plan.units, epoch, config.epochs, loss, a, float(np.var(a)), eta, plan.name))
 
     jobs = [(i, plan.fn, job) for i, plan in enumerate(plans) for job in plan.jobs]
     results = run_jobs(tagged_job, jobs, config.workers or default_workers(len(jobs)), on_event)

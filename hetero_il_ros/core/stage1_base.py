@@ -36,6 +36,7 @@ class Stage1Progress:
     alpha: np.ndarray
     dispersion: float
     eta_s: float
+    model: str  # which model this epoch trains (auto trains the paper's restarts and the consensus folds)
 
 
 @dataclass
