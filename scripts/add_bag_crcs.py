@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hetero_il_ros.bag_io.reader import read_demo_bag, read_labels, scan_mcap, single_mcap
+from hetero_il_ros.bag_io.fastpath import scan_mcap, single_mcap
+from hetero_il_ros.bag_io.reader import read_demo_bag, read_labels
 from hetero_il_ros.bag_io.topics import LABEL_TOPIC, SAMPLE_TOPIC
 from hetero_il_ros.bag_io.writer import DemoBagWriter
 from hetero_il_ros.msg_schemas import DEMO_SAMPLE, typestore

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Idempotent set-up: creates .venv with pinned dependencies, the CPU torch, this package and the
-# hetero_il_msgs interfaces. Safe to run again: each step is skipped when already satisfied.
+# hetero_il_msgs interfaces, lays hetero_il_ros into the venv's ament index (so `ros2 run` finds it
+# once `source .venv/bin/activate` has set AMENT_PREFIX_PATH), and installs the test tools.
+# Safe to run again: each step is skipped when already satisfied.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -65,4 +67,25 @@ else
   fi
   cp "$MSGS_BUILD/install_manifest.txt" "$MSGS_SHARE/.install-manifest"
   echo "$msgs_hash" >"$MSGS_SHARE/.source-hash"
+fi
+
+# ROS tooling: the venv is a ROS prefix; lay hetero_il_ros out there as colcon would (ament index
+# marker, share/hetero_il_ros/package.xml, lib/hetero_il_ros/<executable>), and make activate set
+# AMENT_PREFIX_PATH, which ros2 pkg / run / interface need. The hook block is replaced, never doubled.
+"$VENV/bin/python" scripts/ament_prefix.py "$VENV"
+sed -i '/^# >>> hetero_il_ros: ROS prefix >>>$/,/^# <<< hetero_il_ros: ROS prefix <<<$/d' "$VENV/bin/activate"
+cat scripts/activate_hook.sh >>"$VENV/bin/activate"
+
+# Test tools: colcon (the colcon build test) from the registry, and ros2cli for the tests that
+# drive the suite through `ros2 ...`. ros2cli has no registry release for Jazzy: its wheels (pure
+# Python, built from the ros2/ros2cli sources) are a test dependency kept beside the repository, in
+# ../shared/tools/ros2cli (ROS2CLI_WHEELS overrides); without them those tests are skipped.
+echo "[setup] test tools (requirements-test.txt)"
+"$VENV/bin/pip" install -q -r requirements-test.txt 2>&1 | quiet
+ROS2CLI_WHEELS=${ROS2CLI_WHEELS:-../shared/tools/ros2cli}
+if compgen -G "$ROS2CLI_WHEELS/*.whl" >/dev/null; then
+  echo "[setup] ros2cli from $ROS2CLI_WHEELS"
+  "$VENV/bin/pip" install -q --no-deps "$ROS2CLI_WHEELS"/*.whl 2>&1 | quiet
+else
+  echo "[setup] no ros2cli wheels in $ROS2CLI_WHEELS: the ros2cli tests will be skipped"
 fi

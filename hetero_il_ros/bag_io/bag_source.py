@@ -15,7 +15,8 @@ from pathlib import Path
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
-from hetero_il_ros.bag_io.reader import BagReadError, read_indexed_mcap, single_mcap
+from hetero_il_ros.bag_io.fastpath import read_indexed_mcap, single_mcap
+from hetero_il_ros.bag_io.reader import BagReadError
 
 
 class BagSource:

@@ -1,15 +1,14 @@
 """Reading recordings in our schema into arrays, fast, and saying exactly what was wrong.
 
-Fast path: a bag that is one indexed MCAP file is read chunk by chunk without rosbags' message
-iterator (`read_indexed_mcap`; other storages go through rosbags). All DemoSample messages of one
-demonstrator have the same byte layout (same strings, same dims), so the CDR bytes are decoded as
-one numpy matrix instead of message by message — about 3x faster than per-message
-deserialisation. When the layouts differ, each message is decoded on its own and the malformed
-ones are rejected with a reason.
+Fast path (`fastpath.py`): a bag that is one MCAP file is streamed record by record without
+rosbags' message iterator (other storages go through rosbags), and when all DemoSample messages of
+one demonstrator have the same byte layout (same strings, same dims), which is the rule, their CDR
+bytes are decoded as one numpy matrix. When the layouts differ, each message is decoded on its own
+by rosbags and the malformed ones are rejected with a reason.
 
-Damage is reported, never silent. An MCAP file is streamed record by record (`scan_mcap`), so a
-chunk whose CRC fails, or that does not decompress, costs only its own messages, and a truncated
-file gives up only its incomplete tail; each loss is in `problems` by bag, chunk and sample range.
+Damage is reported, never silent. The MCAP stream (`fastpath.scan_mcap`) loses a chunk whose CRC
+fails, or that does not decompress, with only its own messages, and a truncated file only its
+incomplete tail; each loss is in `problems` by bag, chunk and sample range.
 Chunks without a CRC (bags written by rosbags) cannot show damage by themselves: their decoded rows
 are checked instead (finite, (episode, step) strictly increasing) and implausible ones rejected. A
 bag with nothing salvageable raises BagReadError.
@@ -17,8 +16,6 @@ bag with nothing salvageable raises BagReadError.
 
 from __future__ import annotations
 
-import struct
-import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +24,7 @@ import numpy as np
 import yaml
 from rosbags.highlevel import AnyReader
 
+from hetero_il_ros.bag_io.fastpath import demo_samples, scan_mcap, single_mcap
 from hetero_il_ros.bag_io.topics import LABEL_TOPIC, SAMPLE_TOPIC
 from hetero_il_ros.msg_schemas import DEMO_SAMPLE, OPTIMALITY_LABEL, typestore
 
@@ -59,7 +57,7 @@ def read_demo_bag(path: str | Path, topic: str = SAMPLE_TOPIC) -> DemoRecording:
         raise BagReadError(
             f"{path}: topic {topic} has no readable messages" + (f" ({'; '.join(problems)})" if problems else "")
         )
-    decoded = _decode_uniform(raws)
+    decoded = demo_samples(raws)
     if decoded is None:
         decoded, rejected_reasons = _decode_each(raws)
         if rejected_reasons:
@@ -248,291 +246,6 @@ def _expected_count(path: Path, topic: str) -> int | None:
         )
     except (yaml.YAMLError, KeyError, TypeError):
         return None
-
-
-def single_mcap(path: Path) -> Path | None:
-    """The bag's storage file when it is one MCAP file (the fast path can take it), else None."""
-    if path.is_file():
-        return path if path.suffix == ".mcap" else None
-    files = [f for f in path.iterdir() if f.name.endswith((".mcap", ".db3")) or ".mcap." in f.name]
-    return files[0] if len(files) == 1 and files[0].suffix == ".mcap" else None
-
-
-def read_indexed_mcap(file: Path, topics: tuple[str, ...]) -> dict[str, tuple[list[bytes], list[int]]] | None:
-    """Raw messages of `topics` from an MCAP file, per topic in log-time order (ties in file order);
-    None when the file has no chunks (left to rosbags). Any damage raises ValueError naming the chunk.
-
-    About 3x faster than rosbags' message iterator (bench/ingest_speed.py), and it finds messages by
-    the file's own channel ids, where rosbags 0.11.9 matches them to metadata.yaml's topic order and
-    reads nothing from some rosbag2-written bags."""
-    scan = scan_mcap(file, topics)
-    if scan is None or not scan.chunks:
-        return None
-    if scan.losses:
-        raise ValueError(f"{file}: {scan.losses[0].describe()}")
-    out = {}
-    for topic, (raws, stamps, _) in scan.found.items():
-        times = np.asarray(stamps, np.int64)
-        order = np.argsort(times, kind="stable")
-        out[topic] = ([raws[i] for i in order], times[order].tolist())
-    return out
-
-
-@dataclass
-class ChunkLoss:
-    """Records the file could not deliver: one damaged chunk, or the truncated tail."""
-
-    chunk: int  # ordinal of the chunk in the file, from 0
-    offset: int  # byte offset of its record
-    reason: str
-    first: dict[str, int] = field(default_factory=dict)  # per topic: index (file order) of its first message lost
-    lost: dict[str, int] | None = None  # per topic: how many (None: unknown, everything after `first`)
-
-    def describe(self, topic: str | None = None) -> str:
-        where = f"chunk {self.chunk} at byte {self.offset}"
-        first = self.first.get(topic, 0) if topic is not None else None
-        if self.lost is None:
-            tail = "" if topic is None else f"; the {first} samples before it were salvaged, every later one is lost"
-            return f"the file is cut inside {where} ({self.reason}){tail}"
-        if topic is None:
-            return f"damaged {where}: {self.reason}"
-        n = self.lost.get(topic, 0)
-        lost = f"samples {first}..{first + n - 1} ({n}) lost" if n else "none of its samples lost"
-        return f"damaged {where}: {self.reason}; {lost}, the other chunks salvaged"
-
-
-@dataclass
-class McapScan:
-    channels: dict[int, tuple[str, str]]  # id -> (topic, message type)
-    found: dict[str, tuple[list[bytes], list[int], list[bool]]]  # per topic: data, log time, from a CRC-less chunk
-    losses: list[ChunkLoss]
-    chunks: int
-    data_crc_ok: bool | None  # None: no data section CRC (or the file ends before it)
-
-    def problems(self, path: Path, topic: str, expected: int | None) -> list[str]:
-        out = [f"{path}: {loss.describe(topic)}" for loss in self.losses]
-        got = len(self.found[topic][0])
-        if expected is not None and self.losses:
-            out.append(f"{path}: {got} of the {expected} messages metadata.yaml lists on {topic} were salvaged")
-        if self.data_crc_ok is False and not self.losses:
-            out.append(f"{path}: the data section CRC does not match, though every chunk's did: damage outside them")
-        return out
-
-
-MAGIC = b"\x89MCAP0\r\n"
-_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_MESSAGE = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
-_CHUNK = struct.Struct("<QQQI")  # message start time, end time, uncompressed size, uncompressed CRC
-OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX, OP_DATA_END = 2, 3, 4, 5, 6, 7, 0x0F
-
-
-class _Scanner:
-    """The record walk of `scan_mcap`. Messages are kept by channel id and given their topics at the
-    end: the mcap writer puts channel records in the first chunk, so when that chunk is damaged
-    only the summary section (read last) names the channels of the rest."""
-
-    def __init__(self) -> None:
-        self.schemas: dict[int, str] = {}
-        self.channels: dict[int, tuple[str, str]] = {}
-        self.messages: list[tuple[int, bytes, int, bool]] = []  # channel, data, log time, CRC-less
-        self.losses: list[tuple[ChunkLoss, int, dict[int, int] | None]] = []  # loss, messages before, lost per channel
-
-    def records(self, buf: bytes, start: int, end: int, unchecked: bool, span: tuple[int, int] | None) -> list:
-        """Schemas and channels of buf[start:end] registered, its messages returned; ValueError on damage."""
-        out = []
-        while start < end:
-            if start + 9 > end:
-                raise ValueError("a record header overruns its container")
-            op, (length,) = buf[start], _U64.unpack_from(buf, start + 1)
-            body, stop = start + 9, start + 9 + length
-            if stop > end:
-                raise ValueError("a record overruns its container")
-            if op == OP_SCHEMA:
-                (sid,) = _U16.unpack_from(buf, body)
-                self.schemas[sid] = _string(buf, body + 2)[0]
-            elif op == OP_CHANNEL:
-                cid, sid = struct.unpack_from("<HH", buf, body)
-                self.channels[cid] = (_string(buf, body + 4)[0], self.schemas.get(sid, ""))
-            elif op == OP_MESSAGE:
-                if length < _MESSAGE.size:
-                    raise ValueError("a message record is too short")
-                cid, _, log_time, _ = _MESSAGE.unpack_from(buf, body)
-                if span is not None and not span[0] <= log_time <= span[1]:
-                    raise ValueError(f"a message's log time {log_time} lies outside the chunk's range")
-                out.append((cid, buf[body + _MESSAGE.size : stop], log_time, unchecked))
-            start = stop
-        return out
-
-    def lose(self, chunk: int, offset: int, reason: str, per_channel: dict[int, int] | None) -> None:
-        self.losses.append((ChunkLoss(chunk, offset, reason), len(self.messages), per_channel))
-
-    def result(self, topics: tuple[str, ...], chunks: int, data_crc_ok: bool | None) -> McapScan:
-        found: dict[str, tuple[list[bytes], list[int], list[bool]]] = {t: ([], [], []) for t in topics}
-        topic_of = {cid: name for cid, (name, _) in self.channels.items()}
-        seen = dict.fromkeys(topics, 0)  # messages delivered or lost so far, per topic
-        done = 0
-        for loss, before, per_channel in [*self.losses, (None, len(self.messages), None)]:
-            for cid, raw, log_time, unchecked in self.messages[done:before]:
-                if topic_of.get(cid) in found:
-                    raws, stamps, flags = found[topic_of[cid]]
-                    raws.append(raw)
-                    stamps.append(log_time)
-                    flags.append(unchecked)
-                    seen[topic_of[cid]] += 1
-            done = before
-            if loss is None:
-                break
-            loss.first = dict(seen)
-            if per_channel is not None:
-                loss.lost = dict.fromkeys(topics, 0)
-                for cid, n in per_channel.items():
-                    if topic_of.get(cid) in found:
-                        loss.lost[topic_of[cid]] += n
-                        seen[topic_of[cid]] += n
-        return McapScan(self.channels, found, [loss for loss, _, _ in self.losses], chunks, data_crc_ok)
-
-
-def scan_mcap(file: Path, topics: tuple[str, ...]) -> McapScan | None:
-    """Stream through an MCAP file record by record, keeping every intact record; None if not MCAP.
-
-    Needs no index, so a truncated file gives up only its incomplete tail and a damaged chunk (CRC
-    mismatch, undecompressible, a record overrunning it, or — without a CRC — a message outside its
-    chunk's time range) only its own messages; the message index records that follow a chunk say
-    how many of each channel it held. The data section's CRC is checked when present, and the
-    summary section is read for the channels."""
-    data = file.read_bytes()
-    if data[:8] != MAGIC:
-        return None
-    scan = _Scanner()
-    chunks, pos, data_crc_ok, summary = 0, 8, None, False
-    lost: dict[int, int] | None = None  # the previous chunk was damaged: its message indexes count what it held
-    while pos < len(data):
-        if pos + 9 > len(data) or pos + 9 + _U64.unpack_from(data, pos + 1)[0] > len(data):
-            if not summary:  # a cut summary costs no data
-                scan.lose(chunks, pos, f"it ends at byte {len(data)}", None)
-            break
-        op, (length,) = data[pos], _U64.unpack_from(data, pos + 1)
-        body, stop = pos + 9, pos + 9 + length
-        if op == OP_CHUNK:
-            lost = None
-            try:
-                records, crc = _chunk_body(data, body, stop)
-                span = None if crc else _CHUNK.unpack_from(data, body)[:2]
-                scan.messages += scan.records(records, 0, len(records), not crc, span)
-            except Exception as err:  # zstd/lz4 raise their own types: the chunk is lost either way
-                lost = {}
-                scan.lose(chunks, pos, str(err), lost)
-            chunks += 1
-        elif op == OP_MESSAGE_INDEX and lost is not None and length >= 6:
-            (cid,) = _U16.unpack_from(data, body)
-            lost[cid] = lost.get(cid, 0) + _U32.unpack_from(data, body + 2)[0] // 16  # (log time, offset) pairs
-        elif op == OP_DATA_END:
-            (crc,) = _U32.unpack_from(data, body) if length >= 4 else (0,)
-            data_crc_ok = None if not crc else zlib.crc32(data[:pos]) == crc
-            summary = True
-        elif op == OP_FOOTER:
-            break
-        elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
-            try:
-                messages = scan.records(data, pos, stop, True, None)
-                scan.messages += [] if summary else messages
-            except (ValueError, struct.error, UnicodeDecodeError) as err:
-                if not summary:
-                    scan.lose(chunks, pos, f"a damaged record outside chunks ({err})", {})
-        pos = stop
-    return scan.result(topics, chunks, data_crc_ok)
-
-
-def _string(buf: bytes, pos: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, pos)
-    if pos + 4 + n > len(buf):
-        raise ValueError("a string overruns its record")
-    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
-
-
-def _chunk_body(data: bytes, body: int, stop: int) -> tuple[bytes, int]:
-    """The decompressed records of the Chunk record whose body spans data[body:stop], and its CRC
-    (0: none written), after checking the sizes and, when there is one, the CRC."""
-    _, _, size, crc = _CHUNK.unpack_from(data, body)
-    compression, at = _string(data, body + _CHUNK.size)
-    (compressed,) = _U64.unpack_from(data, at)
-    if at + 8 + compressed != stop:
-        raise ValueError("the chunk's length fields disagree")
-    records = data[at + 8 : stop]
-    if compression == "zstd":
-        import zstandard
-
-        records = zstandard.ZstdDecompressor().decompress(records, max_output_size=size)
-    elif compression == "lz4":
-        import lz4.frame
-
-        records = lz4.frame.decompress(records)
-    elif compression:
-        raise ValueError(f"unsupported compression {compression!r}")
-    if len(records) != size:
-        raise ValueError(f"{len(records)} bytes decompressed, the chunk header says {size}")
-    if crc and zlib.crc32(records) != crc:
-        raise ValueError("chunk CRC mismatch")
-    return records, crc
-
-
-def _cdr_layout(raw: bytes) -> tuple[int, ...] | None:
-    """Byte offsets of the DemoSample fields in one CDR message (little endian, 4-byte aligned)."""
-    if raw[:2] != b"\x00\x01":
-        return None
-    pos = 4 + 8  # encapsulation header, stamp (sec, nanosec)
-
-    def string_end(p: int) -> int:
-        (n,) = struct.unpack_from("<I", raw, p)
-        return (p + 4 + n + 3) & ~3 if p + 4 + n <= len(raw) else -1
-
-    frame_end = string_end(pos)
-    if frame_end < 0:
-        return None
-    id_at = frame_end
-    id_end = string_end(id_at)
-    if id_end < 0 or id_end + 12 > len(raw):
-        return None
-    ep_at = id_end
-    state_at = ep_at + 8
-    (ns,) = struct.unpack_from("<I", raw, state_at)
-    action_at = state_at + 4 + 4 * ns
-    if action_at + 4 > len(raw):
-        return None
-    (na,) = struct.unpack_from("<I", raw, action_at)
-    if action_at + 4 + 4 * na != len(raw):
-        return None
-    return pos, id_at, ep_at, state_at, ns, action_at, na
-
-
-def _decode_uniform(raws: list[bytes]):
-    """One numpy pass when every message has the first one's layout; None when they differ."""
-    layout = _cdr_layout(raws[0])
-    length = len(raws[0])
-    if layout is None or any(len(r) != length for r in raws):
-        return None
-    frame_at, id_at, ep_at, state_at, ns, action_at, na = layout
-    buf = np.frombuffer(b"".join(raws), np.uint8).reshape(len(raws), length)
-
-    def u32(col: int) -> np.ndarray:
-        return buf[:, col : col + 4].copy().view("<u4").ravel()
-
-    if not (
-        (u32(frame_at) == u32(frame_at)[0]).all()
-        and (u32(id_at) == u32(id_at)[0]).all()
-        and (u32(state_at) == ns).all()
-        and (u32(action_at) == na).all()
-    ):
-        return None
-    (id_len,) = struct.unpack_from("<I", raws[0], id_at)
-    id_bytes = buf[:, id_at + 4 : id_at + 4 + id_len - 1]
-    first_id = id_bytes[0]
-    if not (id_bytes == first_id).all():
-        return None
-    states = buf[:, state_at + 4 : state_at + 4 + 4 * ns].copy().view("<f4")
-    actions = buf[:, action_at + 4 : action_at + 4 + 4 * na].copy().view("<f4")
-    demo_id = first_id.tobytes().decode()
-    return ([demo_id] * len(raws), states, actions, u32(ep_at), u32(ep_at + 4), np.arange(len(raws)))
 
 
 def _decode_each(raws: list[bytes]):
