@@ -107,9 +107,9 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     An inverted f gets most answers wrong both on the samples it calls optimal and on those it
     calls suboptimal. When one side is mostly wrong and the other mostly right, f is neither right
     nor inverted, and neither orientation can be trusted: on HalfCheetah's low test such answers
-    came from fits off by one whole episode, where flipping helped some and hurt others equally
-    (BENCHMARKS.md, session 4). They give "inconsistent", which the user sees, and f is left as
-    it is. A tie or silence leaves f as it is too."""
+    came from fits off by one whole episode, where flipping helped some and hurt others equally.
+    They give "inconsistent", which the user sees, and f is left as it is. A tie or silence leaves
+    f as it is too."""
     if answers is None:
         return AlignmentOutcome("no_answer", tuple(queries))
     answers = tuple(bool(a) for a in answers)

@@ -130,7 +130,7 @@ def train_demonstrator(
     """Train SAC (SB3 defaults but `train_freq`) on the true reward; snapshot and evaluate the actor every `eval_every`.
 
     `train_freq` 2 (one gradient step per 2 env steps) ran 1.9x as many env steps/s here with a
-    similar return per env step (BENCHMARKS.md, SAC settings screen).
+    similar return per env step (`bench/sac_settings.py` screens such settings).
     `gamma` is SB3's discount; Swimmer needs one close to 1 (0.9999): its reward for forward
     speed only pays off over hundreds of steps of a coordinated stroke.
 

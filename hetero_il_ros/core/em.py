@@ -16,7 +16,7 @@ Pooling (`pool="episode"`, see core/pooling.py): the last `pool_steps` E-steps a
 labels use f's log-odds averaged over each sample's episode, when the fleet records episodes; f
 itself stays a per-sample model (Stage 2 scores single pairs with it). Earlier E-steps label
 samples alone: pooling from the start, while f is barely trained, drove every α̂ of the low-expertise
-fleets to 0 (all restarts refused, BENCHMARKS.md).
+fleets to 0 (all restarts refused).
 
 Beyond the paper's dispersion criterion, each restart must show on held-out samples that f
 predicts the demonstrator better than the priors mu do (a t-test on the per-sample log-likelihood

@@ -21,8 +21,8 @@ each calibrated to be clearly worse than π*.
 
 Policies act by their Gaussian's mean by default (`stochastic=False`), as trained policies are
 usually run to demonstrate. Sampling instead (`stochastic=True`) spreads an early checkpoint's
-actions over π*'s and makes the low-expertise test far harder (BENCHMARKS.md: Hopper low-test
-error 0.02 deterministic against 0.25 stochastic).
+actions over π*'s and makes the low-expertise test far harder (measured on Hopper's low test:
+α error 0.02 deterministic against 0.25 stochastic).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 f labels each (s, a) on its own, but single pairs are often ambiguous: from the shared reset
 states π* and an early checkpoint act almost alike, so the paper's per-sample labels mislabel the
-first steps of good episodes (BENCHMARKS.md, "Where the general test's errors are"). When whole
+first steps of good episodes (that is where the general test's α errors come from). When whole
 episodes come from one policy, every sample of an episode carries evidence about all the others.
 Pooling adds the per-sample log-odds, averaged: the episode's score is sigmoid(mean logit f).
 It is wrong for operators whose skill switches inside an episode; `homogeneity_evidence` says

@@ -7,7 +7,7 @@ tanh-squashed Gaussian needs atanh of actions at the bounds and drives log σ to
 
 The actor and the critics see states standardised by fixed statistics of the demonstrations
 (`StandardisedStates`). Hopper's velocities are ~10x its joint angles; unscaled, a clone of 3000
-π* samples overfits and its return falls as its loss falls (BENCHMARKS.md, session 5). The
+π* samples overfits and its return falls as its loss falls (measured on Hopper). The
 snapshot `policy_from_sb3` folds the standardisation into the first layer (`fold_into`), so a trained actor is
 still the plain MLP that core.demonstrators plays.
 """

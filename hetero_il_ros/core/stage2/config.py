@@ -11,11 +11,10 @@ Table 13 where that does not fit (each departure says why):
     gets; read as updates it is one per 30 env steps, i.e. ~170 at 5k steps. 200 keeps that
     ratio and costs ~3 s (a few % of an iteration).
   SAC batch 256, lr 3e-4 (SB3 defaults; Table 13: 1024, 2e-3, which runs at ~25 steps/s here,
-    a third of the defaults' speed; see /work/shared/notes/rl-on-this-machine.md).
+    a third of the defaults' speed).
   train_freq 2 (SB3: 1): one gradient step per two env steps. Plain SAC on Hopper ran 1.9x the
     env steps/s, reached a return of 1000 in 18 min where SB3's setting stayed below 500 in 25,
-    with a similar return per env step (BENCHMARKS.md, session 5; one seed). Stage 2 tables
-    before session 5 ran at train_freq 1.
+    with a similar return per env step (one seed; `bench/sac_settings.py` screens such settings).
   learning_starts 1000 (Table 13: 100): the random warm-up is also the first D_π the agent-
     matching penalty sees, and 100 samples is a thin first agent set.
 """
@@ -39,7 +38,7 @@ class SACConfig:
     batch_size: int = 256
     buffer_size: int = 1_000_000  # Table 13; nothing is evicted within this project's budgets
     learning_starts: int = 1000  # uniformly random warm-up steps, collected before iteration 1's f update
-    train_freq: int = 2  # one gradient step per 2 env steps (SB3: 1); BENCHMARKS.md, SAC settings screens
+    train_freq: int = 2  # one gradient step per 2 env steps (SB3: 1): the module docstring says why
     gradient_steps: int = 1
     gamma: float = 0.99
     net_arch: tuple[int, int] = (256, 256)  # two layers: the snapshot format of core.demonstrators
@@ -72,7 +71,7 @@ class Stage2Config:
                   begins near the demonstrators' best behaviour instead of at random.
     bc_weight     and keeps cloning them inside SAC's actor loss, TD3+BC's way: + w · mean|Q| · MSE
                   (w = 0.4 is TD3+BC's α = 2.5). Without it SAC's untrained critic pulls a cloned
-                  actor back to random within the first iteration (BENCHMARKS.md, session 4).
+                  actor back to random within the first iteration (measured on Hopper).
     """
 
     reward_model: str = "scoring"

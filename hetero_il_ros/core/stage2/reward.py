@@ -6,9 +6,9 @@ SAC's critic; the floor (1e-6 by default) bounds the penalty of an action f is s
 The shift by -log(floor) keeps every preference between actions that log f expresses, but in tasks
 that end an episode when the robot falls (Hopper, Walker2d, Ant) a reward that is never positive
 pays the agent to fall at once: measured, the scoring method on the unshifted log f was down to
-a true return of 2-4 (a fall in the first steps) by its second iteration on both Hopper fleets
-(BENCHMARKS.md, Stage 2). `shift=False` gives the paper's reward literally, for tasks without
-termination or to reproduce that failure.
+a true return of 2-4 (a fall in the first steps) by its second iteration on both Hopper fleets.
+`shift=False` gives the paper's reward literally, for tasks without termination or to reproduce
+that failure.
 
 Stale rewards: SB3 stores each transition's reward when it is collected, and f changes every
 iteration. We relabel the whole replay buffer after every update of f (one batched forward pass,
