@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import yaml
 from ros_harness import isolate_ros
-from test_nodes import ALPHAS, write_fleet
+from test_nodes import ALPHAS, FAST, write_fleet
 
 isolate_ros()
 
@@ -32,7 +32,7 @@ VENV = Path(sys.prefix)
 ACTIVATE = VENV / "bin" / "activate"
 WHEELS = REPO / os.environ.get("ROS2CLI_WHEELS", "../shared/tools/ros2cli")  # relative to the repository
 NODES = {"ingest", "scorer", "oracle", "trainer", "alignment_console"}
-SCORER = ["model:=paper", "lr:=0.001", "restarts:=2", "epochs:=15", "batch_size:=500", "expected_demonstrators:=3"]
+SCORER = [f"{name}:={value}" for name, value in FAST.items()]  # the node tests' quick Stage 1
 LATCHED = "--qos-durability transient_local --qos-reliability reliable"
 
 if not (VENV / "bin" / "ros2").exists():
@@ -182,7 +182,8 @@ def test_ros2_run_scores_a_fleet_and_answers_through_the_command_line(tmp_path, 
     for name, kind in (("restarts", "integer"), ("pool", "string")):
         block = described.split(f"Parameter name: {name}\n")[1].split("Parameter name:")[0]
         assert f"Type: {kind}" in block and re.search(r"Description: \S", block), described
-    assert "Integer value is: 2" in ros2("param get --no-daemon /scorer restarts")  # -p passed on by ros2 run
+    restarts = ros2("param get --no-daemon /scorer restarts")
+    assert f"Integer value is: {FAST['restarts']}" in restarts  # -p passed on by ros2 run
 
     query = "service call /scorer/alignment_query hetero_il_msgs/srv/GetAlignmentQuery '{n: 5}'"
     response = until("an alignment query", lambda: "ok=True" in (out := ros2(query)) and out, timeout=180)
