@@ -71,7 +71,7 @@ class Stage2Config:
                   begins near the demonstrators' best behaviour instead of at random.
     bc_weight     and keeps cloning them inside SAC's actor loss, TD3+BC's way: + w · mean|Q| · MSE
                   (w = 0.4 is TD3+BC's α = 2.5). Without it SAC's untrained critic pulls a cloned
-                  actor back to random within the first iteration (measured on Hopper).
+                  actor back to random within the first iteration.
     """
 
     reward_model: str = "scoring"
