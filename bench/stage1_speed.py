@@ -23,7 +23,8 @@ from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet
 from hetero_il_ros.core.atomic import atomic_write_text
-from hetero_il_ros.core.em import MODELS, Stage1Config, fit_stage1
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.stage1_config import MODELS
 from hetero_il_ros.core.workers import default_workers
 
 

@@ -15,9 +15,10 @@ import numpy as np
 import torch
 
 from hetero_il_ros.core.alignment import GroundTruthOracle
-from hetero_il_ros.core.em import E_STEPS, Stage1Config, fit_stage1
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import table6_alphas
+from hetero_il_ros.core.stage1_config import E_STEPS
 from hetero_il_ros.core.synthetic import synthetic_fleet
 
 

@@ -12,62 +12,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from hetero_il_ros.app.contracts import EXIT_FAILED, EXIT_OK, EXIT_UNTRUSTED, EXIT_USAGE
+from hetero_il_ros.app.fleet_read import read_fleet_for
+from hetero_il_ros.app.settings import ScorerSettings, add_arguments, add_stage1_arguments, stage1_config
 from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
-
-EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, EXIT_UNTRUSTED = 0, 1, 2, 3
-
-
-def _add_stage1_args(p: argparse.ArgumentParser) -> None:
-    from hetero_il_ros.core.em import E_STEPS, MODELS, Stage1Config
-    from hetero_il_ros.core.pooling import POOLS
-
-    d = Stage1Config()
-    g = p.add_argument_group("Stage 1 (defaults: the paper's Table 13, except --pool)")
-    g.add_argument(
-        "--model",
-        choices=MODELS,
-        default=d.model,
-        help="auto: the paper's one shared suboptimal policy where it fits the fleet, else consensus (pi* is what "
-        "every operator shares); paper; consensus; components (default %(default)s)",
-    )
-    g.add_argument("--e-step", choices=E_STEPS, default=d.e_step, help="expertise update rule (default %(default)s)")
-    g.add_argument(
-        "--pool",
-        choices=POOLS,
-        default=d.pool,
-        help="label each sample alone (the paper) or pool f over its episode (default %(default)s)",
-    )
-    g.add_argument(
-        "--pool-steps",
-        type=int,
-        default=d.pool_steps,
-        help="with --pool episode: how many final E-steps pool (default %(default)s)",
-    )
-    g.add_argument("--restarts", type=int, default=d.restarts, help="random EM restarts (default %(default)s)")
-    g.add_argument("--epochs", type=int, default=d.epochs, help="M-step epochs per restart (default %(default)s)")
-    g.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate of f (default %(default)s)")
-    g.add_argument("--batch-size", type=int, default=d.batch_size, help="minibatch size (default %(default)s)")
-    g.add_argument("--queries", type=int, default=d.n_queries, help="alignment queries asked (default %(default)s)")
-    g.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
-    g.add_argument("--device", default=d.device, help="torch device: cpu, or cuda where present (default %(default)s)")
-
-
-def _stage1_config(args: argparse.Namespace):
-    from hetero_il_ros.core.em import Stage1Config
-
-    return Stage1Config(
-        model=args.model,
-        e_step=args.e_step,
-        pool=args.pool,
-        pool_steps=args.pool_steps,
-        restarts=args.restarts,
-        epochs=args.epochs,
-        lr=args.lr,
-        batch_size=args.batch_size,
-        n_queries=args.queries,
-        seed=args.seed,
-        device=args.device,
-    )
 
 
 def _progress_bar(config):
@@ -112,9 +60,9 @@ def _score(args: argparse.Namespace) -> int:
     from hetero_il_ros.run_output import save_run
     from hetero_il_ros.tables import expertise_table, verdict_line
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.torch_threads)
     try:
-        config = _stage1_config(args)
+        config = stage1_config(args)
         dataset, truth, read = _load_fleet(args)
     except (FleetError, FileNotFoundError, ValueError, BagReadError) as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
@@ -138,7 +86,7 @@ def _score(args: argparse.Namespace) -> int:
         )
     except NotIdentifiableError as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
-        return EXIT_UNSCORABLE
+        return EXIT_FAILED
     advice = result.pooling_advice()
     if advice:
         print(f"warning: {advice}", file=sys.stderr)
@@ -155,7 +103,10 @@ def _score(args: argparse.Namespace) -> int:
     )
     print(verdict_line(trust.trusted, trust.reasons))
     if args.out:
-        save_run(result, args.out, dataset=dataset, fleet=read.description() if read else None, trust=trust)
+        answered_by = {"alignment_answered_by": "ground truth"} if oracle is not None else None
+        save_run(
+            result, args.out, answered_by, dataset=dataset, fleet=read.description() if read else None, trust=trust
+        )
         print(f"wrote {args.out}/model, scores.npz, expertise.json, trust.json", file=sys.stderr)
     return EXIT_OK if trust.trusted or args.accept_untrusted else EXIT_UNTRUSTED
 
@@ -171,29 +122,6 @@ def _load_fleet(args: argparse.Namespace):
         return dataset, truth, None
     dataset, read, truth = read_fleet_for(args.fleet, args)
     return dataset, (truth if args.oracle else None), read
-
-
-def read_fleet_for(fleet: str, args: argparse.Namespace):
-    """The fleet as `--fleet` and the fleet flags describe it: (dataset, FleetRead, ground truth or None).
-
-    Every skipped bag and every problem is printed first (on stderr, as warnings), so a refusal for
-    too few usable demonstrators comes after the reasons."""
-    from hetero_il_ros.bag_io.fleet import dataset_of, load_ground_truth, read_fleet
-    from hetero_il_ros.bag_io.fleet_options import given_in_args
-    from hetero_il_ros.bag_io.reader import BagReadError
-
-    read = read_fleet(fleet, given_in_args(args))
-    for skipped in read.skipped:
-        print(f"warning: {skipped.line()}", file=sys.stderr)
-    for rec in read.recordings.values():
-        for problem in rec.problems:
-            print(f"warning: {rec.path}: {problem}", file=sys.stderr)
-    dataset = dataset_of(read)
-    try:
-        truth = load_ground_truth(read.fleet, read.recordings)
-    except BagReadError:
-        truth = None  # a real fleet: no labels
-    return dataset, read, truth
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -314,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="answer the alignment queries from ground truth when the fleet has it",
     )
     p.add_argument("--out", help="folder for the model, scores and expertise (written atomically)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    add_arguments(p, ScorerSettings, ("torch_threads",))
     p.add_argument(
         "--accept-untrusted",
         action="store_true",
@@ -322,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(it is written and marked untrusted either way)",
     )
     add_fleet_arguments(p)
-    _add_stage1_args(p)
+    add_stage1_arguments(p)
     p.set_defaults(func=cmd_score)
     p = sub.add_parser("record", help="record a simulated fleet into bags", description=cmd_record.__doc__)
     p.add_argument("--policies", required=True, help="folder with optimal.safetensors and suboptimal.safetensors")

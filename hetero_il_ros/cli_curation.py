@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hetero_il_ros.cli import EXIT_OK, EXIT_USAGE
+from hetero_il_ros.app.contracts import EXIT_OK, EXIT_USAGE
 from hetero_il_ros.curation import WEIGHTS
 
 if TYPE_CHECKING:
@@ -85,7 +85,7 @@ def load_run(run_dir: str | Path) -> ScoringRun:
 
 def load_scored_fleet(fleet: str | Path, run: ScoringRun, args: argparse.Namespace):
     """The fleet's dataset, its FleetRead and ground truth (None for a real fleet), checked against the run."""
-    from hetero_il_ros.cli import read_fleet_for
+    from hetero_il_ros.app.fleet_read import read_fleet_for
 
     dataset, read, truth = read_fleet_for(fleet, args)
     ids = run.meta["demonstrators"]
@@ -261,7 +261,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=(), env_id=None):
-    """ReportData from a saved run; the alignment queries are re-drawn from the run's seed (see below);
+    """ReportData from a saved run, with the alignment queries and answers it saved;
     `env_id` (a simulated fleet's task) adds clips of the best- and worst-scored episodes."""
     from hetero_il_ros.report import ReportData
 
@@ -269,7 +269,7 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
     ids = dataset.ids
     scores = [np.asarray(run.scores[i], np.float32) for i in ids]
     alpha = dict(zip(meta["demonstrators"], meta["alpha"], strict=True))
-    queries, answers, source = _alignment_queries(dataset, truth, scores, meta["alignment"], config)
+    queries, answers, source = _alignment_queries(dataset, meta)
     return ReportData(
         ids=ids,
         alpha=np.array([alpha[i] for i in ids]),
@@ -337,21 +337,23 @@ def _aligned_trust(run: ScoringRun, ids: list[str]):
     return Trust(run.trust.trusted, run.trust.reasons, run.trust.low[order], run.trust.high[order])
 
 
-def _alignment_queries(dataset, truth, scores: list[np.ndarray], status: str, config: dict):
-    """The queries the run asked, drawn again as fit_stage1 drew them: same seed, scores before any flip.
+def _alignment_queries(dataset, meta: dict):
+    """The queries the run asked and the answers it got, as model.json records them (scores and labels
+    as shown, before any flip), each with its sample's state and action from the fleet."""
+    from hetero_il_ros.core.alignment import AlignmentQuery
 
-    The run saves only the verdict, not the queries or answers; the answers shown are the ground
-    truth's (a simulated fleet) or none.
-    """
-    from hetero_il_ros.core.alignment import GroundTruthOracle, select_queries
-
-    if status == "not_requested" or config["n_queries"] <= 0:
+    stored = meta.get("alignment_queries") or []
+    if not stored:
         return (), None, "none"
-    asked = [1.0 - s for s in scores] if status == "flipped" else scores
-    queries = select_queries(dataset, asked, config["n_queries"], np.random.default_rng(config["seed"]))
-    if truth is None:
-        return queries, None, "not stored in the run"
-    return queries, GroundTruthOracle(dataset, truth)(queries), "ground truth"
+    queries = []
+    for q in stored:
+        d = dataset.demonstrations[dataset.index_of(q["demonstrator_id"])]
+        row = int(q["index"])
+        queries.append(
+            AlignmentQuery(q["demonstrator_id"], row, d.states[row], d.actions[row], q["score"], q["predicted_optimal"])
+        )
+    answers = meta.get("alignment_answers") or None
+    return tuple(queries), answers, meta.get("alignment_answered_by", "the expert")
 
 
 def load_learning_curves(path: str | Path) -> dict[str, list[tuple[int, float]]]:

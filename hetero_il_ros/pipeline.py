@@ -29,12 +29,34 @@ from pathlib import Path
 
 import yaml
 
-from hetero_il_ros.cli import EXIT_OK, EXIT_UNSCORABLE, EXIT_USAGE, _add_stage1_args
+from hetero_il_ros.app.contracts import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_USAGE,
+    INGEST_SUMMARY,
+    SCORER_EXPERTISE,
+    SCORER_STATUS,
+    TRAINER_PROGRESS,
+    ScorerPhase,
+    TrainerPhase,
+)
+from hetero_il_ros.app.settings import (
+    ScorerSettings,
+    Stage1Settings,
+    add_arguments,
+    add_stage1_arguments,
+    as_parameters,
+    from_args,
+    options_given,
+)
 from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
 from hetero_il_ros.supervision import PARENT_ENV
 
-EXIT_INTERRUPTED = 130
 LEARNING_CURVES = "learning_curves.json"  # in OUT/trainer
+# The trainer settings the pipeline offers, and its defaults for a run that ends in minutes
+STAGE2_OPTIONS = ("env_id", "method", "iterations", "env_steps", "learning_starts", "eval_episodes")
+SHORT_STAGE2 = {"env_id": None, "iterations": 2, "env_steps": 1000, "learning_starts": 1000, "eval_episodes": 3}
 
 
 class PipelineError(RuntimeError):
@@ -53,14 +75,26 @@ def ros_param(value) -> str:
 class NodeProcess:
     """One node of the suite in its own process, its output in a log file (the pipeline's and the tests')."""
 
-    def __init__(self, name: str, params: dict, log_dir: Path, node_name: str | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        params: dict,
+        log_dir: Path,
+        node_name: str | None = None,
+        namespace: str | None = None,
+        params_file: Path | None = None,
+    ) -> None:
         self.name = node_name or name
-        self.log = new_log(log_dir, self.name)
+        self.log = new_log(log_dir, f"{namespace.strip('/').replace('/', '.')}.{self.name}" if namespace else self.name)
         args = [sys.executable, "-m", f"hetero_il_ros.nodes.{name}", "--ros-args"]
+        if params_file is not None:
+            args += ["--params-file", str(params_file)]
         for key, value in params.items():
             args += ["-p", f"{key}:={ros_param(value)}"]
         if node_name:
             args += ["-r", f"__node:={node_name}"]
+        if namespace:
+            args += ["-r", f"__ns:={namespace}"]
         env = {**os.environ, PARENT_ENV: str(os.getpid())}  # the node dies with this process (nodes/common.py)
         with open(self.log, "x") as fh:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
@@ -135,17 +169,16 @@ class Console:
 class Pipeline:
     """Starts the nodes, watches their topics and processes, and stops them all."""
 
-    def __init__(self, args: argparse.Namespace, out: Path, truth: dict[str, float] | None, say: Console) -> None:
+    def __init__(
+        self, args: argparse.Namespace, params: dict, out: Path, truth: dict[str, float] | None, say: Console
+    ) -> None:
         import rclpy
         from hetero_il_msgs.msg import FleetExpertise, IngestSummary, ScorerStatus, TrainerProgress
         from rclpy.signals import SignalHandlerOptions
 
         from hetero_il_ros.nodes.common import LATCHED, LATCHED_FROM_MANY, REPLAYED_STREAM, STATUS
-        from hetero_il_ros.nodes.ingest import SUMMARY
-        from hetero_il_ros.nodes.scorer import EXPERTISE_TOPIC, STATUS_TOPIC
-        from hetero_il_ros.nodes.trainer import PROGRESS_TOPIC
 
-        self.args, self.out, self.truth = args, out, truth
+        self.args, self.params, self.out, self.truth = args, params, out, truth
         self.say = say
         self.nodes: list[NodeProcess] = []
         self.summary = self.status = self.expertise = None
@@ -157,10 +190,10 @@ class Pipeline:
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         sub = self.node.create_subscription
-        sub(IngestSummary, SUMMARY, self._on_summary, LATCHED_FROM_MANY)
-        sub(ScorerStatus, STATUS_TOPIC, self._on_status, STATUS)
-        sub(FleetExpertise, EXPERTISE_TOPIC, self._on_expertise, LATCHED)
-        sub(TrainerProgress, PROGRESS_TOPIC, self._on_progress, REPLAYED_STREAM)
+        sub(IngestSummary, INGEST_SUMMARY.used, self._on_summary, LATCHED_FROM_MANY)
+        sub(ScorerStatus, SCORER_STATUS.used, self._on_status, STATUS)
+        sub(FleetExpertise, SCORER_EXPERTISE.used, self._on_expertise, LATCHED)
+        sub(TrainerProgress, TRAINER_PROGRESS.used, self._on_progress, REPLAYED_STREAM)
 
     def start(self, name: str, params: dict) -> None:
         self.nodes.append(NodeProcess(name, params, self.out / "logs"))
@@ -173,10 +206,10 @@ class Pipeline:
     def _on_status(self, msg) -> None:
         changed = self.status is None or msg.phase != self.status.phase
         self.status = msg
-        if changed or (msg.phase == "training" and time.monotonic() - self._last_status > 5.0):
+        if changed or (msg.phase == ScorerPhase.TRAINING and time.monotonic() - self._last_status > 5.0):
             self._last_status = time.monotonic()
             detail = msg.message
-            if msg.phase == "training" and msg.epoch:
+            if msg.phase == ScorerPhase.TRAINING and msg.epoch:
                 detail = (
                     f"restart {msg.restart + 1}/{msg.restarts_total}, epoch {msg.epoch}/{msg.epochs_total}, "
                     f"Var(alpha) {msg.dispersion:.2e}, ETA {msg.eta_s:.0f} s"
@@ -195,15 +228,13 @@ class Pipeline:
     # -- waiting --------------------------------------------------------------------------------
     def wait(self, condition, what: str, deadline: float) -> None:
         """Spin until `condition()`; raise PipelineError if a node exits, fails, or time runs out."""
-        from hetero_il_ros.nodes.trainer import FAILED
-
         while not condition():
             for n in self.nodes:
                 if n.proc.poll() is not None:
                     raise PipelineError(f"{n.name} exited with code {n.proc.returncode}; its log ends:\n{n.tail()}")
-            if self.status is not None and self.status.phase == "failed":
+            if self.status is not None and self.status.phase == ScorerPhase.FAILED:
                 raise PipelineError(f"the scorer failed: {self.status.message}")
-            if self.progress and self.progress[-1].message.startswith(FAILED):
+            if self.progress and self.progress[-1].phase == TrainerPhase.FAILED:
                 raise PipelineError(f"the trainer {self.progress[-1].message}")
             if time.monotonic() > deadline:
                 raise PipelineError(f"timed out after {self.args.timeout:.0f} s waiting for {what}")
@@ -233,27 +264,12 @@ class Pipeline:
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> None:
         from hetero_il_ros.bag_io.fleet_options import given_in_args
-        from hetero_il_ros.nodes.trainer import DONE
 
         a = self.args
         deadline = time.monotonic() + a.timeout
-        threads = {"torch_threads": a.threads}
         fleet_params = given_in_args(a)  # the user's fleet flags, passed on as the nodes' parameters
         self.start("ingest", {"fleet": a.fleet, **fleet_params})
-        self.start(
-            "trainer",
-            {
-                **threads,
-                "env_id": a.env,
-                "method": a.method,
-                "checkpoint_dir": self.out / "trainer",
-                "iterations": a.trainer_iterations,
-                "env_steps": a.env_steps,
-                "learning_starts": a.learning_starts,
-                "eval_episodes": a.eval_episodes,
-                "seed": a.seed,
-            },
-        )
+        self.start("trainer", {**self.params["trainer"], "checkpoint_dir": str(self.out / "trainer")})
         if a.alignment == "oracle":
             self.start("oracle", {"fleet": a.fleet, **fleet_params})
         self.wait(lambda: self.summary is not None and self.summary.finished, "ingest to finish", deadline)
@@ -264,26 +280,14 @@ class Pipeline:
         if len(accepted) < 2:
             raise PipelineError(f"ingest accepted {len(accepted)} demonstrators ({accepted}); Stage 1 needs 2 or more")
         self.say(f"ingest: {len(accepted)} demonstrators, {sum(r.accepted for r in self.summary.reports)} samples")
-        self.start(
-            "scorer",
-            {
-                **threads,
-                "output_dir": self.out / "scorer",
-                "expected_demonstrators": len(accepted),
-                "wait_for_verdict": a.alignment != "none",
-                "verdict_timeout_s": a.verdict_timeout,
-                "model": a.model,
-                "e_step": a.e_step,
-                "pool": a.pool,
-                "restarts": a.restarts,
-                "epochs": a.epochs,
-                "lr": a.lr,
-                "batch_size": a.batch_size,
-                "n_queries": a.queries,
-                "seed": a.seed,
-                "device": a.device,
-            },
-        )
+        scorer = {
+            "output_dir": str(self.out / "scorer"),
+            "expected_demonstrators": len(accepted),
+            "wait_for_verdict": a.alignment != "none",
+            "verdict_timeout_s": a.verdict_timeout_s,
+            "torch_threads": a.torch_threads,
+        }
+        self.start("scorer", {**scorer, **self.params["scorer"]})
         if a.alignment == "human":
             self.say(
                 f"answer the alignment query from another terminal: ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} "
@@ -291,7 +295,7 @@ class Pipeline:
             )
         self.wait(lambda: self.expertise is not None, "the scorer's expertise", deadline)
         self.print_expertise()
-        self.wait(lambda: self.progress and self.progress[-1].message.startswith(DONE), "the trainer", deadline)
+        self.wait(lambda: self.progress and self.progress[-1].phase == TrainerPhase.DONE, "the trainer", deadline)
 
     def print_expertise(self) -> None:
         from hetero_il_ros.tables import expertise_table, verdict_line
@@ -309,26 +313,27 @@ class Pipeline:
         print(verdict_line(e.trusted, e.trust_reasons))
         sys.stdout.flush()
 
+    def iteration_reports(self) -> list:
+        """The trainer's progress reports of iterations (not of a failure)."""
+        return [p for p in self.progress if p.phase != TrainerPhase.FAILED]
+
     def print_trainer(self) -> None:
         """The last iteration's report (a failure has been printed as the reason already)."""
-        from hetero_il_ros.nodes.trainer import FAILED
-
-        reports = [p for p in self.progress if not p.message.startswith(FAILED)]
+        reports = self.iteration_reports()
         if not reports:
             return
         p = reports[-1]
         print(
             f"trainer: iteration {p.iteration}, {p.env_steps} env steps, true return {p.eval_return:.1f}, "
             f"surrogate reward {p.surrogate_reward:.3f}, D_opt {p.dopt_size} ({p.dopt_changes} changed, "
-            f"stable {p.stable_iterations}, frozen {p.early_stopped})\n  {p.message}"
+            f"stable {p.stable_iterations}, frozen {p.dopt_frozen})\n  {p.message}"
         )
 
     def save_learning_curves(self) -> Path | None:
         """The trainer's progress as `hetero-il report --learning-curves` reads it: {name: [[iteration, value]]}."""
         from hetero_il_ros.core.atomic import atomic_write_text
-        from hetero_il_ros.nodes.trainer import FAILED
 
-        reports = [p for p in self.progress if not p.message.startswith(FAILED)]
+        reports = self.iteration_reports()
         if not reports:
             return None
         fields = {"true return": "eval_return", "surrogate reward": "surrogate_reward", "D_opt size": "dopt_size"}
@@ -342,11 +347,21 @@ class Pipeline:
 def _truth(args: argparse.Namespace) -> tuple[dict[str, float] | None, dict]:
     """Realised expertise per demonstrator from the fleet's labels (None for a fleet without them),
     and the fleet as read, with its skipped bags (for OUT/scorer/fleet.json)."""
-    from hetero_il_ros.cli import read_fleet_for
+    from hetero_il_ros.app.fleet_read import read_fleet_for
 
     dataset, read, truth = read_fleet_for(args.fleet, args)
     realised = None if truth is None else dict(zip(dataset.ids, truth.realised_alphas(dataset).tolist(), strict=True))
     return realised, read.description()
+
+
+def node_parameters(args: argparse.Namespace) -> dict[str, dict]:
+    """The scorer's Stage 1 parameters the options give, checked here as `hetero-il score` checks them, and
+    the trainer's as given: the trainer node checks them against the same declarations."""
+    from hetero_il_ros.app.training import TrainerSettings
+
+    stage1 = from_args(Stage1Settings, args)
+    stage1.config()  # the checks between settings (core/stage1_config.py)
+    return {"scorer": as_parameters(stage1), "trainer": options_given(TrainerSettings, args)}
 
 
 def _interrupt(signum: int, frame) -> None:
@@ -361,13 +376,12 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     say = Console()
     try:
         fleet = Path(args.fleet)
-        args.env = args.env or fleet_env_id(fleet)
-        if not args.env:
+        args.env_id = args.env_id or fleet_env_id(fleet)
+        if not args.env_id:
             raise ValueError(f"{fleet} does not name its task (no recording.env_id in fleet.yaml): pass --env")
-        if min(args.trainer_iterations, args.env_steps, args.eval_episodes) < 1:
-            raise ValueError("--trainer-iterations, --env-steps and --eval-episodes must be >= 1")
         out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
         truth, description = _truth(args)
+        params = node_parameters(args)
     except (FileNotFoundError, ValueError, FleetError, BagReadError, yaml.YAMLError) as err:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -385,13 +399,13 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return _run_pipeline(args, out, truth, description, say)
+        return _run_pipeline(args, params, out, truth, description, say)
     finally:
         lock.release()
 
 
 def _run_pipeline(
-    args: argparse.Namespace, out: Path, truth: dict[str, float] | None, description: dict, say: Console
+    args: argparse.Namespace, params: dict, out: Path, truth: dict[str, float] | None, description: dict, say: Console
 ) -> int:
     """The run itself, on an output folder this process holds."""
     from hetero_il_ros.core.atomic import atomic_write_text
@@ -400,15 +414,15 @@ def _run_pipeline(
     (out / "logs").mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "scorer" / FLEET_JSON, json.dumps(description, indent=2))
     domain = isolate_ros()
-    say(f"fleet {args.fleet}, task {args.env}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
+    say(f"fleet {args.fleet}, task {args.env_id}, output {out}, ROS_DOMAIN_ID {domain}, alignment by {args.alignment}")
     # SIGTERM must unwind like Ctrl-C, or the nodes would outlive the pipeline
     signal.signal(signal.SIGTERM, _interrupt)
-    pipeline = Pipeline(args, out, truth, say)
+    pipeline = Pipeline(args, params, out, truth, say)
     code, reason = EXIT_OK, ""
     try:
         pipeline.run()
     except PipelineError as err:
-        code, reason = EXIT_UNSCORABLE, str(err)
+        code, reason = EXIT_FAILED, str(err)
         say(f"{reason}; stopping the nodes")  # at once: stopping them can take seconds
     except KeyboardInterrupt:
         code, reason = EXIT_INTERRUPTED, "interrupted"
@@ -425,13 +439,14 @@ def _run_pipeline(
         return code
     if bad:
         print("hetero-il pipeline: a node did not stop cleanly (see above)", file=sys.stderr)
-        return EXIT_UNSCORABLE
+        return EXIT_FAILED
     say(f"done: scorer output {out / 'scorer'}, policy {out / 'trainer' / 'policy.safetensors'}, logs {out / 'logs'}")
     return EXIT_OK
 
 
 def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
     """`hetero-il pipeline`, registered on hetero-il's subparsers."""
+    from hetero_il_ros.app.training import TrainerSettings
     from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
 
     p = sub.add_parser(
@@ -453,23 +468,11 @@ def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
         "at alignment_console, or nobody (default otherwise)",
     )
     p.add_argument(
-        "--verdict-timeout", type=float, default=600.0, help="longest wait for a verdict, s (default %(default)s)"
-    )
-    p.add_argument(
         "--timeout", type=float, default=3600.0, help="longest the whole run may take, s (default %(default)s)"
     )
-    p.add_argument("--threads", type=int, default=1, help="torch threads per node (default %(default)s)")
+    add_arguments(p, ScorerSettings, ("verdict_timeout_s", "torch_threads"), {"verdict_timeout_s": 600.0})
     add_fleet_arguments(p)
-    _add_stage1_args(p)
-    g = p.add_argument_group("Stage 2 (the trainer node)")
-    g.add_argument("--env", help="gymnasium task (default: the one the fleet's manifest names)")
-    g.add_argument(
-        "--method", default="scoring", help="Stage 2 method, a non-oracle name of METHODS (default %(default)s)"
-    )
-    g.add_argument("--trainer-iterations", type=int, default=2, help="Stage 2 iterations (default %(default)s)")
-    g.add_argument("--env-steps", type=int, default=1000, help="SAC env steps per iteration (default %(default)s)")
-    g.add_argument("--learning-starts", type=int, default=1000, help="random warm-up env steps (default %(default)s)")
-    g.add_argument(
-        "--eval-episodes", type=int, default=3, help="evaluation episodes per iteration (default %(default)s)"
-    )
+    add_stage1_arguments(p)
+    g = p.add_argument_group("Stage 2 (the trainer node; by default a short run, env_id from the fleet's manifest)")
+    add_arguments(g, TrainerSettings, STAGE2_OPTIONS, SHORT_STAGE2)
     p.set_defaults(func=cmd_pipeline)

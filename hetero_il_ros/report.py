@@ -19,7 +19,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentQuery
+from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentQuery, AlignmentStatus
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.trust import LEVEL, Trust
 from hetero_il_ros.tables import verdict_word
@@ -39,11 +39,16 @@ DEFINITIONS = {
 PANEL_COLUMNS = 3
 
 ALIGNMENT_VERDICTS = {
-    "verified": "the expert agreed with the predicted labels: f and α̂ are used as trained",
-    "flipped": "a majority of the expert's answers said the labels were upside down: f and α̂ were flipped",
-    "no_answer": "nobody answered the queries: the orientation of f is unverified",
-    "inconsistent": INCONSISTENT_ADVICE,
-    "not_requested": "no expert was asked: the orientation of f is unverified (f and 1 − f fit the data equally)",
+    AlignmentStatus.VERIFIED: "the expert agreed with the predicted labels: f and α̂ are used as trained",
+    AlignmentStatus.FLIPPED: (
+        "a majority of the expert's answers said the labels were upside down: f and α̂ were flipped"
+    ),
+    AlignmentStatus.NO_ANSWER: "nobody answered the queries: the orientation of f is unverified",
+    AlignmentStatus.INCONSISTENT: INCONSISTENT_ADVICE,
+    AlignmentStatus.NOT_REQUESTED: (
+        "no expert was asked: the orientation of f is unverified (f and 1 − f fit the data equally)"
+    ),
+    AlignmentStatus.TIMEOUT: "no verdict arrived before the scorer's timeout: the orientation of f is unverified",
 }
 
 

@@ -27,7 +27,8 @@ def test_bad_arguments_exit_2_with_a_message(capsys):
 
 
 def test_stage1_flags_reach_the_fit_configuration():
-    from hetero_il_ros.cli import _stage1_config, build_parser
+    from hetero_il_ros.app.settings import stage1_config as _stage1_config
+    from hetero_il_ros.cli import build_parser
 
     flags = ["--pool", "episode", "--pool-steps", "3", "--restarts", "2"]
     config = _stage1_config(build_parser().parse_args(["score", "--fleet", "f", *flags]))

@@ -42,10 +42,10 @@ from hetero_il_msgs.msg import DemonstrationChunk, FleetExpertise, ScorerStatus 
 from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict  # noqa: E402
 from test_nodes import FAST, Watch, client, procs, write_fleet  # noqa: E402, F401 - `client` and `procs` are fixtures
 
+from hetero_il_ros.app.contracts import FLEET_DEMONSTRATIONS  # noqa: E402
 from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
 from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, chunk_to_msg  # noqa: E402
-from hetero_il_ros.nodes.ingest import DEMONSTRATIONS  # noqa: E402
 from hetero_il_ros.pipeline import NodeProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -426,7 +426,7 @@ def test_a_damaged_restart_cache_entry_is_discarded_with_a_warning_and_recompute
 
 
 def _publish_chunks(test_client, msgs) -> None:
-    pub = test_client.node.create_publisher(DemonstrationChunk, DEMONSTRATIONS, REPLAYED_STREAM)
+    pub = test_client.node.create_publisher(DemonstrationChunk, FLEET_DEMONSTRATIONS.at(), REPLAYED_STREAM)
     test_client.spin_until(lambda: pub.get_subscription_count() > 0, what="the scorer to subscribe")
     for m in msgs:
         pub.publish(m)

@@ -27,6 +27,9 @@ isolate_ros()
 
 from hetero_il_msgs.msg import DemonstrationChunk, DemonstratorExpertise, FleetExpertise, TrainerProgress  # noqa: E402
 
+from hetero_il_ros.app.contracts import DONE_PREFIX as DONE  # noqa: E402
+from hetero_il_ros.app.contracts import FAILED_PREFIX as FAILED  # noqa: E402
+from hetero_il_ros.app.training import POLICY, SOURCE  # noqa: E402
 from hetero_il_ros.cli import main as hetero_il  # noqa: E402
 from hetero_il_ros.cli_curation import load_learning_curves  # noqa: E402
 from hetero_il_ros.core.dataset import FleetDataset  # noqa: E402
@@ -35,7 +38,6 @@ from hetero_il_ros.core.em import Stage1Config, train_scoring_model  # noqa: E40
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator  # noqa: E402
 from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, chunk_to_msg  # noqa: E402
-from hetero_il_ros.nodes.trainer import DONE, FAILED, POLICY, SOURCE  # noqa: E402
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
 ALPHAS = [0.2, 0.8]
@@ -95,9 +97,10 @@ class FakeUpstream:
 
 
 class Progress:
-    def __init__(self, client: Client):
+    def __init__(self, client: Client, trainer: str = "trainer"):
         self.msgs: list[TrainerProgress] = []
-        client.node.create_subscription(TrainerProgress, "/trainer/progress", self.msgs.append, REPLAYED_STREAM)
+        topic = f"/{trainer}/progress"  # private to the trainer node: it moves with a new node name
+        client.node.create_subscription(TrainerProgress, topic, self.msgs.append, REPLAYED_STREAM)
 
     def iterations(self) -> list[int]:
         for m in self.msgs:
@@ -140,7 +143,7 @@ def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fl
         first.stop(signal.SIGKILL)
     done = int((tmp_path / "ckpt" / "latest").read_text().strip().removeprefix("iter_"))
     assert done >= 1
-    progress.msgs.clear()
+    progress = Progress(client, "trainer_again")
     second = NodeProcess("trainer", {**params, "iterations": done + 1}, tmp_path, node_name="trainer_again")
     try:
         client.spin_until(lambda: progress.iterations(), what="progress after the restart")

@@ -143,7 +143,10 @@ def declare_fleet_parameters(node) -> dict[str, Any]:
     for name, f in FIELDS.items():
         default = f.default
         ros_default = (list(default) or [""]) if isinstance(default, tuple) else default
-        value = node.declare_parameter(name, ros_default, ParameterDescriptor(description=f.metadata["help"])).value
+        choices = f.metadata["choices"]
+        text = f.metadata["help"] + (f" (one of {' | '.join(choices)})" if choices else "")
+        descriptor = ParameterDescriptor(description=text, read_only=True)  # read once, when the node starts
+        value = node.declare_parameter(name, ros_default, descriptor).value
         value = coerce(name, list(value) if isinstance(default, tuple) else value, f"parameter {name}")
         if value != default:
             given[name] = value

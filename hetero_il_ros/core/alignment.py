@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -42,25 +43,40 @@ INCONSISTENT_ADVICE = (
 )
 
 
+class AlignmentStatus(StrEnum):
+    """What the alignment check concluded: the one list of statuses, which FleetExpertise.alignment
+    carries (its ALIGNMENT_* constants) and run output records."""
+
+    VERIFIED = "verified"  # the expert agreed with the predicted labels
+    FLIPPED = "flipped"  # a majority said they were upside down: f and alpha were flipped
+    INCONSISTENT = "inconsistent"  # one label mostly right, the other mostly wrong: f kept as trained
+    NO_ANSWER = "no_answer"  # asked, nobody answered
+    NOT_REQUESTED = "not_requested"  # nobody was asked
+    TIMEOUT = "timeout"  # no verdict arrived before the scorer's verdict timeout
+
+
+ANSWERED = (AlignmentStatus.VERIFIED, AlignmentStatus.FLIPPED, AlignmentStatus.INCONSISTENT)
+
+
 @dataclass(frozen=True)
 class AlignmentOutcome:
-    status: str  # verified | flipped | inconsistent | no_answer | not_requested | timeout
+    status: AlignmentStatus
     queries: tuple[AlignmentQuery, ...] = ()
     label_correct: tuple[bool, ...] = ()
 
     @property
     def flipped(self) -> bool:
-        return self.status == "flipped"
+        return self.status == AlignmentStatus.FLIPPED
 
     @property
     def answered(self) -> bool:
         """An expert gave a verdict (whatever it was)."""
-        return self.status in ("verified", "flipped", "inconsistent")
+        return self.status in ANSWERED
 
     @property
     def advice(self) -> str | None:
         """What the user must be told about this verdict, if anything."""
-        return INCONSISTENT_ADVICE if self.status == "inconsistent" else None
+        return INCONSISTENT_ADVICE if self.status == AlignmentStatus.INCONSISTENT else None
 
 
 def select_queries(
@@ -111,16 +127,16 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     (BENCHMARKS.md, session 4). They give "inconsistent", which the user sees, and f is left as
     it is. A tie or silence leaves f as it is too."""
     if answers is None:
-        return AlignmentOutcome("no_answer", tuple(queries))
+        return AlignmentOutcome(AlignmentStatus.NO_ANSWER, tuple(queries))
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
     pairs = list(zip(queries, answers, strict=True))
     leans = {_lean([a for q, a in pairs if q.predicted_optimal == side]) for side in (True, False)}
     if {1, -1} <= leans:  # one label mostly right, the other mostly wrong
-        status = "inconsistent"
+        status = AlignmentStatus.INCONSISTENT
     else:
-        status = "flipped" if _lean(answers) < 0 else "verified"
+        status = AlignmentStatus.FLIPPED if _lean(answers) < 0 else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
 
 

@@ -40,82 +40,27 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, QueryCallback, decide, select_queries
+from hetero_il_ros.core.alignment import (
+    AlignmentOutcome,
+    AlignmentQuery,
+    AlignmentStatus,
+    QueryCallback,
+    decide,
+    select_queries,
+)
 from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.components import components_loss, log_posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.pooling import POOLS, homogeneity_evidence, pool_fleet
+from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
-E_STEPS = ("hard", "soft", "posterior", "hybrid")
-# the paper's T | core/components.py | core/consensus.py | auto: paper or consensus, whichever fits (fit_stage1)
-MODELS = ("paper", "components", "consensus", "auto")
-CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
 # classifier's: then one shared π_sub explains who recorded what as well as an unconstrained model
 ADEQUACY = 0.9
-
-
-@dataclass(frozen=True)
-class Stage1Config:
-    """Defaults are the paper's Table 13 unless a measurement in BENCHMARKS.md says otherwise."""
-
-    hidden: tuple[int, ...] = (256, 256)  # MLP widths of f
-    lr: float = 1e-4  # Adam learning rate
-    batch_size: int = 1000
-    epochs: int = 50  # M-step epochs per restart
-    e_step_every: int = 5  # epochs between E-steps
-    restarts: int = 5  # R random initialisations
-    alpha_init: tuple[float, float] = (0.1, 0.9)  # alpha ~ U(low, high) at each restart
-    alpha_prime: float = 0.5  # a' of Eq. 5: expected expertise where f is deployed
-    dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
-    model: str = "auto"  # auto | paper: Eq. 5's T | consensus | components (MODELS)
-    occam: float = 0.1  # components: weight of the preference for components every operator shares
-    e_step: str = "hard"  # paper: hard | soft | posterior | hybrid (components: always the posterior mean)
-    posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule
-    pool: str = "episode"  # sample (the paper's) | episode: pool f's log-odds over each episode
-    pool_steps: int = 2  # episode: how many final E-steps pool (pooling a barely trained f collapses alpha)
-    holdout: float = 0.1  # fraction of each demonstrator held out to test that f predicts anything
-    min_heldout_t: float = 2.0  # a restart must beat the priors on held-out data by this many std errors
-    n_queries: int = 5  # alignment queries asked of the expert
-    seed: int = 0
-    device: str = "cpu"
-    workers: int = 0  # restarts run side by side in this many processes (0: one per core, 1: here, in turn)
-
-    def __post_init__(self) -> None:
-        if self.model not in MODELS:
-            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
-        if self.occam < 0:
-            raise ValueError(f"occam must be >= 0, got {self.occam}")
-        if self.e_step not in E_STEPS:
-            raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
-        if self.pool not in POOLS:
-            raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0 (0: one per core), got {self.workers}")
-        if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:
-            raise ValueError("restarts, epochs, e_step_every, batch_size and pool_steps must all be >= 1")
-        if not 0.0 <= self.holdout < 0.5:
-            raise ValueError(f"holdout must lie in [0, 0.5), got {self.holdout}")
-        if not 0.0 < self.alpha_prime < 1.0:
-            raise ValueError(f"alpha_prime must lie in (0, 1), got {self.alpha_prime}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(f"device {self.device!r} requested but this machine has no CUDA device; use 'cpu'")
-
-    def total_epochs(self) -> int:
-        """Training epochs a fit runs (for progress bars): restarts, classifier folds, or both for auto."""
-        per_model = {"consensus": CONSENSUS_FOLDS, "auto": self.restarts + CONSENSUS_FOLDS}
-        return per_model.get(self.model, self.restarts) * self.epochs
-
-    def fingerprint_fields(self) -> dict:
-        """What determines a restart's outcome (not how many restarts, where, or the queries)."""
-        d = asdict(self)
-        for k in ("restarts", "device", "n_queries", "workers"):
-            d.pop(k)
-        return d
 
 
 @dataclass(frozen=True)
@@ -204,7 +149,7 @@ class Stage1Result:
         its alternative (the paper's model: alpha -> 1 - alpha, f -> 1 - f) in f, alpha and every score."""
         if outcome.flipped and self.model.head == "consensus":
             # π* is what the operators share: there is no alternative to call optimal instead
-            outcome = AlignmentOutcome("inconsistent", outcome.queries, outcome.label_correct)
+            outcome = AlignmentOutcome(AlignmentStatus.INCONSISTENT, outcome.queries, outcome.label_correct)
         if outcome.flipped:
             self.model.flip()
             self.alpha, self.sigma = self.sigma, self.alpha
@@ -246,6 +191,17 @@ class Stage1Result:
             "homogeneity": self.homogeneity,
             "selected_restart": self.selected,
             "alignment": self.alignment.status,
+            # the queries as asked (scores and labels before any flip) and the answers given
+            "alignment_queries": [
+                {
+                    "demonstrator_id": q.demonstrator_id,
+                    "index": int(q.index),
+                    "score": float(q.score),
+                    "predicted_optimal": bool(q.predicted_optimal),
+                }
+                for q in self.alignment.queries
+            ],
+            "alignment_answers": [bool(a) for a in self.alignment.label_correct],
             "config": asdict(self.config),
             "restarts": [r.summary() for r in self.restarts],
             "timing": self.timing,
@@ -467,7 +423,7 @@ def _fit_em(
         scores,
         results,
         best.restart,
-        AlignmentOutcome("not_requested"),
+        AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
         config,
         {"train_s": train_s, "restart_s": [res.seconds for res in results]},
         dataset.dropped,
@@ -501,7 +457,8 @@ def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
             f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
             f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
             "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
-            "dispersion_eps / min_heldout_t if small differences are expected."
+            "dispersion_eps / min_heldout_t (hetero-il --dispersion-eps / --min-heldout-t, or the scorer's "
+            "parameters of those names) if small differences are expected."
         )
     return accepted
 

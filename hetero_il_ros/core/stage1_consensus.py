@@ -18,10 +18,11 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from hetero_il_ros.core.alignment import AlignmentOutcome
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.consensus import calibrate_temperature, fit_weights, posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
+from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
@@ -30,7 +31,6 @@ STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: 
 def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, started: float):
     """A Stage1Result (alignment not yet asked) of the consensus model; see the module docstring."""
     from hetero_il_ros.core.em import (
-        CONSENSUS_FOLDS,
         RestartResult,
         Stage1Progress,
         Stage1Result,
@@ -116,7 +116,7 @@ def fit_consensus(dataset: FleetDataset, config, progress: Callable | None, star
         pool_fleet(raw, dataset, config.pool),
         restarts,
         selected,
-        AlignmentOutcome("not_requested"),
+        AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
         config,
         {"train_s": train_s, "restart_s": [f["seconds"] for f in folds]},
         dataset.dropped,
@@ -135,7 +135,6 @@ def _head(model, weights: np.ndarray, temperature: float) -> dict[str, torch.Ten
 
 def _folds(dataset: FleetDataset, config) -> np.ndarray:
     """Each sample's fold: whole episodes per fold when episodes are recorded, else single samples."""
-    from hetero_il_ros.core.em import CONSENSUS_FOLDS
 
     rng = np.random.default_rng(config.seed + 104_729)
     out = []

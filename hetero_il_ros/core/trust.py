@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hetero_il_ros.core.alignment import AlignmentStatus
+
 if TYPE_CHECKING:
     from hetero_il_ros.core.dataset import FleetDataset
     from hetero_il_ros.core.em import Stage1Result
@@ -111,7 +113,7 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
     low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]), 0.0, 1.0)
     high = np.clip(np.maximum.reduce([boot_high, fit_high, label_high]), 0.0, 1.0)
     reasons = []
-    if result.alignment.status == "inconsistent":
+    if result.alignment.status == AlignmentStatus.INCONSISTENT:
         reasons.append("the expert's answers contradict the labels: which samples are optimal is in doubt")
     advice = result.pooling_advice()
     if advice and result.pooled:

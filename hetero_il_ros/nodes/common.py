@@ -1,4 +1,4 @@
-"""What every node shares: QoS chosen on purpose, parameter declaration, message conversion, clean shutdown."""
+"""What every node shares: QoS chosen on purpose, message conversion, clean shutdown (parameters: parameters.py)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,13 @@ from collections.abc import Callable
 
 import numpy as np
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from hetero_il_ros.app.contracts import EXIT_FAILED
+from hetero_il_ros.app.settings import SettingError
 from hetero_il_ros.fleet_transport import Chunk
 from hetero_il_ros.supervision import die_with_parent
 
@@ -37,11 +38,6 @@ REPLAYED_STREAM = QoSProfile(
 )
 # Status: only the newest matters, losing one is harmless.
 STATUS = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-
-
-def declare(node: Node, name: str, default, description: str):
-    """Declare a parameter with its description and return its value."""
-    return node.declare_parameter(name, default, ParameterDescriptor(description=description)).value
 
 
 def f32(values: np.ndarray) -> array.array:
@@ -123,7 +119,8 @@ def chunk_from_msg(msg) -> Chunk:
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     """Spin until SIGINT/SIGTERM, or until the node sets `exit_code` (it failed), then close and destroy
-    the node and shut rclpy down; 0 on a clean stop, else the node's `exit_code`.
+    the node and shut rclpy down; 0 on a clean stop, else the node's `exit_code` (EXIT_FAILED, with the
+    reason and no traceback, when a parameter breaks its declaration).
 
     The stop signals are handled here, not by rclpy: rclpy's handler wakes `spin` through a guard
     condition, and once in about 150 stops a SIGTERM was lost that way (the node then waited in
@@ -140,7 +137,11 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     node, executor = None, SingleThreadedExecutor()
     try:
-        node = make_node()
+        try:
+            node = make_node()
+        except SettingError as err:  # a parameter outside its declared range or choices: say which, no traceback
+            print(f"error: {err}", file=sys.stderr, flush=True)
+            return EXIT_FAILED
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok() and getattr(node, "exit_code", None) is None:
             executor.spin_once(timeout_sec=POLL_S)

@@ -16,20 +16,22 @@ from hetero_il_msgs.msg import ScorerStatus
 from hetero_il_msgs.srv import GetAlignmentQuery, SubmitAlignmentVerdict
 from rclpy.node import Node
 
+from hetero_il_ros.app.contracts import ALIGNMENT_QUERY, ALIGNMENT_VERDICT, SCORER_STATUS, ScorerPhase
+from hetero_il_ros.app.settings import OracleSettings
 from hetero_il_ros.bag_io.fleet import dataset_of, load_ground_truth, read_fleet
 from hetero_il_ros.bag_io.fleet_options import declare_fleet_parameters
 from hetero_il_ros.bag_io.reader import BagReadError
 from hetero_il_ros.core.alignment import AlignmentQuery, GroundTruthOracle
 from hetero_il_ros.core.errors import FleetError
-from hetero_il_ros.nodes.common import STATUS, declare, run
-from hetero_il_ros.nodes.scorer import QUERY_SRV, STATUS_TOPIC, VERDICT_SRV
+from hetero_il_ros.nodes.common import STATUS, run
+from hetero_il_ros.nodes.parameters import declare_settings
 
 
 class OracleNode(Node):
     def __init__(self) -> None:
         super().__init__("oracle")
-        fleet = declare(self, "fleet", "", "the fleet with its labels (oracle_labels or the evaluation topic)")
-        self.n = declare(self, "n", 0, "samples to ask for (0: the scorer's default)")
+        settings = declare_settings(self, OracleSettings)
+        fleet, self.n = settings.fleet, settings.n
         given = declare_fleet_parameters(self)
         self.oracle: GroundTruthOracle | None = None
         try:
@@ -42,12 +44,15 @@ class OracleNode(Node):
             self.get_logger().error(f"no ground truth to answer alignment queries from, answering none: {err}")
         self.answered = 0
         self._busy = False
-        self._query = self.create_client(GetAlignmentQuery, QUERY_SRV)
-        self._verdict = self.create_client(SubmitAlignmentVerdict, VERDICT_SRV)
-        self.create_subscription(ScorerStatus, STATUS_TOPIC, self._on_status, STATUS)
+        self._query = self.create_client(GetAlignmentQuery, ALIGNMENT_QUERY.used)
+        self._verdict = self.create_client(SubmitAlignmentVerdict, ALIGNMENT_VERDICT.used)
+        sub = self.create_subscription(ScorerStatus, SCORER_STATUS.used, self._on_status, STATUS)
+        self.get_logger().info(
+            f"waiting on {sub.topic_name} for a scorer awaiting a verdict, to answer {self._query.srv_name}"
+        )
 
     def _on_status(self, status: ScorerStatus) -> None:
-        if self.oracle is None or status.phase != "awaiting_verdict" or self._busy:
+        if self.oracle is None or status.phase != ScorerPhase.AWAITING_VERDICT or self._busy:
             return
         if not self._query.service_is_ready():
             return

@@ -1,6 +1,12 @@
 # Progress of the scorer, published periodically.
+# Values of `phase` (app/contracts.py ScorerPhase; a test keeps them equal).
+string PHASE_WAITING="waiting"                    # collecting the fleet
+string PHASE_TRAINING="training"                  # Stage 1 is fitting
+string PHASE_AWAITING_VERDICT="awaiting_verdict"  # a model is held; an alignment verdict is awaited
+string PHASE_DONE="done"                          # expertise and scores are published
+string PHASE_FAILED="failed"                      # Stage 1 failed: `message` says why; the node exits with code 1
 std_msgs/Header header     # stamp = time of the status
-string phase               # waiting | training | awaiting_verdict | done | failed
+string phase               # one of the PHASE_* values above
 uint32 restart             # current EM restart, from 0
 uint32 restarts_total      # EM restarts planned
 uint32 epoch               # current training epoch within the restart, from 0

@@ -1,0 +1,154 @@
+"""The scoring and training sessions without ROS: what the scorer and trainer nodes drive, driven here."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from hetero_il_ros.app.contracts import ScorerPhase, TrainerPhase
+from hetero_il_ros.app.scoring import ANSWERED_BY, ScoringSession
+from hetero_il_ros.app.settings import ScorerSettings
+from hetero_il_ros.app.training import POLICY, Expertise, TrainerSettings, TrainingSession
+from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.synthetic import synthetic_fleet
+from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
+
+LOG = logging.getLogger("test_sessions")
+
+
+@dataclass
+class Fleet:
+    """A fleet as the scorer node holds it: the real assembler, filled with the real chunks."""
+
+    assembler: FleetAssembler
+    last_chunk: float = 0.0
+    finished: bool | None = None
+    error: str = ""
+
+
+def assembled(dataset) -> Fleet:
+    asm = FleetAssembler()
+    for d in dataset:
+        for c in make_chunks("test", d.demonstrator_id, "", d.states, d.actions, d.episodes, np.arange(len(d)), 300):
+            asm.add(c)
+    return Fleet(asm)
+
+
+def run_until(condition, timeout: float = 120.0, tick=None) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        if tick:
+            tick()
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def fleet():
+    return synthetic_fleet([0.15, 0.5, 0.85], samples=800, separation=6.0, seed=0, episode_length=50)
+
+
+def test_scoring_collects_fits_awaits_the_verdict_publishes_and_saves_the_exchange(tmp_path, fleet, fast_config):
+    dataset, truth, _ = fleet
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3)
+    session = ScoringSession(settings, fast_config, LOG, published.append)
+    source = assembled(dataset)
+    assert session.query(0).message.startswith("no model yet (phase waiting)")
+    session.tick(source)
+    assert session.phase == ScorerPhase.TRAINING
+    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT)
+    assert not published  # held for the verdict
+    asked = session.query(0)
+    assert asked.ok and len(asked.queries) == fast_config.n_queries
+    assert not session.verdict("nope", [], False).ok
+    answers = GroundTruthOracle(session.dataset, truth)(asked.queries)
+    assert not session.verdict(asked.query_id, answers[:-1], False).ok  # one answer short: refused, nothing changed
+    assert session.phase == ScorerPhase.AWAITING_VERDICT and not published
+    took = session.verdict(asked.query_id, answers, False)
+    assert took.ok and session.phase == ScorerPhase.DONE and len(published) == 1
+    assert published[0].run_id.endswith("-r1") and published[0].result.alignment.status in ("verified", "flipped")
+    again = session.verdict(asked.query_id, answers, True)
+    assert not again.ok and "is already answered" in again.message
+    meta = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
+    stored = [(q["demonstrator_id"], q["index"], q["predicted_optimal"]) for q in meta["alignment_queries"]]
+    assert stored == [(q.demonstrator_id, q.index, q.predicted_optimal) for q in asked.queries]
+    assert meta["alignment_answers"] == list(answers) and meta["alignment_answered_by"] == ANSWERED_BY
+    part = session.scores("demo_1", 10, 20)
+    np.testing.assert_array_equal(part.scores, published[0].result.scores[1][10:20])
+    session.close()
+
+
+def test_without_a_verdict_in_time_the_result_is_published_as_timeout(tmp_path, fleet, fast_config):
+    dataset, _, _ = fleet
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3, verdict_timeout_s=0.0)
+    session = ScoringSession(settings, fast_config, LOG, published.append)
+    source = assembled(dataset)
+    run_until(lambda: session.phase == ScorerPhase.DONE, tick=lambda: session.tick(source))
+    assert published[0].result.alignment.status == AlignmentStatus.TIMEOUT
+    assert session.message == "no verdict before the timeout: orientation unverified"
+    session.close()
+
+
+def test_a_fleet_that_cannot_be_read_fails_the_session_with_its_reason(tmp_path, fast_config):
+    session = ScoringSession(ScorerSettings(output_dir=str(tmp_path / "out")), fast_config, LOG, print)
+    session.tick(Fleet(FleetAssembler(), finished=True, error="cannot read the fleet 'x'"))
+    assert (session.phase, session.message) == (ScorerPhase.FAILED, "cannot read the fleet 'x'")
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def hopper_model(tmp_path_factory):
+    """A Stage 1 model of two demonstrators of Hopper's dimensions, saved as the scorer saves one."""
+    from hetero_il_ros.core.em import Stage1Config, train_scoring_model
+
+    rng = np.random.default_rng(0)
+    arrays = {f"demo_{i}": (rng.normal(size=(200, 11)), rng.normal(size=(200, 3)).clip(-1, 1)) for i in range(2)}
+    dataset = FleetDataset.from_arrays(arrays)
+    model = train_scoring_model(dataset, np.array([0.3, 0.7]), Stage1Config(hidden=(16, 16), epochs=2))
+    model_dir = tmp_path_factory.mktemp("scorer") / "model"
+    meta = {"demonstrators": dataset.ids, "alpha": [0.3, 0.7], "alpha_prime": 0.5, "run_id": "r", "revision": 1}
+    model.save(model_dir, meta)
+    return dataset, Expertise("r-r1", "verified", str(model_dir), tuple(dataset.ids), (200, 200))
+
+
+TINY = TrainerSettings(env_steps=100, learning_starts=50, f_steps=5, eval_episodes=1, iterations=1)
+
+
+def test_training_starts_reports_each_iteration_and_resumes_from_its_checkpoint(tmp_path, hopper_model):
+    dataset, expertise = hopper_model
+    reports = []
+    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
+    assert session.wanted() is None
+    session.offer(dataclasses.replace(expertise, run_id="r-r0"))  # model_dir holds r-r1: stale, not taken
+    assert session.wanted() is None
+    session.offer(expertise)
+    assert session.wanted() == list(expertise.ids)
+    session.start(dataset)
+    run_until(lambda: not session.running())
+    assert [(r.phase, r.iteration) for r in reports] == [(TrainerPhase.DONE, 1)] and (tmp_path / POLICY).is_file()
+    resumed = TrainingSession(
+        dataclasses.replace(TINY, checkpoint_dir=str(tmp_path), iterations=2), LOG, reports.append
+    )
+    resumed.offer(expertise)
+    resumed.start(dataset)
+    run_until(lambda: not resumed.running())
+    assert [(r.phase, r.iteration) for r in reports[1:]] == [(TrainerPhase.DONE, 2)]  # on from 1, not from 0
+
+
+def test_a_fleet_of_other_sizes_than_the_model_s_fails_the_training(tmp_path, hopper_model):
+    dataset, expertise = hopper_model
+    reports = []
+    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
+    session.offer(dataclasses.replace(expertise, num_samples=(200, 199)))
+    session.start(dataset)
+    assert session.phase == TrainerPhase.FAILED and reports[-1].phase == TrainerPhase.FAILED
+    assert "the fleet received has [200, 200] samples, the expertise scored [200, 199]" in reports[-1].message
