@@ -118,8 +118,9 @@ def add_arguments(group, cls: type, names: tuple[str, ...] | None = None, defaul
 def from_args(cls: type, args: argparse.Namespace):
     """The settings the options of `add_arguments` gave, checked (SettingError names the option); settings
     without an option keep their default."""
-    checked = {d.name: d.check(getattr(args, d.name), d.flag) for d in declared(cls) if hasattr(args, d.name)}
-    return cls(**checked)
+    given = options_given(cls, args)
+    checked = {d.name: d.check(given[d.name], d.flag) for d in declared(cls) if d.name in given}
+    return cls(**{name: tuple(v) if isinstance(v, list) else v for name, v in checked.items()})  # nargs: a list
 
 
 def options_given(cls: type, args: argparse.Namespace) -> dict[str, Any]:
