@@ -26,7 +26,6 @@ receive time) for the scores: scrubbing either shows every operator's score at t
 
 from __future__ import annotations
 
-import argparse
 import socket
 from collections.abc import Mapping
 from contextlib import ExitStack
@@ -37,6 +36,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from hetero_il_ros.app.settings import VIEWERS, ViewerSettings
 from hetero_il_ros.core.atomic import atomic_target
 from hetero_il_ros.core.trust import LEVEL, Trust
 from hetero_il_ros.tables import verdict_line
@@ -45,7 +45,6 @@ if TYPE_CHECKING:
     from hetero_il_ros.core.dataset import FleetDataset
     from hetero_il_ros.core.em import Stage1Progress, Stage1Result
 
-VIEWERS = ("none", "rerun")
 RRD_SUFFIX = ".rrd"
 RRD_MAGIC = b"RRF"  # every Rerun recording begins with it (the format version follows)
 APPLICATION_ID = "hetero_il_ros"
@@ -78,29 +77,6 @@ class FleetView:
 
 
 DEFAULT_RECORDING = "stage1.rrd"  # in the run's output folder, when no path is given
-# the sink's settings, one definition for the scorer's parameters and `hetero-il score`'s flags (--viewer-out, ...)
-SETTINGS = {
-    "viewer": ("none", f"live view of the fit: {' | '.join(VIEWERS)} (a .rrd recording: open it with `rerun FILE`)"),
-    "viewer_out": (
-        "",
-        f"the recording's path, ending in {RRD_SUFFIX} (default: {DEFAULT_RECORDING} in the output folder)",
-    ),
-    "viewer_url": (
-        "",
-        "also stream the recording while it is made to a running viewer at this gRPC address, "
-        "e.g. rerun+http://127.0.0.1:9876/proxy (what a plain `rerun` listens on)",
-    ),
-}
-
-
-def add_viewer_arguments(parser: argparse.ArgumentParser) -> None:
-    """`--viewer`, `--viewer-out`, `--viewer-url`: SETTINGS as flags."""
-    g = parser.add_argument_group("live view")
-    for name, (default, text) in SETTINGS.items():
-        choices = VIEWERS if name == "viewer" else None
-        g.add_argument(f"--{name.replace('_', '-')}", default=default, choices=choices, help=text)
-
-
 def recording_path(given: str, output_dir: str | Path | None) -> Path | None:
     """The recording's path: `given`, else DEFAULT_RECORDING in `output_dir` (None when there is neither)."""
     if given:
@@ -126,22 +102,22 @@ def check_output(path: str | Path) -> Path:
 
 
 def open_viewer(
-    settings: Mapping[str, Any], output_dir: str | Path | None, fleet: FleetView, run_id: str = ""
+    settings: ViewerSettings, output_dir: str | Path | None, fleet: FleetView, run_id: str = ""
 ) -> RerunViewer | None:
-    """The sink that `settings` (SETTINGS by name: parameters, or the flags' namespace as a dict) ask for,
-    started; None for "none". ViewerError for an unknown viewer, a missing or bad path, or no rerun-sdk."""
-    kind = settings["viewer"]
+    """The sink that `settings` ask for, started; None for "none". ViewerError for an unknown viewer,
+    a missing or bad path, or no rerun-sdk."""
+    kind = settings.viewer
     if kind in ("", "none"):
         return None
     if kind != "rerun":
         raise ViewerError(f"viewer {kind!r} is not one of {VIEWERS}")
-    path = recording_path(settings["viewer_out"], output_dir)
+    path = recording_path(settings.viewer_out, output_dir)
     if path is None:
         raise ViewerError(
             "viewer rerun needs a path for its recording: give viewer_out (--viewer-out), or an output folder"
         )
     viewer = RerunViewer()
-    viewer.start(path, fleet, run_id, settings["viewer_url"])
+    viewer.start(path, fleet, run_id, settings.viewer_url)
     return viewer
 
 

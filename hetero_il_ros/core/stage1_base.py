@@ -10,20 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, select_queries
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, AlignmentStatus, select_queries
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.scoring_model import ScoringModel
-
-if TYPE_CHECKING:
-    from hetero_il_ros.core.em import Stage1Config
-
-CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
+from hetero_il_ros.core.stage1_config import Stage1Config
 
 
 @dataclass(frozen=True)
@@ -113,7 +108,7 @@ class Stage1Result:
         its alternative (the paper's model: alpha -> 1 - alpha, f -> 1 - f) in f, alpha and every score."""
         if outcome.flipped and self.model.head == "consensus":
             # π* is what the operators share: there is no alternative to call optimal instead
-            outcome = AlignmentOutcome("inconsistent", outcome.queries, outcome.label_correct)
+            outcome = AlignmentOutcome(AlignmentStatus.INCONSISTENT, outcome.queries, outcome.label_correct)
         if outcome.flipped:
             self.model.flip()
             self.alpha, self.sigma = self.sigma, self.alpha
@@ -155,6 +150,17 @@ class Stage1Result:
             "homogeneity": self.homogeneity,
             "selected_restart": self.selected,
             "alignment": self.alignment.status,
+            # the queries as asked (scores and labels before any flip) and the answers given
+            "alignment_queries": [
+                {
+                    "demonstrator_id": q.demonstrator_id,
+                    "index": int(q.index),
+                    "score": float(q.score),
+                    "predicted_optimal": bool(q.predicted_optimal),
+                }
+                for q in self.alignment.queries
+            ],
+            "alignment_answers": [bool(a) for a in self.alignment.label_correct],
             "config": asdict(self.config),
             "restarts": [r.summary() for r in self.restarts],
             "timing": self.timing,
@@ -171,7 +177,8 @@ def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
             f"all {len(results)} EM restarts failed: their expertise estimates collapsed or f predicted nothing "
             f"on held-out samples ({details}). The fleet looks homogeneous: with every operator equally "
             "skilled, expertise is not identifiable. Add demonstrators of visibly different skill, or lower "
-            "dispersion_eps / min_heldout_t if small differences are expected."
+            "dispersion_eps / min_heldout_t (hetero-il --dispersion-eps / --min-heldout-t, or the scorer's "
+            "parameters of those names) if small differences are expected."
         )
     return accepted
 

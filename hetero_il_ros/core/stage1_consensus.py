@@ -14,18 +14,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch.nn.functional import cross_entropy
 
-from hetero_il_ros.core.alignment import AlignmentOutcome
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.consensus import calibrate_temperature, fit_weights, posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.stage1_base import (
-    CONSENSUS_FOLDS,
     Plan,
     RestartResult,
     Stage1Result,
@@ -36,9 +34,7 @@ from hetero_il_ros.core.stage1_base import (
     new_classifier,
     train_epoch,
 )
-
-if TYPE_CHECKING:
-    from hetero_il_ros.core.em import Stage1Config
+from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS, Stage1Config
 
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
 
@@ -119,7 +115,7 @@ def _finish(
         pool_fleet(raw, dataset, config.pool),
         restarts,
         selected,
-        AlignmentOutcome("not_requested"),
+        AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
         config,
         {"train_s": train_s, "restart_s": [f["seconds"] for f in folds]},
         dataset.dropped,
