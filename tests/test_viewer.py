@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import socket
@@ -20,6 +21,7 @@ import rerun_cli
 from rerun.chunk import RrdReader
 from test_curation import write_fleet
 
+from hetero_il_ros.app.settings import ViewerSettings
 from hetero_il_ros.bag_io.reader import read_demo_bag
 from hetero_il_ros.cli import EXIT_USAGE, main
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
@@ -33,8 +35,8 @@ RERUN = Path(rerun_cli.__file__).parent / "rerun"
 SCORE = ["score", "--restarts", "1", "--epochs", "10", "--lr", "1e-3", "--batch-size", "300", "--accept-untrusted"]
 
 
-def rerun_settings(out: Path | str = "", url: str = "") -> dict[str, str]:
-    return {"viewer": "rerun", "viewer_out": str(out), "viewer_url": url}
+def rerun_settings(out: Path | str = "", url: str = "") -> ViewerSettings:
+    return ViewerSettings(viewer="rerun", viewer_out=str(out), viewer_url=url)
 
 
 def read_recording(path: Path) -> tuple[tuple[str, str], dict[str, list[dict]]]:
@@ -194,9 +196,9 @@ def test_a_path_that_is_no_recording_is_refused_and_left_as_it_was(tmp_path, nam
 
 def test_unknown_viewers_missing_paths_and_a_missing_sdk_are_clear_errors(tmp_path, monkeypatch):
     fleet = FleetView.of(synthetic_fleet([0.3, 0.7], samples=100, seed=0)[0])
-    assert open_viewer({"viewer": "none", "viewer_out": "", "viewer_url": ""}, tmp_path, fleet) is None
+    assert open_viewer(ViewerSettings(), tmp_path, fleet) is None
     with pytest.raises(ViewerError, match=r"'foxglove' is not one of \('none', 'rerun'\)"):
-        open_viewer({**rerun_settings(), "viewer": "foxglove"}, tmp_path, fleet)
+        open_viewer(dataclasses.replace(rerun_settings(), viewer="foxglove"), tmp_path, fleet)
     with pytest.raises(ViewerError, match="needs a path for its recording: give viewer_out"):
         open_viewer(rerun_settings(), None, fleet)
     for url in ("localhost:9876", "http://127.0.0.1:9876/proxy"):
