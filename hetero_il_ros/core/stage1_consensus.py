@@ -19,36 +19,26 @@ import numpy as np
 import torch
 from torch.nn.functional import cross_entropy
 
+from hetero_il_ros.core import stage1_base as base
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.consensus import calibrate_temperature, fit_weights, posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
-from hetero_il_ros.core.stage1_base import (
-    Plan,
-    RestartResult,
-    Stage1Result,
-    acceptance,
-    accepted_restarts,
-    dispersion_check,
-    heldout_check,
-    new_classifier,
-    train_epoch,
-)
 from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS, Stage1Config
 
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
 
 
-def consensus_plan(dataset: FleetDataset, config: Stage1Config) -> Plan:
+def consensus_plan(dataset: FleetDataset, config: Stage1Config) -> base.Plan:
     """The consensus model as jobs (one classifier copy per fold) and its finish; see the module docstring."""
     x, z = dataset.features()
     fold_of = _folds(dataset, config)
     jobs = [(k, dataset, x, z, fold_of, config) for k in range(CONSENSUS_FOLDS)]
 
-    def finish(folds: list[dict], train_s: float) -> Stage1Result:
+    def finish(folds: list[dict], train_s: float) -> base.Stage1Result:
         return _finish(dataset, config, x, z, fold_of, folds, train_s)
 
-    return Plan("consensus", _train_fold, jobs, finish, CONSENSUS_FOLDS)
+    return base.Plan("consensus", _train_fold, jobs, finish, CONSENSUS_FOLDS)
 
 
 def _finish(
@@ -59,7 +49,7 @@ def _finish(
     fold_of: np.ndarray,
     folds: list[dict],
     train_s: float,
-) -> Stage1Result:
+) -> base.Stage1Result:
     """The calibrated out-of-fold classifier, the shares W fitted to it, and f from the best fold's copy."""
     logits = np.empty((len(x), len(dataset)), np.float64)
     for k, fold in enumerate(folds):
@@ -81,9 +71,10 @@ def _finish(
     restarts = []
     for i, run in enumerate(fit.starts):
         alpha = fit.alpha if i == fit.best else np.array(run["alpha"])
-        accepted, reason = acceptance([dispersion_check(alpha, config), heldout_check(gain, t_stat, config)])
+        checks = [base.dispersion_check(alpha, config), base.heldout_check(gain, t_stat, config)]
+        accepted, reason = base.acceptance(checks)
         restarts.append(
-            RestartResult(
+            base.RestartResult(
                 i,
                 config.seed,
                 np.array(run["init"]),
@@ -100,15 +91,15 @@ def _finish(
             )
         )
     if not restarts[fit.best].accepted:
-        accepted_restarts([restarts[fit.best]])  # raises NotIdentifiableError with the reasons
+        base.accepted_restarts([restarts[fit.best]])  # raises NotIdentifiableError with the reasons
     selected = fit.best
     alpha = fit.alpha.copy()
     weights = np.array(fit.starts[selected]["weights"])
-    model = new_classifier(dataset, x, config)
+    model = base.new_classifier(dataset, x, config)
     model.load_state_dict({**folds[best_fold]["state_dict"], **_head(model, weights, temperature)})
     model.eval()
     raw = dataset.split(posteriors(q, z, weights).astype(np.float32))
-    result = Stage1Result(
+    result = base.Stage1Result(
         dataset.ids,
         alpha,
         model,
@@ -164,11 +155,12 @@ def _train_fold(
     gen = torch.Generator().manual_seed(seed)
     train, test = fold_of != k, fold_of == k
     xt, zt = torch.from_numpy(x[train]), torch.from_numpy(z[train])
-    model = new_classifier(dataset, x, config)
+    model = base.new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     losses = []
     for epoch in range(1, config.epochs + 1):
-        losses.append(train_epoch(model, opt, xt, zt, config, gen, lambda xb, zb: cross_entropy(model.raw(xb), zb)))
+        loss = base.train_epoch(model, opt, xt, zt, config, gen, lambda xb, zb: cross_entropy(model.raw(xb), zb))
+        losses.append(loss)
         report((k, epoch, losses[-1]))
     model.eval()
     with torch.no_grad():
