@@ -26,13 +26,19 @@ from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
 
 
 def _progress_bar(config):
+    import numpy as np
     from tqdm import tqdm
 
     bar = tqdm(total=config.total_epochs(), desc="Stage 1", unit="epoch", file=sys.stderr, mininterval=0.5)
 
     def update(ev) -> None:
         bar.update(1)
-        bar.set_postfix(restart=f"{ev.restart + 1}/{ev.restarts}", loss=f"{ev.loss:.4f}", var=f"{ev.dispersion:.2e}")
+        # auto trains the paper's restarts and the consensus model's folds side by side: name the unit
+        unit = "fold" if ev.model == "consensus" else "restart"
+        shown = {"model": ev.model, unit: f"{ev.restart + 1}/{ev.restarts}", "loss": f"{ev.loss:.4f}"}
+        if np.isfinite(ev.dispersion):  # folds have no α̂ of their own until the shares are fitted
+            shown["var"] = f"{ev.dispersion:.2e}"
+        bar.set_postfix(shown)
         if bar.n >= bar.total:  # every model's every epoch (auto runs both models' jobs side by side)
             bar.close()
 

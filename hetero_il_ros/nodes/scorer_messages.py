@@ -24,7 +24,8 @@ def status_msg(session: ScoringSession) -> ScorerStatus:
         eta_s=math.nan,
     )
     if (p := session.progress) is not None:
-        msg.restart, msg.epoch, msg.dispersion = p.restart, p.epoch, p.dispersion
+        # k of R as the event counts them: auto reports the paper's restarts and then the consensus folds
+        msg.restart, msg.restarts_total, msg.epoch, msg.dispersion = p.restart, p.restarts, p.epoch, p.dispersion
         msg.eta_s = p.eta_s if session.phase == ScorerPhase.TRAINING else 0.0
     return msg
 
