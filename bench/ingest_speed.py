@@ -232,7 +232,7 @@ def run_ingest(client: Client, target: list[str], fleet: Path, chunk_size: int, 
         client.node.destroy_subscription(sub)
     asm = FleetAssembler()
     verdicts = [asm.add(chunk_from_msg(c)) for c in chunks]
-    assembled = sum(len(asm.arrays(d)[0]) for d in asm.complete())
+    assembled = sum(len(asm.samples(d)) for d in asm.complete())
     log_wall, node_n, node_dt = float(m.group(1)), int(m.group(2)), float(m.group(4))
     return {
         "chunk_size": chunk_size,

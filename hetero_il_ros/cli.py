@@ -90,9 +90,8 @@ def _score(args: argparse.Namespace) -> int:
         if n:
             print(f"warning: demonstrator {demo_id!r}: dropped {n} samples with NaN/inf", file=sys.stderr)
     oracle = GroundTruthOracle(dataset, truth) if (truth is not None and args.oracle) else None
-    stamps = {k: r.stamps_ns for k, r in read.recordings.items()} if read else None
     try:
-        viewer = open_viewer(from_args(ViewerSettings, args), args.out, FleetView.of(dataset, stamps))
+        viewer = open_viewer(from_args(ViewerSettings, args), args.out, FleetView.of(dataset))
     except (ViewerError, ValueError) as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_USAGE

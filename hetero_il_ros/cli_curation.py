@@ -110,19 +110,14 @@ def scored_demonstrators(dataset, recordings, run: ScoringRun) -> list:
     alpha = dict(zip(run.meta["demonstrators"], run.meta["alpha"], strict=True))
     demos = []
     for d in dataset:
-        rec = recordings[d.demonstrator_id]
         demos.append(
             ScoredDemonstrator(
+                **d.record(),
                 demonstrator_id=d.demonstrator_id,
-                states=d.states,
-                actions=d.actions,
                 scores=np.asarray(run.scores[d.demonstrator_id], np.float32),
-                episodes=rec.episodes[d.source_index],
-                steps=rec.steps[d.source_index],
-                stamps_ns=rec.stamps_ns[d.source_index],
                 source_index=d.source_index,
                 alpha=float(alpha[d.demonstrator_id]),
-                source_bag=rec.path.resolve(),
+                source_bag=recordings[d.demonstrator_id].path.resolve(),
             )
         )
     return demos
@@ -251,7 +246,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         dataset, read, truth = load_scored_fleet(args.fleet, run, args)
         sources = {"fleet": str(args.fleet), "run": str(args.run)}
         skipped = [s.as_dict() for s in read.skipped]
-        data = report_data(dataset, read.recordings, truth, run, sources, skipped, read.fleet.recording.get("env_id"))
+        data = report_data(dataset, truth, run, sources, skipped, read.fleet.recording.get("env_id"))
         path = write_report(args.out, data, learning_curves=curves)
     except _input_errors() as err:
         print(f"hetero-il report: {err}", file=sys.stderr)
@@ -260,7 +255,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, str], skipped=(), env_id=None):
+def report_data(dataset, truth, run: ScoringRun, sources: dict[str, str], skipped=(), env_id=None):
     """ReportData from a saved run, with the alignment queries and answers it saved;
     `env_id` (a simulated fleet's task) adds clips of the best- and worst-scored episodes."""
     from hetero_il_ros.report import ReportData
@@ -274,8 +269,8 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         ids=ids,
         alpha=np.array([alpha[i] for i in ids]),
         scores=scores,
-        episodes=[recordings[d.demonstrator_id].episodes[d.source_index] for d in dataset],
-        steps=[recordings[d.demonstrator_id].steps[d.source_index] for d in dataset],
+        episodes=[d.episodes for d in dataset],
+        steps=[d.steps for d in dataset],
         restarts=meta["restarts"],
         selected_restart=meta["selected_restart"],
         dispersion_eps=config["dispersion_eps"],
@@ -292,21 +287,20 @@ def report_data(dataset, recordings, truth, run: ScoringRun, sources: dict[str, 
         interval_level=run.interval_level,
         homogeneity=meta["homogeneity"],
         pooled=meta["pooled"],
-        **(_episode_clips(dataset, recordings, scores, env_id) if env_id else {}),
+        **(_episode_clips(dataset, scores, env_id) if env_id else {}),
     )
 
 
 MIN_CLIP_STEPS = 20  # shorter episodes are not shown as clips
 
 
-def _episode_clips(dataset, recordings, scores: list[np.ndarray], env_id: str) -> dict:
+def _episode_clips(dataset, scores: list[np.ndarray], env_id: str) -> dict:
     """ReportData's clips (best and worst episode by mean f), or its clip_note saying why there are none."""
     from hetero_il_ros.episode_clips import ClipError, render_gif
 
     episodes = []  # (mean f, demonstrator index, rows of the episode in step order)
     for i, d in enumerate(dataset):
-        rec = recordings[d.demonstrator_id]
-        ep, st = rec.episodes[d.source_index], rec.steps[d.source_index]
+        ep, st = d.episodes, d.steps
         for e in np.unique(ep):
             rows = np.flatnonzero(ep == e)
             if len(rows) >= MIN_CLIP_STEPS:
@@ -317,14 +311,13 @@ def _episode_clips(dataset, recordings, scores: list[np.ndarray], env_id: str) -
     clips = []
     for label, (mean, i, rows) in (("best", episodes[-1]), ("worst", episodes[0])):
         d = list(dataset)[i]
-        stamps = recordings[d.demonstrator_id].stamps_ns[d.source_index][rows]
-        gaps = np.diff(stamps.astype(np.int64))
+        gaps = np.diff(d.stamps_ns[rows].astype(np.int64))
         fps = 1e9 / float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 50.0
         try:
             gif = render_gif(env_id, d.states[rows], fps)
         except ClipError as err:
             return {"clip_note": str(err)}
-        episode = int(recordings[d.demonstrator_id].episodes[d.source_index][rows[0]])
+        episode = int(d.episodes[rows[0]])
         clips.append((f"{label}: {d.demonstrator_id}, episode {episode}, mean f {mean:.2f}", gif))
     return {"clips": clips}
 

@@ -24,6 +24,7 @@ import numpy as np
 import yaml
 
 from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
+from hetero_il_ros.core.samples import Samples
 
 RULES = ("threshold", "top_k")
 WEIGHTS = ("score", "alpha")  # what each exported sample's weight is: its own score, or its operator's α̂
@@ -32,17 +33,13 @@ MANIFEST_JSON = "manifest.json"
 BAGS_DIR = "bags"
 
 
-@dataclass(frozen=True)
-class ScoredDemonstrator:
-    """One demonstrator's scored samples with what is needed to write them back out."""
+@dataclass(frozen=True, kw_only=True)
+class ScoredDemonstrator(Samples):
+    """One demonstrator's scored samples (with episodes, steps and bag stamps: the exports write
+    them back out on the bag's timeline) and where they came from."""
 
     demonstrator_id: str
-    states: np.ndarray  # (n, state_dim)
-    actions: np.ndarray  # (n, action_dim)
     scores: np.ndarray  # (n,)
-    episodes: np.ndarray  # (n,)
-    steps: np.ndarray  # (n,)
-    stamps_ns: np.ndarray  # (n,) receive time in the source bag
     source_index: np.ndarray  # (n,) row of each sample in the source recording
     alpha: float  # estimated expertise
     source_bag: Path | None = None

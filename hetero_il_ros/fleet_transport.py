@@ -14,19 +14,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.samples import Samples
 
 
-@dataclass(frozen=True)
-class Chunk:
+@dataclass(frozen=True, kw_only=True)
+class Chunk(Samples):
+    """Consecutive samples of one demonstrator (every per-row field the recording had) with where
+    they belong: the demonstrator's sample index they start at, and on the last chunk the total."""
+
     source_id: str
     demonstrator_id: str
     bag_path: str
     chunk_index: int
     first_index: int
-    states: np.ndarray  # (n, state_dim) float32
-    actions: np.ndarray  # (n, action_dim) float32
-    episodes: np.ndarray  # (n,) uint32
-    steps: np.ndarray  # (n,) uint32
     crc32: int
     last: bool
     total_samples: int  # on the last chunk; 0 elsewhere
@@ -40,35 +40,27 @@ def payload_crc(states: np.ndarray, actions: np.ndarray) -> int:
 
 
 def make_chunks(
-    source_id: str,
-    demonstrator_id: str,
-    bag_path: str,
-    states: np.ndarray,
-    actions: np.ndarray,
-    episodes: np.ndarray,
-    steps: np.ndarray,
-    chunk_size: int,
+    source_id: str, demonstrator_id: str, bag_path: str, samples: Samples, chunk_size: int
 ) -> Iterator[Chunk]:
-    n = len(states)
+    """`samples` cut into chunks of at most `chunk_size` (one empty chunk for no samples). The
+    receiver orders and pools by episode and step, so a record without them cannot be sent."""
+    if samples.episodes is None or samples.steps is None:
+        raise ValueError(f"demonstrator {demonstrator_id!r}: samples without episode and step numbers cannot be sent")
+    n = len(samples)
     starts = list(range(0, n, chunk_size)) or [0]
     for k, start in enumerate(starts):
-        stop = min(start + chunk_size, n)
-        s = np.ascontiguousarray(states[start:stop], np.float32)
-        a = np.ascontiguousarray(actions[start:stop], np.float32)
+        part = Samples.of(**samples.take(slice(start, min(start + chunk_size, n))).record())
         last = k == len(starts) - 1
         yield Chunk(
-            source_id,
-            demonstrator_id,
-            bag_path,
-            k,
-            start,
-            s,
-            a,
-            np.asarray(episodes[start:stop], np.uint32),
-            np.asarray(steps[start:stop], np.uint32),
-            payload_crc(s, a),
-            last,
-            n if last else 0,
+            **part.record(),
+            source_id=source_id,
+            demonstrator_id=demonstrator_id,
+            bag_path=bag_path,
+            chunk_index=k,
+            first_index=start,
+            crc32=payload_crc(part.states, part.actions),
+            last=last,
+            total_samples=n if last else 0,
         )
 
 
@@ -107,8 +99,6 @@ class FleetAssembler:
         """'new', 'duplicate', or a rejection reason starting with 'rejected:' (nothing is stored then)."""
         n = len(chunk.states)
         where = f"chunk {chunk.chunk_index} of {chunk.demonstrator_id!r} from {chunk.source_id!r}"
-        if chunk.states.ndim != 2 or chunk.actions.shape[0] != n or len(chunk.episodes) != n or len(chunk.steps) != n:
-            return f"rejected: {where}: array lengths disagree"
         if payload_crc(chunk.states, chunk.actions) != chunk.crc32:
             return f"rejected: {where}: CRC mismatch (corrupted in transit)"
         demo = self._demos.get(chunk.demonstrator_id)
@@ -154,31 +144,21 @@ class FleetAssembler:
         blocks = self._demos[demonstrator_id].blocks
         return [blocks[k] for k in sorted(blocks)]
 
-    def arrays(self, demonstrator_id: str) -> tuple[np.ndarray, np.ndarray]:
-        blocks = self._ordered(demonstrator_id)
-        return np.concatenate([b.states for b in blocks]), np.concatenate([b.actions for b in blocks])
-
-    def episodes(self, demonstrator_id: str) -> np.ndarray:
-        return np.concatenate([b.episodes for b in self._ordered(demonstrator_id)])
-
-    def steps(self, demonstrator_id: str) -> np.ndarray:
-        return np.concatenate([b.steps for b in self._ordered(demonstrator_id)])
+    def samples(self, demonstrator_id: str) -> Samples:
+        """The demonstrator's chunks joined in sample order."""
+        return Samples.concat(self._ordered(demonstrator_id))
 
     def dataset(self, ids: Sequence[str] | None = None) -> FleetDataset:
         """These demonstrators in this order, or every complete one sorted by id (so runs are reproducible)."""
         ids = self.complete() if ids is None else list(ids)
-        return FleetDataset.from_arrays(
-            {d: self.arrays(d) for d in ids},
-            episodes={d: self.episodes(d) for d in ids},
-            steps={d: self.steps(d) for d in ids},
-        )
+        return FleetDataset.from_samples({d: self.samples(d) for d in ids})
 
     def checksum(self) -> int:
         """CRC over every complete demonstrator's samples in order: equal fleets, equal checksums."""
         crc = 0
         for d in self.complete():
-            s, a = self.arrays(d)
+            joined = self.samples(d)
             crc = zlib.crc32(d.encode(), crc)
-            crc = zlib.crc32(np.ascontiguousarray(s).tobytes(), crc)
-            crc = zlib.crc32(np.ascontiguousarray(a).tobytes(), crc)
+            crc = zlib.crc32(np.ascontiguousarray(joined.states).tobytes(), crc)
+            crc = zlib.crc32(np.ascontiguousarray(joined.actions).tobytes(), crc)
         return crc

@@ -27,7 +27,6 @@ receive time) for the scores: scrubbing either shows every operator's score at t
 from __future__ import annotations
 
 import socket
-from collections.abc import Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,16 +66,17 @@ class FleetView:
     stamps_ns: list[np.ndarray] | None  # the bag stamp of each scored sample; None: not read from bags
 
     @classmethod
-    def of(cls, dataset: FleetDataset, stamps_ns: Mapping[str, np.ndarray] | None = None) -> FleetView:
-        """`stamps_ns`: each operator's stamps by input row, as read (rows the fleet dropped are skipped here)."""
+    def of(cls, dataset: FleetDataset) -> FleetView:
+        """The fleet's episodes, and its bag stamps when every demonstrator has them."""
         episodes = [np.zeros(len(d), np.int64) if d.episodes is None else np.asarray(d.episodes) for d in dataset]
-        stamps = None
-        if stamps_ns is not None:
-            stamps = [np.asarray(stamps_ns[d.demonstrator_id], np.int64)[d.source_index] for d in dataset]
+        has_stamps = all(d.stamps_ns is not None for d in dataset)
+        stamps = [np.asarray(d.stamps_ns, np.int64) for d in dataset] if has_stamps else None
         return cls(dataset.ids, episodes, stamps)
 
 
 DEFAULT_RECORDING = "stage1.rrd"  # in the run's output folder, when no path is given
+
+
 def recording_path(given: str, output_dir: str | Path | None) -> Path | None:
     """The recording's path: `given`, else DEFAULT_RECORDING in `output_dir` (None when there is neither)."""
     if given:

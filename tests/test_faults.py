@@ -43,6 +43,7 @@ from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerd
 from test_nodes import FAST, Watch, client, procs, write_fleet  # noqa: E402, F401 - `client` and `procs` are fixtures
 
 from hetero_il_ros.app.contracts import FLEET_DEMONSTRATIONS  # noqa: E402
+from hetero_il_ros.core.samples import Samples  # noqa: E402
 from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
 from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, STATUS, chunk_to_msg  # noqa: E402
@@ -439,7 +440,7 @@ def _fleet_chunks(alphas, samples, seed=0) -> tuple[list, object]:
         steps = np.arange(len(d)) % 50
         msgs += [
             chunk_to_msg(c)
-            for c in make_chunks("test", d.demonstrator_id, "", d.states, d.actions, d.episodes, steps, 300)
+            for c in make_chunks("test", d.demonstrator_id, "", Samples.of(d.states, d.actions, d.episodes, steps), 300)
         ]
     return msgs, dataset
 
@@ -447,7 +448,7 @@ def _fleet_chunks(alphas, samples, seed=0) -> tuple[list, object]:
 def _demo(demo_id: str, states: np.ndarray, action_dim: int) -> list:
     n = len(states)
     actions = np.zeros((n, action_dim), np.float32)
-    chunks = make_chunks("test", demo_id, "", states.astype(np.float32), actions, np.zeros(n), np.arange(n), 300)
+    chunks = make_chunks("test", demo_id, "", Samples.of(states, actions, np.zeros(n), np.arange(n)), 300)
     return [chunk_to_msg(c) for c in chunks]
 
 

@@ -4,13 +4,19 @@ import dataclasses
 
 import numpy as np
 
+from hetero_il_ros.core.samples import Samples
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
+
+
+def stamps(n):
+    return 7_000_000_000 + 20_000_000 * np.arange(n)
 
 
 def chunks(demo="d0", n=25, size=10, seed=0, source="ingest_a"):
     rng = np.random.default_rng(seed)
     s, a = rng.normal(size=(n, 4)), rng.normal(size=(n, 2))
-    return list(make_chunks(source, demo, "bag", s, a, np.arange(n) // 4, np.arange(n) % 4, size)), s, a
+    record = Samples.of(s, a, np.arange(n) // 4, np.arange(n) % 4, stamps(n))
+    return list(make_chunks(source, demo, "bag", record, size)), s, a
 
 
 def test_every_sample_once_in_any_order_with_duplicates():
@@ -24,6 +30,8 @@ def test_every_sample_once_in_any_order_with_duplicates():
     np.testing.assert_array_equal(ds.demonstrations[0].states, s0.astype(np.float32))
     np.testing.assert_array_equal(ds.demonstrations[1].actions, a1.astype(np.float32))
     np.testing.assert_array_equal(ds.demonstrations[0].episodes, np.arange(25) // 4)
+    np.testing.assert_array_equal(ds.demonstrations[0].steps, np.arange(25) % 4)
+    np.testing.assert_array_equal(ds.demonstrations[0].stamps_ns, stamps(25))  # bag time travels with each sample
     assert asm.dataset(["d1", "d0"]).ids == ["d1", "d0"]
 
 

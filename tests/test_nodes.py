@@ -19,7 +19,9 @@ isolate_ros()
 from hetero_il_msgs.msg import FleetExpertise, IngestSummary, ScoreChunk, ScorerStatus  # noqa: E402
 from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict  # noqa: E402
 
+from hetero_il_ros.bag_io.reader import read_demo_bag  # noqa: E402
 from hetero_il_ros.bag_io.writer import DemoBagWriter  # noqa: E402
+from hetero_il_ros.core.samples import Samples  # noqa: E402
 from hetero_il_ros.core.synthetic import synthetic_fleet  # noqa: E402
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks  # noqa: E402
 from hetero_il_ros.nodes.common import LATCHED, LATCHED_FROM_MANY, REPLAYED_STREAM, STATUS  # noqa: E402
@@ -46,9 +48,8 @@ def local_checksum(dataset) -> str:
     """What the scorer should assemble: the same samples, chunked and reassembled here."""
     asm = FleetAssembler()
     for d in dataset:
-        for c in make_chunks(
-            "local", d.demonstrator_id, "", d.states, d.actions, np.zeros(len(d)), np.zeros(len(d)), 300
-        ):
+        record = Samples.of(d.states, d.actions, np.zeros(len(d)), np.zeros(len(d)))
+        for c in make_chunks("local", d.demonstrator_id, "", record, 300):
             asm.add(c)
     return f"{asm.checksum():08x}"
 
@@ -331,5 +332,9 @@ def test_the_scorer_streams_its_fit_to_a_rerun_recording(tmp_path, procs, client
             assert series(rows[f"/expertise/{d.demonstrator_id}/{name}"], "revision") == ([1], [value])
         scored = [r for k, v in rows.items() if k.startswith(f"/scores/{d.demonstrator_id}/") for r in v]
         assert sorted(r["sample"] for r in scored) == list(range(d.num_samples))
+        bag = read_demo_bag(tmp_path / "fleet" / d.demonstrator_id)
+        finite = np.isfinite(bag.states).all(axis=1) & np.isfinite(bag.actions).all(axis=1)
+        # the bag's own stamps, carried by the chunks: the node path keeps each sample's bag time
+        assert [r["stamp"] for r in sorted(scored, key=lambda r: r["sample"])] == bag.stamps_ns[finite].tolist()
     epochs = [k for k in rows if k.startswith("/stage1/log_likelihood/paper/restart_")]
     assert len(epochs) == FAST["restarts"] and all(len(rows[k]) == FAST["epochs"] for k in epochs)

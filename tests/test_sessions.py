@@ -17,6 +17,7 @@ from hetero_il_ros.app.settings import ScorerSettings
 from hetero_il_ros.app.training import POLICY, Expertise, TrainerSettings, TrainingSession
 from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
 from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.samples import Samples
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
 
@@ -36,7 +37,8 @@ class Fleet:
 def assembled(dataset) -> Fleet:
     asm = FleetAssembler()
     for d in dataset:
-        for c in make_chunks("test", d.demonstrator_id, "", d.states, d.actions, d.episodes, np.arange(len(d)), 300):
+        record = Samples.of(d.states, d.actions, d.episodes, np.arange(len(d)))
+        for c in make_chunks("test", d.demonstrator_id, "", record, 300):
             asm.add(c)
     return Fleet(asm)
 

@@ -36,6 +36,7 @@ from hetero_il_ros.core.dataset import FleetDataset  # noqa: E402
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy  # noqa: E402
 from hetero_il_ros.core.em import Stage1Config, train_scoring_model  # noqa: E402
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator  # noqa: E402
+from hetero_il_ros.core.samples import Samples  # noqa: E402
 from hetero_il_ros.fleet_transport import make_chunks  # noqa: E402
 from hetero_il_ros.nodes.common import LATCHED, REPLAYED_STREAM, chunk_to_msg  # noqa: E402
 
@@ -92,7 +93,8 @@ class FakeUpstream:
     def publish_fleet(self) -> None:
         for d in self.dataset:
             n = len(d)
-            for c in make_chunks("test", d.demonstrator_id, "", d.states, d.actions, np.zeros(n), np.arange(n), 128):
+            record = Samples.of(d.states, d.actions, np.zeros(n), np.arange(n))
+            for c in make_chunks("test", d.demonstrator_id, "", record, 128):
                 self.chunks.publish(chunk_to_msg(c))
 
 

@@ -24,7 +24,9 @@ from test_curation import write_fleet
 from hetero_il_ros.app.settings import ViewerSettings
 from hetero_il_ros.bag_io.reader import read_demo_bag
 from hetero_il_ros.cli import EXIT_USAGE, main
+from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.samples import Samples
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.core.trust import assess
 from hetero_il_ros.viewer import APPLICATION_ID, DEFAULT_RECORDING, FleetView, ViewerError, open_viewer
@@ -77,7 +79,10 @@ def fit(tmp_path_factory):
     # pool = sample: every sample its own score (pooled scores are constant over an episode)
     config = Stage1Config(model="paper", pool="sample", lr=1e-3, batch_size=300, epochs=10, restarts=2, workers=1)
     stamps = {d.demonstrator_id: 5_000_000_000 + 20_000_000 * np.arange(len(d)) for d in dataset}
-    viewer = open_viewer(rerun_settings(out), None, FleetView.of(dataset, stamps), "run-1")
+    dataset = FleetDataset.from_samples(
+        {d.demonstrator_id: Samples.of(**{**d.record(), "stamps_ns": stamps[d.demonstrator_id]}) for d in dataset}
+    )
+    viewer = open_viewer(rerun_settings(out), None, FleetView.of(dataset), "run-1")
     events = []
 
     def progress(event) -> None:

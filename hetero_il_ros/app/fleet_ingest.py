@@ -78,8 +78,7 @@ def ingest_fleet(
             report.accepted, report.rejected = len(keep), int(rec.rejected + (~finite).sum())
             report.status = "failed" if not len(keep) else ("partial" if report.rejected or report.reasons else "ok")
             if len(keep):
-                arrays = (rec.states[keep], rec.actions[keep], rec.episodes[keep], rec.steps[keep])
-                for chunk in make_chunks(source_id, demo_id, str(rec.path), *arrays, chunk_size):
+                for chunk in make_chunks(source_id, demo_id, str(rec.path), rec.take(keep), chunk_size):
                     emit(chunk)
                 total += len(keep)
             for reason in report.reasons:

@@ -158,11 +158,12 @@ class ScoringSession:
 
     def _start(self, fleet: FleetAssembler) -> None:
         try:
-            arrays = {d: fleet.arrays(d) for d in fleet.complete()}
-            usable, self.skipped = screen_demonstrators(arrays, self.settings.min_samples)
+            records = {d: fleet.samples(d) for d in fleet.complete()}
+            pairs = {d: (r.states, r.actions) for d, r in records.items()}
+            usable, self.skipped = screen_demonstrators(pairs, self.settings.min_samples)
             for demo_id, why in self.skipped.items():
                 self.log.warning(f"demonstrator skipped: {demo_id!r}: {why}")
-            self.dataset = fleet.dataset(usable)
+            self.dataset = FleetDataset.from_samples({d: records[d] for d in usable})
             self.run_id = f"{fleet.checksum():08x}-s{self.config.seed}"
             self.viewer = open_viewer(self.viewer_settings, self.output_dir, LiveFleet.of(self.dataset), self.run_id)
         except (FleetError, ViewerError) as err:

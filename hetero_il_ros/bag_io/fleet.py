@@ -23,6 +23,7 @@ from hetero_il_ros.bag_io.manifest import MANIFEST, Fleet, find_fleet
 from hetero_il_ros.bag_io.reader import BagReadError, DemoRecording, read_demo_bag, read_labels
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.errors import FleetError
+from hetero_il_ros.core.samples import Samples
 from hetero_il_ros.core.screening import screen
 
 __all__ = ["MANIFEST", "FleetRead", "find_fleet", "load_fleet", "load_ground_truth", "read_demonstrator", "read_fleet"]
@@ -38,8 +39,10 @@ class Part:
     episode_offset: int
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class FleetRecording(DemoRecording):
+    """A demonstrator's bags read as one recording; `parts` says which rows came from which bag."""
+
     parts: tuple[Part, ...] = ()
 
 
@@ -134,14 +137,14 @@ def _join(demo_id: str, parts: list[tuple[Path, DemoRecording]]) -> FleetRecordi
         start += len(rec)
         offset += int(rec.episodes.max()) + 1 if len(rec) else 0
     recs = [r for _, r in parts]
+    renumbered = [
+        Samples(**{**r.record(), "episodes": (r.episodes + p.episode_offset).astype(np.uint32)})
+        for r, p in zip(recs, placed, strict=True)
+    ]
     return FleetRecording(
-        recs[0].path if len(recs) == 1 else recs[0].path.parent,
-        demo_id,
-        np.concatenate([r.states for r in recs]),
-        np.concatenate([r.actions for r in recs]),
-        np.concatenate([r.episodes + p.episode_offset for r, p in zip(recs, placed, strict=True)]).astype(np.uint32),
-        np.concatenate([r.steps for r in recs]),
-        np.concatenate([r.stamps_ns for r in recs]),
+        **Samples.concat(renumbered).record(),
+        path=recs[0].path if len(recs) == 1 else recs[0].path.parent,
+        demonstrator_id=demo_id,
         rejected=sum(r.rejected for r in recs),
         problems=[
             f"{p.bag}: {x}" if len(recs) > 1 else x for r, p in zip(recs, placed, strict=True) for x in r.problems
@@ -158,11 +161,7 @@ def dataset_of(read: FleetRead) -> FleetDataset:
             f"fleet {read.fleet.manifest or read.fleet.root}: {len(read.recordings)} usable demonstrator(s) "
             f"({', '.join(read.recordings) or 'none'}); a fleet needs at least 2 to compare. Skipped:\n{lines}"
         )
-    return FleetDataset.from_arrays(
-        {k: (r.states, r.actions) for k, r in read.recordings.items()},
-        episodes={k: r.episodes for k, r in read.recordings.items()},
-        steps={k: r.steps for k, r in read.recordings.items()},
-    )
+    return FleetDataset.from_samples(read.recordings)
 
 
 def load_fleet(

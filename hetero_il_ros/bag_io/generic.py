@@ -29,6 +29,7 @@ from hetero_il_ros.bag_io.episodes import gap_episodes, marker_episodes, steps_w
 from hetero_il_ros.bag_io.fields import JOINT_FIELDS, JOINT_STATE, extract, fields_of, header_stamp, parse_topic
 from hetero_il_ros.bag_io.fleet_options import EPISODE_RULES, PAIRINGS, FleetOptions
 from hetero_il_ros.bag_io.reader import BagReadError, DemoRecording
+from hetero_il_ros.core.samples import Samples
 
 ITEM_SIZE = {"std_msgs/msg/Float64MultiArray": 8, "std_msgs/msg/Float32MultiArray": 4}
 FAST_DECODE = True  # the CDR decoders of fastpath.py; off, every message goes through rosbags
@@ -118,13 +119,15 @@ def read_bag(path: str | Path, options: FleetOptions, demonstrator_id: str) -> D
         problems.append(f"{(~paired).sum()} actions had no state {within} and were dropped")
     episodes = state_episodes[idx[paired]]
     return DemoRecording(
-        path,
-        demonstrator_id,
-        state.values[idx[paired]].astype(np.float32),
-        actions.values[paired].astype(np.float32),
-        np.unique(episodes, return_inverse=True)[1].astype(np.uint32),  # numbered from 0 without holes
-        steps_within(episodes),
-        actions.stamps[paired],
+        **Samples.of(
+            state.values[idx[paired]],
+            actions.values[paired],
+            np.unique(episodes, return_inverse=True)[1],  # numbered from 0 without holes
+            steps_within(episodes),
+            actions.stamps[paired],
+        ).record(),
+        path=path,
+        demonstrator_id=demonstrator_id,
         rejected=int((~paired).sum() + actions.rejected),
         problems=problems,
     )

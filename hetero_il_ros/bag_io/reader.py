@@ -26,6 +26,7 @@ from rosbags.highlevel import AnyReader
 
 from hetero_il_ros.bag_io.fastpath import demo_samples, scan_mcap, single_mcap
 from hetero_il_ros.bag_io.topics import LABEL_TOPIC, SAMPLE_TOPIC
+from hetero_il_ros.core.samples import Samples
 from hetero_il_ros.msg_schemas import DEMO_SAMPLE, OPTIMALITY_LABEL, typestore
 
 
@@ -33,20 +34,15 @@ class BagReadError(RuntimeError):
     """The recording cannot be used at all; the message says which file and why."""
 
 
-@dataclass
-class DemoRecording:
+@dataclass(frozen=True, kw_only=True)
+class DemoRecording(Samples):
+    """One bag's samples (every per-row field set: episodes, steps, receive stamps) and what
+    reading it found: how many messages were rejected, and why."""
+
     path: Path
     demonstrator_id: str
-    states: np.ndarray  # (N, state_dim) float32
-    actions: np.ndarray  # (N, action_dim) float32
-    episodes: np.ndarray  # (N,) uint32
-    steps: np.ndarray  # (N,) uint32
-    stamps_ns: np.ndarray  # (N,) int64, bag receive time
     rejected: int = 0
     problems: list[str] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.states)
 
 
 def read_demo_bag(path: str | Path, topic: str = SAMPLE_TOPIC) -> DemoRecording:
@@ -83,13 +79,9 @@ def read_demo_bag(path: str | Path, topic: str = SAMPLE_TOPIC) -> DemoRecording:
     if len(names) > 1:
         problems.append(f"messages from several demonstrator ids {dict(names)}; using {demo_id!r} for the whole bag")
     return DemoRecording(
-        path,
-        demo_id,
-        states,
-        actions,
-        episodes,
-        steps,
-        np.asarray(stamps, np.int64)[keep],
+        **Samples.of(states, actions, episodes, steps, np.asarray(stamps, np.int64)[keep]).record(),
+        path=path,
+        demonstrator_id=demo_id,
         rejected=len(rejected_reasons) + int(suspect.sum()),
         problems=problems,
     )

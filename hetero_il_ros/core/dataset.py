@@ -14,28 +14,23 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hetero_il_ros.core.errors import FleetError
+from hetero_il_ros.core.samples import Samples
 
 
-@dataclass(frozen=True)
-class Demonstration:
+@dataclass(frozen=True, kw_only=True)
+class Demonstration(Samples):
     """One demonstrator's accepted samples; `source_index` maps each row to its index on input.
 
     `episodes` (when the recording has them) says which episode each row belongs to: an
     operator's skill is constant within an episode far more often than between samples, and
     Stage 1 can pool its evidence there. `steps`, each row's step within its episode, says which
-    rows follow one another: (s, a, s') transitions for Stage 2's demonstration replay.
+    rows follow one another: (s, a, s') transitions for Stage 2's demonstration replay. `stamps_ns`
+    (bags only) is each row's bag time, kept for the outputs that put samples back on a timeline.
     """
 
     demonstrator_id: str
-    states: np.ndarray
-    actions: np.ndarray
     source_index: np.ndarray
     dropped_nonfinite: int = 0
-    episodes: np.ndarray | None = None
-    steps: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return int(self.states.shape[0])
 
 
 @dataclass(frozen=True)
@@ -54,66 +49,66 @@ class FleetDataset:
         episodes: Mapping[str, np.ndarray] | None = None,
         steps: Mapping[str, np.ndarray] | None = None,
     ) -> FleetDataset:
-        """Validate `{demonstrator_id: (states, actions)}`; rows with NaN/inf are dropped and counted.
-
-        `episodes`, optional, gives every demonstrator's per-row episode numbers (all or none);
-        `steps`, optional with them, each row's step within its episode.
-        """
+        """`from_samples` for `{demonstrator_id: (states, actions)}` and, optionally, every
+        demonstrator's per-row episode numbers (all or none) and, with them, steps within episodes."""
         for name, given in (("episodes", episodes), ("steps", steps)):
             if given is not None and set(given) != set(arrays):
                 missing = sorted(set(arrays) ^ set(given))
                 raise FleetError(f"{name} must be given for every demonstrator or none; they differ for {missing}")
         if steps is not None and episodes is None:
             raise FleetError("steps number rows within episodes: give episodes with them")
-        if len(arrays) < min_demonstrators:
+        records = {}
+        for demo_id, (states, actions) in arrays.items():
+            try:
+                records[demo_id] = Samples.of(
+                    states,
+                    actions,
+                    None if episodes is None else episodes[demo_id],
+                    None if steps is None else steps[demo_id],
+                )
+            except FleetError as err:
+                raise FleetError(f"demonstrator {demo_id!r}: {err}") from err
+        return cls.from_samples(records, min_demonstrators)
+
+    @classmethod
+    def from_samples(cls, records: Mapping[str, Samples], min_demonstrators: int = 2) -> FleetDataset:
+        """Validate `{demonstrator_id: samples}`; rows with NaN/inf are dropped and counted, and every
+        per-row field (episode, step, stamp) goes with its row."""
+        if len(records) < min_demonstrators:
             raise FleetError(
-                f"a fleet needs at least {min_demonstrators} demonstrators to compare, got {len(arrays)}"
-                f" ({', '.join(map(str, arrays)) or 'none'}): expertise is only identifiable between operators"
+                f"a fleet needs at least {min_demonstrators} demonstrators to compare, got {len(records)}"
+                f" ({', '.join(map(str, records)) or 'none'}): expertise is only identifiable between operators"
             )
+        with_episodes = {k for k, r in records.items() if r.episodes is not None}
+        if with_episodes and with_episodes != set(records):
+            missing = sorted(set(records) - with_episodes)
+            raise FleetError(f"episodes must be given for every demonstrator or none; they differ for {missing}")
         dims: tuple[int, int] | None = None
         first = ""
         demos = []
-        for demo_id, (states, actions) in arrays.items():
-            states = np.asarray(states, dtype=np.float32)
-            actions = np.asarray(actions, dtype=np.float32)
-            if states.ndim != 2 or actions.ndim != 2:
-                raise FleetError(
-                    f"demonstrator {demo_id!r}: states and actions must be 2-D (samples x dims), "
-                    f"got shapes {states.shape} and {actions.shape}"
-                )
-            if states.shape[0] != actions.shape[0]:
-                raise FleetError(f"demonstrator {demo_id!r}: {states.shape[0]} states but {actions.shape[0]} actions")
-            if states.shape[0] == 0:
+        for demo_id, record in records.items():
+            n = len(record)
+            if n == 0:
                 raise FleetError(f"demonstrator {demo_id!r} has no samples: remove it or check its recording")
+            shape = (record.states.shape[1], record.actions.shape[1])
             if dims is None:
-                dims, first = (states.shape[1], actions.shape[1]), demo_id
-            elif (states.shape[1], actions.shape[1]) != dims:
+                dims, first = shape, demo_id
+            elif shape != dims:
                 raise FleetError(
-                    f"demonstrator {demo_id!r} has state/action dims {states.shape[1]}/{actions.shape[1]}, "
+                    f"demonstrator {demo_id!r} has state/action dims {shape[0]}/{shape[1]}, "
                     f"but {first!r} has {dims[0]}/{dims[1]}: all demonstrators must record the same robot"
                 )
-            finite = np.isfinite(states).all(axis=1) & np.isfinite(actions).all(axis=1)
+            finite = np.isfinite(record.states).all(axis=1) & np.isfinite(record.actions).all(axis=1)
             if not finite.any():
-                raise FleetError(f"demonstrator {demo_id!r}: all {len(finite)} samples contain NaN or inf")
+                raise FleetError(f"demonstrator {demo_id!r}: all {n} samples contain NaN or inf")
             index = np.flatnonzero(finite)
-            per_row = {}
-            for name, given in (("episode", episodes), ("step", steps)):
-                if given is not None:
-                    values = np.asarray(given[demo_id])
-                    if values.shape != (states.shape[0],):
-                        raise FleetError(
-                            f"demonstrator {demo_id!r}: {values.shape} {name} numbers for {states.shape[0]} samples"
-                        )
-                    per_row[name] = np.ascontiguousarray(values[index])
+            kept = Samples.of(**record.take(index).record())
             demos.append(
                 Demonstration(
+                    **kept.record(),
                     demonstrator_id=str(demo_id),
-                    states=np.ascontiguousarray(states[index]),
-                    actions=np.ascontiguousarray(actions[index]),
                     source_index=index,
-                    dropped_nonfinite=int(len(finite) - len(index)),
-                    episodes=per_row.get("episode"),
-                    steps=per_row.get("step"),
+                    dropped_nonfinite=int(n - len(index)),
                 )
             )
         assert dims is not None

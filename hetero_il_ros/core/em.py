@@ -105,6 +105,7 @@ def m_step_epoch(
 
     `sigma`: the components model's shared-suboptimal shares (default 1 - alpha, the paper's case).
     """
+
     def loss_of(xb: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
         if config.model == "components":
             return components_loss(model.raw(xb), zb, alpha, 1.0 - alpha if sigma is None else sigma, mu, config.occam)

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hetero_il_ros.core.operators import OPERATOR_KINDS, Policy, make_operator
+from hetero_il_ros.core.samples import Samples
 
 MIXTURES = ("separate", "drawn", "per_step", "lapses")
 SUBOPTIMAL = ("shared", "per-operator")
@@ -40,14 +41,11 @@ DRAW_POOL = 10  # mode "drawn": pairs are drawn from this many times their numbe
 LAPSE_LENGTH = 20.0  # mode "lapses": mean length in steps of a run of good (π*) steps
 
 
-@dataclass
-class Trajectories:
-    """Samples of one demonstrator in recording order, with ground truth kept beside them."""
+@dataclass(frozen=True, kw_only=True)
+class Trajectories(Samples):
+    """Samples of one demonstrator in recording order (episodes and steps set; stamps come when
+    they are written to a bag), with ground truth kept beside them."""
 
-    states: np.ndarray
-    actions: np.ndarray
-    episodes: np.ndarray
-    steps: np.ndarray
     optimal: np.ndarray  # ground truth: produced by π*
     returns: list[float]  # true return of every complete episode collected
 
@@ -183,12 +181,9 @@ def switching_rollout(
             k, t, ret = k + 1, 0, 0.0
             obs, _ = env.reset(seed=seed + k)
     return Trajectories(
-        np.array(states, np.float32),
-        np.array(actions, np.float32),
-        np.array(episodes, np.uint32),
-        np.array(steps, np.uint32),
-        np.asarray(use_opt, bool),
-        returns,
+        **Samples.of(states, actions, episodes, steps).record(),
+        optimal=np.asarray(use_opt, bool),
+        returns=returns,
     )
 
 

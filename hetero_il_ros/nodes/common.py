@@ -53,6 +53,12 @@ def u32(values: np.ndarray) -> array.array:
     return out
 
 
+def i64(values: np.ndarray) -> array.array:
+    out = array.array("q")
+    out.frombytes(np.ascontiguousarray(values, np.int64).tobytes())
+    return out
+
+
 def chunk_to_msg(chunk: Chunk):
     from hetero_il_msgs.msg import DemonstrationChunk
 
@@ -68,6 +74,7 @@ def chunk_to_msg(chunk: Chunk):
         actions=f32(chunk.actions.ravel()),
         episodes=u32(chunk.episodes),
         steps=u32(chunk.steps),
+        stamps_ns=i64(chunk.stamps_ns) if chunk.stamps_ns is not None else i64(np.zeros(0)),
         crc32=chunk.crc32,
         last=chunk.last,
         total_samples=chunk.total_samples,
@@ -97,23 +104,26 @@ def chunk_from_msg(msg) -> Chunk:
             f"{n} episodes, {len(msg.steps)} steps, {len(states)} state and {len(actions)} action values "
             f"do not make {n} samples of dims {msg.state_dim}/{msg.action_dim}"
         )
+    elif len(msg.stamps_ns) not in (0, n):
+        problem = f"{len(msg.stamps_ns)} stamps for {n} samples (a chunk has a stamp per sample or none)"
     elif msg.last and msg.total_samples < msg.first_index + n:
         problem = f"the last chunk says {msg.total_samples} samples in total, yet it ends at {msg.first_index + n}"
     if problem:
         raise MalformedChunkError(f"rejected: {where}: {problem}")
     return Chunk(
-        msg.source_id,
-        msg.demonstrator_id,
-        msg.bag_path,
-        msg.chunk_index,
-        msg.first_index,
-        states.reshape(n, msg.state_dim),
-        actions.reshape(n, msg.action_dim),
-        np.frombuffer(msg.episodes, np.uint32),
-        np.frombuffer(msg.steps, np.uint32),
-        msg.crc32,
-        msg.last,
-        msg.total_samples,
+        states=states.reshape(n, msg.state_dim),
+        actions=actions.reshape(n, msg.action_dim),
+        episodes=np.frombuffer(msg.episodes, np.uint32),
+        steps=np.frombuffer(msg.steps, np.uint32),
+        stamps_ns=np.frombuffer(msg.stamps_ns, np.int64) if len(msg.stamps_ns) else None,
+        source_id=msg.source_id,
+        demonstrator_id=msg.demonstrator_id,
+        bag_path=msg.bag_path,
+        chunk_index=msg.chunk_index,
+        first_index=msg.first_index,
+        crc32=msg.crc32,
+        last=msg.last,
+        total_samples=msg.total_samples,
     )
 
 

@@ -10,6 +10,7 @@ float32[] states           # row-major num_samples x state_dim
 float32[] actions          # row-major num_samples x action_dim
 uint32[] episodes          # episode of each sample (length num_samples)
 uint32[] steps             # step within its episode of each sample (length num_samples)
+int64[] stamps_ns          # bag receive time of each sample, ns (length num_samples; empty: not recorded)
 uint32 crc32               # zlib.crc32 of the states bytes then the actions bytes (integrity check)
 bool last                  # true on the final chunk of this demonstrator
 uint64 total_samples       # samples sent for this demonstrator in all; set on the last chunk only
