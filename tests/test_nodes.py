@@ -180,10 +180,14 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
         return r
 
     client.spin_until(lambda: status.last is not None and status.last.phase == "training", what="training")
-    early = []
+    early, seen = [], []
     while status.last.phase == "training":
         early.append(probe())
+        seen.append(status.last)
         client.executor.spin_once(timeout_sec=0.05)
+    # each status names the model and its unit: restart k of the paper's 2, epoch e of 60
+    units = {(m.model, m.restart, m.restarts_total, m.epochs_total) for m in seen if m.epoch > 0}
+    assert units and units <= {("paper", 0, 2, 60), ("paper", 1, 2, 60)}, units
     assert any(not r.ok and "no model yet" in r.message for r in early)  # it says so at once
     assert latencies and sorted(latencies)[len(latencies) // 2] < 0.1, latencies  # answers while EM trains
     client.spin_until(lambda: status.last.phase == "awaiting_verdict", what="awaiting_verdict")

@@ -1,6 +1,6 @@
 """scorer: Stage 1 on a fleet, as a ROS node; the session itself is app/scoring.py.
 
-Publishes ~/status (phase, restart k of R, epoch, dispersion, ETA), ~/expertise (latched) and
+Publishes ~/status (phase, model, restart or fold k of R, epoch, dispersion, ETA), ~/expertise (latched) and
 ~/scores (score chunks, replayed to late subscribers); serves ~/alignment_query,
 ~/alignment_verdict and ~/get_scores (names: app/contracts.py). The fleet comes from ingest nodes
 on fleet/demonstrations or, with `fleet` set, is read here through the same code (nodes/fleet_input.py).

@@ -24,8 +24,9 @@ def status_msg(session: ScoringSession) -> ScorerStatus:
         eta_s=math.nan,
     )
     if (p := session.progress) is not None:
-        # k of R as the event counts them: auto reports the paper's restarts and then the consensus folds
-        msg.restart, msg.restarts_total, msg.epoch, msg.dispersion = p.restart, p.restarts, p.epoch, p.dispersion
+        # unit k of R of the model the event names: auto trains the paper's restarts and the consensus folds
+        msg.model, msg.restart, msg.restarts_total = p.model, p.restart, p.restarts
+        msg.epoch, msg.epochs_total, msg.dispersion = p.epoch, p.epochs, p.dispersion
         msg.eta_s = p.eta_s if session.phase == ScorerPhase.TRAINING else 0.0
     return msg
 

@@ -7,10 +7,11 @@ string PHASE_DONE="done"                          # expertise and scores are pub
 string PHASE_FAILED="failed"                      # Stage 1 failed: `message` says why; the node exits with code 1
 std_msgs/Header header     # stamp = time of the status
 string phase               # one of the PHASE_* values above
-uint32 restart             # current EM restart, from 0
-uint32 restarts_total      # EM restarts planned
-uint32 epoch               # current training epoch within the restart, from 0
-uint32 epochs_total        # training epochs planned per restart
+string model               # the Stage 1 model being trained: paper (EM restarts) or consensus (cross-fitted folds)
+uint32 restart             # current unit of that model, from 0: an EM restart (paper) or a fold (consensus)
+uint32 restarts_total      # units of that model: restarts planned, or folds
+uint32 epoch               # current training epoch within the unit
+uint32 epochs_total        # training epochs planned per unit
 float64 dispersion         # current Var of alpha across demonstrators (unitless)
 float64 eta_s              # estimated seconds until done (NaN if unknown)
 string message             # human-readable detail, e.g. the failure reason
