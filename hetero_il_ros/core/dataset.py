@@ -102,7 +102,7 @@ class FleetDataset:
             if not finite.any():
                 raise FleetError(f"demonstrator {demo_id!r}: all {n} samples contain NaN or inf")
             index = np.flatnonzero(finite)
-            kept = Samples.of(**record.take(index).record())
+            kept = Samples.of(**(record if finite.all() else record.take(index)).record())  # no copy when all finite
             demos.append(
                 Demonstration(
                     **kept.record(),
