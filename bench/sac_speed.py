@@ -1,0 +1,343 @@
+"""How fast can one CPU thread run SAC here: SB3, SB3 with a fused update, the same compiled, and SBX (JAX).
+
+    PYTHONPATH=/work/runs/sbx_pkgs .venv/bin/python bench/sac_speed.py \
+        --out bench/results/issue16/sac_speed.json
+
+SBX is not a project dependency: it is installed beside the venv, with jax/jaxlib/flax/optax and
+what they need but no torch or stable-baselines3, by
+`.venv/bin/python -m pip install --no-deps --target /work/runs/sbx_pkgs sbx-rl jax jaxlib flax optax tfp-nightly ...`
+(the full list: what `pip install --dry-run --report` of sbx-rl into the venv says is missing); without it on
+PYTHONPATH the sbx row is skipped.
+
+Every learner is Hopper-v5 SAC with SB3's defaults where they matter (net_arch [256, 256], batch 256,
+lr 3e-4, gamma 0.99, tau 0.005, two critics, learned entropy coefficient), its replay buffer prefilled with
+`--prefill` uniformly random transitions. All run in this one process on one thread (torch.set_num_threads(1);
+XLA_FLAGS single-threaded Eigen and intra-op pool, set before jax is imported), interleaved round by
+round so each sees the same machine load. The process is pinned to one core (`--cpu`): with those flags and
+jax's asynchronous dispatch off, XLA still ran SBX's updates on a 2-thread pool of its own beside the Python
+thread (top -H: ~190 % CPU). the table reports medians over rounds and ratios to SB3.
+
+Per round and learner:
+  train(N)  one `model.train(gradient_steps=N, batch_size=256)` call: SBX runs the N steps as one jitted loop
+  train(1)  `model.train(gradient_steps=1, ...)` called K times: the train_freq-1 / gradient_steps-1 regime
+  learn     `model.learn(L)` with train_freq 1, gradient_steps 1 on the prefilled buffer: env steps/s
+
+Learners:
+  sb3           stable_baselines3.SAC as it is
+  sb3_fused     SB3's SAC with the same update maths written leaner: fused Adam (one kernel per network),
+                the target update as one torch._foreach_lerp_, losses read back once per train() call
+  sb3_compiled  sb3_fused with its actor and critic losses under torch.compile (inductor, CPU)
+  sbx           sbx.SAC (SB3's API on JAX/flax)
+
+`--profile-steps` gradient steps of plain SB3 are run under cProfile first and summarised by phase.
+`--return-steps S` (0: skipped) then trains each learner from scratch for S env steps with
+train_freq 1 / gradient_steps 1 and evaluates 5 deterministic episodes: a one-seed check that the leaner
+updates still learn, not a comparison of returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import importlib.util
+import json
+import os
+import pstats
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from run_meta import run_meta
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from hetero_il_ros.core.atomic import atomic_write_text
+
+JAX_ONE_THREAD = {  # read by jax when first imported
+    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+    # jax otherwise runs each computation on its own 2-thread pool while Python goes on: a second core
+    "JAX_CPU_ENABLE_ASYNC_DISPATCH": "false",
+}
+SAC_KWARGS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "batch_size": 256,
+    "gamma": 0.99,
+    "tau": 0.005,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "policy_kwargs": {"net_arch": [256, 256]},
+}
+
+
+LOGGED = ("actor_loss", "critic_loss", "ent_coef_loss", "ent_coef")  # what SB3's SAC.train logs
+
+
+class FusedSAC(SAC):
+    """SB3's SAC update (ent_coef "auto", target update every step), fewer kernels and less Python.
+
+    The maths and its order are SB3's: the actor's sample is drawn before the critic step and its loss is
+    taken against the critic after it. `compile_losses` puts the actor's sampling and both losses under
+    torch.compile.
+    """
+
+    def __init__(self, *args: Any, compile_losses: bool = False, **kwargs: Any) -> None:
+        self.compile_losses = compile_losses
+        super().__init__(*args, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        assert self.log_ent_coef is not None and self.target_update_interval == 1
+        self.ent_coef_optimizer = torch.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
+        self.critic_params = list(self.critic.parameters())
+        self.target_params = list(self.critic_target.parameters())
+        wrap: Callable[[Callable], Callable] = torch.compile if self.compile_losses else lambda f: f
+        self.sample_pi = wrap(self.actor.action_log_prob)
+        self.critic_loss = wrap(self._critic_loss)
+        self.actor_loss = wrap(self._actor_loss)
+
+    def _critic_loss(self, data: ReplayBufferSamples, ent_coef: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
+            next_q = torch.cat(self.critic_target(data.next_observations, next_actions), dim=1).min(1, keepdim=True)[0]
+            next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
+            target = data.rewards + (1 - data.dones) * self.gamma * next_q
+        return 0.5 * sum(F.mse_loss(q, target) for q in self.critic(data.observations, data.actions))
+
+    def _actor_loss(
+        self, obs: torch.Tensor, actions_pi: torch.Tensor, log_prob: torch.Tensor, ent_coef: torch.Tensor
+    ) -> torch.Tensor:
+        min_q = torch.cat(self.critic(obs, actions_pi), dim=1).min(1, keepdim=True)[0]
+        return (ent_coef * log_prob.reshape(-1, 1) - min_q).mean()
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        assert self.log_ent_coef is not None and self.ent_coef_optimizer is not None
+        assert isinstance(self.replay_buffer, ReplayBuffer) and isinstance(self.target_entropy, float)
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer])
+        losses = []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            actions_pi, log_prob = self.sample_pi(data.observations)
+            ent_coef = torch.exp(self.log_ent_coef.detach())
+            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
+            self.ent_coef_optimizer.zero_grad()
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
+
+            critic_loss = self.critic_loss(data, ent_coef)
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            actor_loss = self.actor_loss(data.observations, actions_pi, log_prob, ent_coef)
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+
+            with torch.no_grad():
+                torch._foreach_lerp_(self.target_params, self.critic_params, self.tau)
+            losses.append(torch.stack([actor_loss.detach(), critic_loss.detach(), ent_coef_loss.detach(), ent_coef[0]]))
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, value in zip(LOGGED, torch.stack(losses).mean(0).tolist(), strict=True):
+            self.logger.record(f"train/{key}", value)
+
+
+def make(name: str, env_id: str, seed: int, learning_starts: int) -> Any:
+    """A fresh learner `name` on `env_id`; its first `learning_starts` steps are uniformly random."""
+    kwargs = {**SAC_KWARGS, "learning_starts": learning_starts, "seed": seed, "verbose": 0}
+    if name == "sbx":
+        from sbx import SAC as SbxSAC  # jax reads XLA_FLAGS when first imported
+
+        return SbxSAC("MlpPolicy", gym.make(env_id), **kwargs)
+    if name == "sb3":
+        return SAC("MlpPolicy", gym.make(env_id), device="cpu", **kwargs)
+    policy_kwargs = {**SAC_KWARGS["policy_kwargs"], "optimizer_kwargs": {"fused": True}}
+    return FusedSAC(
+        "MlpPolicy",
+        gym.make(env_id),
+        device="cpu",
+        compile_losses=name == "sb3_compiled",
+        **{**kwargs, "policy_kwargs": policy_kwargs},
+    )
+
+
+def timed(fn: Callable[[], Any]) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def train_ones(model: Any, k: int) -> None:
+    for _ in range(k):
+        model.train(gradient_steps=1, batch_size=model.batch_size)
+
+
+def speed(names: list[str], args: argparse.Namespace) -> dict[str, dict]:
+    """Grad steps/s of train(N), of K train(1) calls, and env steps/s of learn(L), medians over rounds."""
+    models, rows = {}, {}
+    for name in names:
+        setup = time.perf_counter()
+        model = make(name, args.env, args.seed, args.prefill)
+        model.learn(args.prefill)  # random steps only: fills the buffer, sets up logger and env
+        model.train(gradient_steps=args.n, batch_size=model.batch_size)  # jit / compile / allocator warm-up
+        train_ones(model, 3)
+        model.learn(50, reset_num_timesteps=False)
+        models[name] = model
+        rows[name] = {"setup_s": time.perf_counter() - setup, "train_n": [], "train_1": [], "learn": []}
+        print(f"  {name}: set up in {rows[name]['setup_s']:.1f} s", flush=True)
+    for r in range(args.rounds):
+        for name, model in models.items():
+            row = rows[name]
+            row["train_n"].append(args.n / timed(lambda m=model: m.train(gradient_steps=args.n, batch_size=256)))
+            row["train_1"].append(args.k / timed(lambda m=model: train_ones(m, args.k)))
+            row["learn"].append(args.learn / timed(lambda m=model: m.learn(args.learn, reset_num_timesteps=False)))
+            print(
+                f"  round {r} {name}: train(N) {row['train_n'][-1]:.0f}/s, train(1) {row['train_1'][-1]:.0f}/s, "
+                f"learn {row['learn'][-1]:.0f} env steps/s",
+                flush=True,
+            )
+    for row in rows.values():
+        for key in ("train_n", "train_1", "learn"):
+            row[f"{key}_median"] = statistics.median(row[key])
+    return rows
+
+
+PHASES = {  # cProfile function names (file fragment, function) → phase
+    "replay sampling": [("buffers.py", "sample")],
+    "actor forward (sample + log prob, 2 per step)": [("policies.py", "action_log_prob")],
+    "critic forwards (critic, target, actor's Q)": [("policies.py", "forward")],
+    "backward (entropy, critic, actor losses)": [("_tensor.py", "backward")],
+    "Adam steps (3 optimizers)": [("optimizer.py", "wrapper")],
+    "zero_grad": [("optimizer.py", "zero_grad")],
+    "target polyak update": [("utils.py", "polyak_update")],
+    "loss.item() read-backs": [("~", "<method 'item' of 'torch._C.TensorBase' objects>")],
+}
+
+
+def profile_sb3(args: argparse.Namespace) -> dict[str, Any]:
+    """cProfile of `--profile-steps` plain SB3 gradient steps, cumulative time by phase."""
+    model = make("sb3", args.env, args.seed, args.prefill)
+    model.learn(args.prefill)
+    model.train(gradient_steps=20, batch_size=256)
+    profiler = cProfile.Profile()
+    profiler.runcall(model.train, gradient_steps=args.profile_steps, batch_size=256)
+    stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
+    total = next(v[3] for (f, _, fn), v in stats.items() if fn == "train" and f.endswith("sac.py"))
+    phases = {}
+    for phase, keys in PHASES.items():
+        phases[phase] = sum(v[3] for (f, _, fn), v in stats.items() if any(f.endswith(a) and fn == b for a, b in keys))
+    phases["rest (Python in train, F.mse_loss, torch.cat/min, logger)"] = total - sum(phases.values())
+    print(f"  profile of {args.profile_steps} SB3 SAC gradient steps: {1e3 * total / args.profile_steps:.2f} ms each")
+    for phase, seconds in phases.items():
+        print(f"    {phase:60s} {1e3 * seconds / args.profile_steps:6.2f} ms  {100 * seconds / total:4.1f} %")
+    return {"steps": args.profile_steps, "ms_per_step": 1e3 * total / args.profile_steps, "phases_s": phases}
+
+
+RETURN_WARMUP = 1000  # random steps before learning in the return check: core.stage2.SACConfig's learning_starts
+
+
+def returns(names: list[str], args: argparse.Namespace) -> dict[str, dict]:
+    """Each learner from scratch for `--return-steps` env steps; mean return of 5 deterministic episodes."""
+    out = {}
+    for name in names:
+        model = make(name, args.env, args.seed, RETURN_WARMUP)
+        seconds = timed(lambda m=model: m.learn(args.return_steps))
+        env = gym.make(args.env)
+        episode_returns = []
+        for episode in range(5):
+            obs, _ = env.reset(seed=10_000 + episode)
+            done, total = False, 0.0
+            while not done:
+                action, _ = model.predict(obs, deterministic=True)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                done = terminated or truncated
+            episode_returns.append(total)
+        out[name] = {"learn_s": seconds, "return_mean": float(np.mean(episode_returns)), "returns": episode_returns}
+        print(f"  {name}: {args.return_steps} steps in {seconds:.0f} s, return {out[name]['return_mean']:.0f}")
+    return out
+
+
+NOTES = {
+    "sb3": "stable_baselines3.SAC as it is",
+    "sb3_fused": "same maths: fused Adam, foreach-lerp target update, one read-back per train()",
+    "sb3_compiled": "sb3_fused with sampling and losses under torch.compile",
+    "sbx": "sbx.SAC on JAX; train(N) is one jitted loop over N steps",
+}
+
+
+def table(rows: dict[str, dict], args: argparse.Namespace) -> str:
+    base = rows["sb3"]
+    lines = [
+        f"| learner | grad steps/s train({args.n}) | grad steps/s train(1) | env steps/s learn | "
+        "ratio to sb3 (train(N) / train(1) / learn) | notes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, row in rows.items():
+        ratios = " / ".join(f"{row[k + '_median'] / base[k + '_median']:.2f}" for k in ("train_n", "train_1", "learn"))
+        lines.append(
+            f"| {name} | {row['train_n_median']:.0f} | {row['train_1_median']:.0f} | {row['learn_median']:.0f} | "
+            f"{ratios} | {NOTES[name]} |"
+        )
+    return "\n".join(lines)
+
+
+def versions() -> dict[str, str]:
+    out = {"gymnasium": gym.__version__}
+    if importlib.util.find_spec("sbx") is not None:
+        import flax
+        import jax
+        import optax
+        import sbx
+
+        out.update(sbx=sbx.__version__, jax=jax.__version__, flax=flax.__version__, optax=optax.__version__)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--learners", nargs="+", default=list(NOTES), choices=list(NOTES))
+    parser.add_argument("--prefill", type=int, default=5000, help="random transitions in the buffer")
+    parser.add_argument("--n", type=int, default=500, help="gradient steps in one train(N) call")
+    parser.add_argument("--k", type=int, default=200, help="train(1) calls per round")
+    parser.add_argument("--learn", type=int, default=1000, help="env steps of learn() per round")
+    parser.add_argument("--rounds", type=int, default=3, help="0: no speed rounds")
+    parser.add_argument("--profile-steps", type=int, default=300, help="0: no profile")
+    parser.add_argument("--return-steps", type=int, default=0, help="0: no return check")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cpu", type=int, default=0, help="the one core the whole run is pinned to")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    os.environ.update(JAX_ONE_THREAD)
+    os.sched_setaffinity(0, {args.cpu})  # what the flags leave (XLA's own 2-thread pool) shares this one core
+    names = [n for n in args.learners if n != "sbx" or importlib.util.find_spec("sbx") is not None]
+    if "sb3" not in names:
+        names.insert(0, "sb3")
+    print(f"learners: {names}", flush=True)
+    start = time.perf_counter()
+    meta = run_meta(jax_env=JAX_ONE_THREAD, **versions(), args=vars(args) | {"out": str(args.out)})
+    result: dict[str, Any] = {"meta": meta}
+    if args.profile_steps:
+        result["profile_sb3"] = profile_sb3(args)
+    if args.rounds:
+        result["speed"] = speed(names, args)
+    if args.return_steps:
+        result["returns"] = returns(names, args)
+    result["wall_s"] = time.perf_counter() - start
+    atomic_write_text(args.out, json.dumps(result, indent=1))
+    if args.rounds:
+        print(table(result["speed"], args))
+
+
+if __name__ == "__main__":
+    main()
