@@ -1,11 +1,11 @@
 """How fast can one CPU thread run SAC here: SB3, SB3 with a fused update, the same compiled, and SBX (JAX).
 
-    PYTHONPATH=/work/runs/sbx_pkgs .venv/bin/python bench/sac_speed.py \
+    PYTHONPATH=$SBX_PKGS .venv/bin/python bench/sac_speed.py \
         --out bench/results/issue16/sac_speed.json
 
 SBX is not a project dependency: it is installed beside the venv, with jax/jaxlib/flax/optax and
 what they need but no torch or stable-baselines3, by
-`.venv/bin/python -m pip install --no-deps --target /work/runs/sbx_pkgs sbx-rl jax jaxlib flax optax tfp-nightly ...`
+`.venv/bin/python -m pip install --no-deps --target $SBX_PKGS sbx-rl jax jaxlib flax optax tfp-nightly ...`
 (the full list: what `pip install --dry-run --report` of sbx-rl into the venv says is missing); without it on
 PYTHONPATH the sbx row is skipped.
 
@@ -15,7 +15,7 @@ lr 3e-4, gamma 0.99, tau 0.005, two critics, learned entropy coefficient), its r
 XLA_FLAGS single-threaded Eigen and intra-op pool, set before jax is imported), interleaved round by
 round so each sees the same machine load. The process is pinned to one core (`--cpu`): with those flags and
 jax's asynchronous dispatch off, XLA still ran SBX's updates on a 2-thread pool of its own beside the Python
-thread (top -H: ~190 % CPU). the table reports medians over rounds and ratios to SB3.
+thread (top -H: ~190 % CPU). The table reports medians over rounds and ratios to SB3.
 
 Per round and learner:
   train(N)  one `model.train(gradient_steps=N, batch_size=256)` call: SBX runs the N steps as one jitted loop
