@@ -71,7 +71,9 @@ class Stage2Config:
                   begins near the demonstrators' best behaviour instead of at random.
     bc_weight     and keeps cloning them inside SAC's actor loss, TD3+BC's way: + w · mean|Q| · MSE
                   (w = 0.4 is TD3+BC's α = 2.5). Without it SAC's untrained critic pulls a cloned
-                  actor back to random within the first iteration.
+                  actor back to random within the first iteration. With demonstration replay
+                  (scoring_rlpd_bc) 1.0: at 0.4 the return on Hopper kept falling back between
+                  iterations; at 1.0 it stayed at π*'s level from 66k env steps on.
     demo_ratio    RL methods: this share of every SAC minibatch is the positive set's own
                   transitions (s, a, s'), rewarded by the same learned reward (RLPD's symmetric
                   sampling is 0.5; demo_replay.py). Needs the fleet's episode and step numbers.
@@ -183,4 +185,6 @@ METHODS: dict[str, Stage2Config] = {
     # ours with D_opt's transitions in half of every minibatch and LayerNorm critics (RLPD's recipe)
     "scoring_rlpd": Stage2Config(demo_ratio=0.5, critic_layer_norm=True),
     "scoring_rlpd_bc_init": Stage2Config(demo_ratio=0.5, critic_layer_norm=True, bc_init_steps=5000),
+    # and D_opt cloned inside the actor loss at the weight of mean|Q| (TD3+BC's 0.4 let the return fall back)
+    "scoring_rlpd_bc": Stage2Config(demo_ratio=0.5, critic_layer_norm=True, bc_init_steps=5000, bc_weight=1.0),
 }
