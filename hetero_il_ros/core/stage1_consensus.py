@@ -8,6 +8,12 @@ on the others (the copies train side by side in worker processes). Its out-of-fo
 gain over the priors is the held-out test: a fleet whose operators cannot be told apart is refused,
 as in the paper's model. f, for Stage 2 and for new samples, is the copy with the best held-out
 likelihood, with W and the temperature folded into its head.
+
+The paper's dispersion criterion is not applied here. It guards EM against its degenerate fixed
+point, where every α̂ collapses onto one value; the weights W have no such fixed point, and close
+α̂ are an estimate like any other (the trust verdict says when their intervals overlap). Applied
+anyway it refused right fits of operators 0.02 apart (Var(α̂) 3e-4 against ε = 5e-4, error 0.02),
+and `auto` then fell back to the paper's model, which was wrong there by 0.46.
 """
 
 from __future__ import annotations
@@ -71,7 +77,7 @@ def _finish(
     restarts = []
     for i, run in enumerate(fit.starts):
         alpha = fit.alpha if i == fit.best else np.array(run["alpha"])
-        checks = [base.dispersion_check(alpha, config), base.heldout_check(gain, t_stat, config)]
+        checks = [base.heldout_check(gain, t_stat, config)]
         accepted, reason = base.acceptance(checks)
         restarts.append(
             base.RestartResult(
