@@ -51,6 +51,18 @@ def test_consensus_recovers_expertise_when_every_operator_fails_in_its_own_way()
     assert np.abs(paper.alpha - realised).mean() > 0.2
 
 
+def test_close_expertise_is_an_estimate_for_the_consensus_model_not_a_collapse():
+    """The dispersion criterion guards EM's collapse onto one α̂; the consensus weights have no such
+    fixed point, so α̂ closer together than ε are kept, not refused."""
+    alphas = [0.1, 0.3, 0.5, 0.7, 0.9]
+    dataset, truth = per_operator_fleet(alphas)
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    eps = {"dispersion_eps": 0.1}  # above Var(α) = 0.08 of these levels
+    res = fit_stage1(dataset, Stage1Config(model="consensus", **FAST, **eps))
+    assert np.var(res.alpha) < 0.1 and np.abs(res.alpha - realised).mean() < 0.08
+    assert all("Var(alpha)" not in r.reason for r in res.restarts)  # only the held-out test decides
+
+
 def test_a_consensus_f_scores_new_samples_as_saved_and_cannot_be_flipped(tmp_path):
     dataset, _ = per_operator_fleet([0.2, 0.5, 0.8], samples=1000)
     res = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
