@@ -114,7 +114,10 @@ def hopper_model(tmp_path_factory):
 
     rng = np.random.default_rng(0)
     arrays = {f"demo_{i}": (rng.normal(size=(200, 11)), rng.normal(size=(200, 3)).clip(-1, 1)) for i in range(2)}
-    dataset = FleetDataset.from_arrays(arrays)
+    numbers = np.arange(200)  # episodes of 50 steps, as the fleet transport delivers every fleet
+    dataset = FleetDataset.from_arrays(
+        arrays, episodes=dict.fromkeys(arrays, numbers // 50), steps=dict.fromkeys(arrays, numbers % 50)
+    )
     model = train_scoring_model(dataset, np.array([0.3, 0.7]), Stage1Config(hidden=(16, 16), epochs=2))
     model_dir = tmp_path_factory.mktemp("scorer") / "model"
     meta = {"demonstrators": dataset.ids, "alpha": [0.3, 0.7], "alpha_prime": 0.5, "run_id": "r", "revision": 1}

@@ -37,7 +37,7 @@ _S2 = Stage2Config()
 @dataclass(frozen=True)
 class TrainerSettings:
     env_id: str = setting("Hopper-v5", "gymnasium MuJoCo task the policy is trained in", flag="--env")
-    method: str = setting("scoring", "Stage 2 method", choices=DEPLOYABLE)
+    method: str = setting("scoring_rlpd_bc", "Stage 2 method", choices=DEPLOYABLE)
     checkpoint_dir: str = setting("trainer_output", "checkpoints and final policy; resumed when it has one")
     iterations: int = setting(
         30, "Stage 2 iterations in total (a resumed run counts on)", low=1, flag="--trainer-iterations"
