@@ -76,6 +76,12 @@ def test_episodes_follow_the_kept_rows_and_enter_the_digest():
     assert not without.has_episodes and without.digest() != ds.digest()
     shifted = {**episodes, "bob": np.ones(10, int)}
     assert FleetDataset.from_arrays({"alice": (s, a), "bob": demo(seed=1)}, episodes=shifted).digest() != ds.digest()
+    # steps too: they say which rows are Stage 2's transitions, so a renumbering is another fleet
+    steps = {"alice": np.array([0, 1, 0, 1, 0, 1]), "bob": np.arange(10)}
+    with_steps = FleetDataset.from_arrays({"alice": (s, a), "bob": demo(seed=1)}, episodes=episodes, steps=steps)
+    other_steps = {**steps, "bob": np.arange(10) * 2}
+    renumbered = FleetDataset.from_arrays({"alice": (s, a), "bob": demo(seed=1)}, episodes=episodes, steps=other_steps)
+    assert len({ds.digest(), with_steps.digest(), renumbered.digest()}) == 3
 
 
 def test_episode_numbers_of_the_wrong_length_or_for_some_demonstrators_only_are_refused():

@@ -153,13 +153,16 @@ class FleetDataset:
         return x, z
 
     def digest(self) -> str:
-        """SHA-256 of everything a fit depends on: ids, samples, and episodes when recorded."""
+        """SHA-256 of everything a fit depends on: ids, samples, episodes when recorded (Stage 1 pools
+        over them) and steps when recorded (Stage 2's demonstration transitions follow them)."""
         x, z = self.features()
         h = hashlib.sha256(json.dumps(self.ids).encode())
         h.update(np.ascontiguousarray(x).tobytes())
         h.update(np.ascontiguousarray(z).tobytes())
-        if self.has_episodes:
-            h.update(np.concatenate([np.asarray(d.episodes, np.int64) for d in self.demonstrations]).tobytes())
+        for name in ("episodes", "steps"):
+            per_row = [getattr(d, name) for d in self.demonstrations]
+            if all(v is not None for v in per_row):
+                h.update(np.concatenate([np.asarray(v, np.int64) for v in per_row]).tobytes())
         return h.hexdigest()
 
     def split(self, values: np.ndarray) -> list[np.ndarray]:
