@@ -528,7 +528,8 @@ def test_pipeline_passes_the_fleet_flags_to_ingest_and_oracle(tmp_path):
     command = [sys.executable, "-m", "hetero_il_ros.cli", "pipeline", "--fleet", str(tmp_path / "fleet"), *flags]
     command += ["--out", str(tmp_path / "run"), "--env", "Hopper-v5", *FAST, "--timeout", "240"]
     run = subprocess.run([*command, *STAGE2], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 1 and "hetero-il pipeline: the trainer failed: RuntimeError" in run.stderr, run.stderr
+    failed = "hetero-il pipeline: the trainer failed: FleetError: the fleet has state dim 3 and action dim 2, but "
+    assert run.returncode == 1 and failed + "Hopper-v5 observes 11 and acts with 3" in run.stderr, run.stderr
     assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 1200 samples" in run.stderr
     assert re.search(r"expertise \S+-r1 \(alignment (verified|flipped),", run.stdout), run.stderr
     rows = {line.split()[0]: line.split() for line in run.stdout.splitlines() if line.startswith("op-")}

@@ -182,7 +182,9 @@ def test_ros2_run_scores_a_fleet_and_answers_through_the_command_line(tmp_path, 
     for name, kind in (("restarts", "integer"), ("pool", "string")):
         block = described.split(f"Parameter name: {name}\n")[1].split("Parameter name:")[0]
         assert f"Type: {kind}" in block and re.search(r"Description: \S", block), described
-    restarts = ros2("param get --no-daemon /scorer restarts")
+    # each --no-daemon call discovers the node afresh: "Node not found" until discovery completes
+    get = "ros2 param get --no-daemon /scorer restarts"
+    restarts = until(get, lambda: (out := shell(get)).returncode == 0 and out.stdout, timeout=60)
     assert f"Integer value is: {FAST['restarts']}" in restarts  # -p passed on by ros2 run
 
     query = "service call /scorer/alignment_query hetero_il_msgs/srv/GetAlignmentQuery '{n: 5}'"

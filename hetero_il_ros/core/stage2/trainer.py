@@ -34,6 +34,7 @@ from stable_baselines3 import SAC
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
 from hetero_il_ros.core.em import Stage1Result
+from hetero_il_ros.core.errors import FleetError
 from hetero_il_ros.core.pooling import pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2.actor import (
@@ -97,6 +98,18 @@ class IterationRecord:
 
 
 Progress = Callable[[IterationRecord], None]
+
+
+def _check_dims(env: gym.Env, env_id: str, dataset: FleetDataset) -> None:
+    """The fleet must be a recording of this task's robot: its samples become the policy's inputs
+    and targets, and a mismatch would otherwise surface as a shape error deep inside SAC or BC."""
+    state_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    if (dataset.state_dim, dataset.action_dim) != (state_dim, action_dim):
+        raise FleetError(
+            f"the fleet has state dim {dataset.state_dim} and action dim {dataset.action_dim}, but {env_id} "
+            f"observes {state_dim} and acts with {action_dim}: train in the task the fleet was recorded in "
+            "(env_id / --env)"
+        )
 
 
 class Stage2Trainer:
@@ -200,6 +213,7 @@ class Stage2Trainer:
         self.rng = np.random.default_rng(config.seed)
         self.iteration, self.log, self.relabel_state = 0, [], RelabelState()
         env = gym.make(env_id)
+        _check_dims(env, env_id, dataset)
         if config.learns_from_reward:
             env = LogScoreReward(env, self._reward)
         kwargs = config.sac.kwargs()
