@@ -198,6 +198,13 @@ def test_ground_truth_is_refused_outside_oracle_configurations(fleet):
         Stage2Trainer("Hopper-v5", dataset, tiny("gail_os_oracle"))
 
 
+def test_a_fleet_of_another_robot_is_refused_before_training(fleet):
+    dataset, _, model = fleet
+    walker = "Walker2d-v5"  # observes 17 and acts with 6; the fleet is Hopper's 11 / 3
+    with pytest.raises(FleetError, match=f"state dim 11 and action dim 3, but {walker} observes 17 and acts with 6"):
+        Stage2Trainer(walker, dataset, tiny(), model=model, alpha=ALPHAS)
+
+
 def clone_error(t: Stage2Trainer) -> float:
     """MSE of the deterministic actor against the positives' actions, in SAC's [-1, 1] units."""
     states, actions = t._split(t.x[t.positives])
