@@ -15,7 +15,6 @@ from queue import Empty
 from typing import Any
 
 _EVENTS: Any = None  # the worker's end of the progress queue, set by _init
-_STARTED = "worker started"  # a worker's first message on the queue, with its pid: what a stop kills
 
 
 def default_workers(jobs: int) -> int:
@@ -38,33 +37,31 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], workers: int, on_eve
     # computes: it never touches the threads (DDS, the caller's) that it did not inherit.
     ctx = mp.get_context("fork")
     events = ctx.Queue()
-    pids: set[int] = set()
+    # the pool's workers are the children that appear after this: the executor forks them all in
+    # the first submit, on this thread, so a stop finds every one, whether or not it has begun work
+    before = {p.pid for p in mp.active_children()}
     pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_init, initargs=(events,))
     try:
         futures = [pool.submit(_call, fn, job) for job in jobs]
         pending = set(futures)
         while pending:
             _, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
-            _drain(events, on_event, pids)
+            _drain(events, on_event)
             if any(f.exception() for f in futures if f.done()):
                 break
-        _drain(events, on_event, pids)
+        _drain(events, on_event)
         results = [f.result() for f in futures]
     except BaseException:
-        _kill(pool, events, pids)
+        _kill(pool, before)
         raise
     pool.shutdown(wait=True)
     return results
 
 
-def _kill(pool: ProcessPoolExecutor, events, pids: set[int]) -> None:
+def _kill(pool: ProcessPoolExecutor, before: set[int]) -> None:
     """Stop every worker now: the executor itself would wait for their running jobs to end."""
-    try:
-        _drain(events, lambda _: None, pids)  # pids of workers that started since the last look
-    except Exception:  # a stop is under way: an event that fails to unpickle must not hide it
-        pass
     pool.shutdown(wait=False, cancel_futures=True)
-    workers = [p for p in mp.active_children() if p.pid in pids]
+    workers = [p for p in mp.active_children() if p.pid not in before]
     for p in workers:
         p.kill()
     for p in workers:
@@ -72,22 +69,18 @@ def _kill(pool: ProcessPoolExecutor, events, pids: set[int]) -> None:
     pool.shutdown(wait=True)
 
 
-def _drain(events, on_event: Callable[[Any], None], pids: set[int]) -> None:
+def _drain(events, on_event: Callable[[Any], None]) -> None:
     while True:
         try:
             event = events.get_nowait()
         except Empty:
             return
-        if isinstance(event, tuple) and len(event) == 2 and event[0] == _STARTED:
-            pids.add(event[1])
-        else:
-            on_event(event)
+        on_event(event)
 
 
 def _init(events) -> None:
     global _EVENTS
     _EVENTS = events
-    events.put((_STARTED, os.getpid()))
     import torch
 
     torch.set_num_threads(1)
