@@ -157,8 +157,9 @@ class FleetAssembler:
         """CRC over every complete demonstrator's samples in order: equal fleets, equal checksums."""
         crc = 0
         for d in self.complete():
-            joined = self.samples(d)
             crc = zlib.crc32(d.encode(), crc)
-            crc = zlib.crc32(np.ascontiguousarray(joined.states).tobytes(), crc)
-            crc = zlib.crc32(np.ascontiguousarray(joined.actions).tobytes(), crc)
+            # chunk by chunk, all states then all actions: the CRC of the joined arrays, without joining them
+            for field_name in ("states", "actions"):
+                for chunk in self._ordered(d):
+                    crc = zlib.crc32(np.ascontiguousarray(getattr(chunk, field_name)).tobytes(), crc)
         return crc
