@@ -48,6 +48,12 @@ class ScoringRun:
     def model_dir(self) -> Path:
         return self.path / "model"
 
+    def trust_document(self) -> dict:
+        """trust.json as written, for an export to carry the verdict, its reasons and the intervals."""
+        from hetero_il_ros.run_output import TRUST_JSON
+
+        return json.loads((self.path / TRUST_JSON).read_text())
+
 
 def load_run(run_dir: str | Path) -> ScoringRun:
     from hetero_il_ros.run_output import TRUST_JSON, read_trust
@@ -178,6 +184,7 @@ def cmd_export(args: argparse.Namespace) -> int:
                 "alignment": run.meta["alignment"],
                 "command": shlex.join(sys.argv),
                 "arguments": {k: v for k, v in vars(args).items() if k != "func"},
+                "trust": run.trust_document(),
             }
             with tqdm(total=selection.kept, desc="curated bags", unit="sample", file=sys.stderr) as bar:
                 export_curated(staging, demos, selection, provenance, progress=bar.update, weights=args.weights)
@@ -201,6 +208,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    if not run.trust.trusted:
+        print(_untrusted_export_warning(run), file=sys.stderr)
     if selection is not None:
         print(f"kept {selection.kept} of {dataset.num_samples} samples ({rule} {parameter})")
     if loading:
@@ -209,17 +218,25 @@ def cmd_export(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _untrusted_export_warning(run: ScoringRun) -> str:
+    """What a user exporting from an untrusted run must know: the scores that chose the samples are not
+    supported by the fit, and the manifest says so (its `trust` field), so a later reader sees it too."""
+    return (
+        f"UNTRUSTED: the run {run.path} was marked untrusted ({'; '.join(run.trust.reasons)}); the samples were "
+        "chosen by scores the fit cannot support. The export's manifest.json records this under 'trust'. "
+        "Check the operators against a few known episodes, or score a larger fleet, before training on it."
+    )
+
+
 def _export_format(args: argparse.Namespace, staging: Path, out: Path, demos, selection, run: ScoringRun, read):
     """OUT/lerobot or OUT/minari beside the native files, for --format lerobot | minari; how to load it."""
     from tqdm import tqdm
-
-    from hetero_il_ros.run_output import TRUST_JSON
 
     if args.format == "lerobot":
         from hetero_il_ros.curation import kept_runs
         from hetero_il_ros.lerobot_export import LEROBOT_DIR, export_lerobot
 
-        trust = json.loads((run.path / TRUST_JSON).read_text())
+        trust = run.trust_document()
         episodes = sum(len(kept_runs(d, k)) for d, k in zip(demos, selection.keep, strict=True))
         with tqdm(total=episodes, desc="lerobot episodes", unit="episode", file=sys.stderr) as bar:
             export_lerobot(staging, demos, selection, args.weights, trust, {}, out.name, progress=bar.update)

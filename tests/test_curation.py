@@ -228,6 +228,26 @@ def test_export_keeps_exactly_the_selected_samples(scored_run, tmp_path):
     assert manifest["thresholds"]["lowest_kept_score"] == pytest.approx(float(arrays["scores"].min()))
 
 
+def test_an_export_carries_the_runs_trust_verdict_and_warns_when_it_is_untrusted(scored_run, tmp_path, capsys):
+    fleet, run = scored_run
+    verdict = json.loads((run / "trust.json").read_text())
+    reason = "the interval of 'demo_0' is 0.00-0.49: too wide to act on"
+    args = ["export", "--fleet", str(fleet), "--top-k", "0.5"]
+    for trusted in (True, False):  # the same run, with either verdict
+        copy = tmp_path / f"run_{trusted}"
+        shutil.copytree(run, copy)
+        doc = {**verdict, "trusted": trusted, "reasons": [] if trusted else [reason]}
+        (copy / "trust.json").write_text(json.dumps(doc))
+        before = (copy / "trust.json").read_bytes()
+        assert main([*args, "--run", str(copy), "--out", str(tmp_path / f"export_{trusted}")]) == 0
+        err = capsys.readouterr().err
+        assert json.loads((tmp_path / f"export_{trusted}" / "manifest.json").read_text())["trust"] == doc
+        assert ("UNTRUSTED" in err) is not trusted
+        if not trusted:
+            assert reason in err and "manifest.json" in err
+        assert (copy / "trust.json").read_bytes() == before
+
+
 def test_export_threshold_and_scored_bags(scored_run, tmp_path):
     fleet, run = scored_run
     out = tmp_path / "export"
