@@ -55,6 +55,8 @@ VARIANTS = {  # the paper's model unless a variant names another
     "consensus": Stage1Config(model="consensus", pool="episode"),
     "auto": Stage1Config(model="auto", pool="episode"),
     "auto-markov": Stage1Config(model="auto", pool="markov"),
+    # core/mixture.py: shared π* and each operator's own alternative, by action given state, skill chain
+    "mixture": Stage1Config(model="mixture"),
 }
 MIXTURE_NOTE = {
     "per_step": ", switching per step",

@@ -3,12 +3,19 @@
     .venv/bin/python bench/stage1_trust.py --policies bags/policies/Hopper-v5 --seeds 0 1 2 3 4 5 6 7 8 9 \
         --out bench/results/stage1_trust.json
 
-Kinds of fleet (6 demonstrators, per-operator failures, pairs drawn):
-  homogeneous   every operator equally skilled (α = 0.5): expertise is not identifiable;
-  no-expert     nobody is ever optimal (α = 0): there is no shared π* to find;
-  identifiable  the general levels 0.1 ... 0.9.
+Kinds of fleet (6 demonstrators; pairs drawn unless said):
+  homogeneous         every operator equally skilled (α = 0.5), each failing its own way
+                      (per-operator). The issue counts it unidentifiable; for the consensus model it is
+                      not (π* is what the operators share, their failures differ), so its α̂ is reported;
+  homogeneous-shared  α = 0.5 and one failure shared by all (the paper's π_sub): every operator
+                      records the same mixture, so nothing in the data can say which half is optimal;
+  no-expert           nobody is ever optimal (α = 0): there is no shared π* to find;
+  identifiable        the general levels 0.1 ... 0.9, per-operator failures;
+  identifiable-separate  the same levels with whole episodes from one policy (the shipped example
+                      fleet's construction): every episode is π*'s or not.
 A fit counts as flagged when it is refused (not identifiable) or marked untrusted (core/trust.py).
-The target: >= 9 in 10 of the first two kinds flagged, <= 1 in 10 of the third.
+The target: >= 9 in 10 of homogeneous, homogeneous-shared and no-expert flagged, <= 1 in 10 of the
+identifiable kinds.
 """
 
 from __future__ import annotations
@@ -17,6 +24,8 @@ import argparse
 import json
 import sys
 import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +42,20 @@ from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
 from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.trust import assess
 
+
+@dataclass(frozen=True)
+class Kind:
+    alphas: Callable[[int], np.ndarray]
+    suboptimal: str = "per-operator"  # fleet_sim.suboptimal_policies' kind
+    mixture: str = "drawn"  # record_fleet's mode
+
+
 KINDS = {
-    "homogeneous": lambda m: np.full(m, 0.5),
-    "no-expert": lambda m: np.zeros(m),
-    "identifiable": lambda m: table6_alphas(m, "general"),
+    "homogeneous": Kind(lambda m: np.full(m, 0.5)),
+    "homogeneous-shared": Kind(lambda m: np.full(m, 0.5), suboptimal="shared"),
+    "no-expert": Kind(np.zeros),
+    "identifiable": Kind(lambda m: table6_alphas(m, "general")),
+    "identifiable-separate": Kind(lambda m: table6_alphas(m, "general"), mixture="separate"),
 }
 
 
@@ -56,11 +75,11 @@ def main() -> None:
     rows = []
     for kind in args.kinds:
         for seed in args.seeds:
-            alphas = KINDS[kind](6)
-            subs = suboptimal_policies("per-operator", optimal, checkpoint, 6, seed, calibration)
+            spec = KINDS[kind]
+            subs = suboptimal_policies(spec.suboptimal, optimal, checkpoint, 6, seed, calibration)
             with tempfile.TemporaryDirectory() as tmp:
                 fleet = record_fleet(
-                    env_id, optimal, subs, alphas, args.samples, Path(tmp) / "f", seed=seed, mode="drawn"
+                    env_id, optimal, subs, spec.alphas(6), args.samples, Path(tmp) / "f", seed=seed, mode=spec.mixture
                 )
                 dataset, recordings, _ = load_fleet(fleet)
                 truth = load_ground_truth(fleet, recordings).realised_alphas(dataset)

@@ -64,7 +64,7 @@ def test_the_pipeline_passes_every_stage1_option_on_to_the_scorer():
 def test_a_choice_outside_the_declared_ones_is_a_usage_error():
     parser = argparse.ArgumentParser()
     add_arguments(parser, Stage1Settings, ("model",))
-    with pytest.raises(SettingError, match="model must be one of paper | components | consensus | auto"):
+    with pytest.raises(SettingError, match="model must be one of paper | components | consensus | mixture | auto"):
         from_args(Stage1Settings, parser.parse_args(["--model", "best"]))
 
 
@@ -87,7 +87,7 @@ def test_a_node_takes_its_params_file_and_declares_ranges_choices_and_read_only(
         ).descriptors
         restarts, model = described
         assert restarts.read_only and restarts.integer_range[0].from_value == 1
-        assert "one of paper | components | consensus | auto" in model.description and model.read_only
+        assert "one of paper | components | consensus | mixture | auto" in model.description and model.read_only
         refused = client.call(
             SetParameters, "/scorer/set_parameters", SetParameters.Request(parameters=[parameter("restarts", 0)])
         ).results[0]

@@ -187,6 +187,6 @@ def test_episodes_that_mix_skill_are_detected_and_the_user_told_to_score_samples
     oracle = GroundTruthOracle(ds, truth)
     pooled = fit_stage1(ds, dataclasses.replace(fast_config, pool="episode"), query=oracle)
     alone = fit_stage1(ds, dataclasses.replace(fast_config, pool="sample"), query=oracle)
-    assert pooled.homogeneity < 0 and "rerun with pool = sample" in pooled.pooling_advice()
+    assert pooled.homogeneity < 0 and "rerun with model = mixture" in pooled.pooling_advice()
     assert alone.homogeneity < -0.5 and alone.pooling_advice() is None
     assert np.abs(alone.alpha - GENERAL).mean() < MAX_GENERAL_ERROR  # the per-sample model is the right one here

@@ -62,6 +62,7 @@ from hetero_il_ros.core.stage1_base import (
 )
 from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.stage1_consensus import consensus_plan
+from hetero_il_ros.core.stage1_mixture import mixture_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
@@ -179,7 +180,11 @@ def _fit(
 
 
 def _plan(dataset: FleetDataset, config: Stage1Config, cache_dir: str | Path | None) -> Plan:
-    return consensus_plan(dataset, config) if config.model == "consensus" else _em_plan(dataset, config, cache_dir)
+    if config.model == "consensus":
+        return consensus_plan(dataset, config)
+    if config.model == "mixture":
+        return mixture_plan(dataset, config)
+    return _em_plan(dataset, config, cache_dir)
 
 
 def _train(

@@ -28,6 +28,17 @@ CLIP = 10.0  # normalised inputs beyond this many robust scales are clipped
 HEADS = ("paper", "components", "consensus")
 
 
+def robust_scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column: center = median, scale = IQR / 1.349 (the std of a Gaussian), std where the IQR is 0."""
+    x = np.asarray(x, np.float64)
+    q25, center, q75 = np.percentile(x, [25, 50, 75], axis=0)
+    scale = (q75 - q25) / 1.349
+    flat = scale < 1e-9
+    if flat.any():
+        scale[flat] = x[:, flat].std(axis=0)
+    return center, np.maximum(scale, 1e-6)
+
+
 class ScoringModel(nn.Module):
     """f(s, a) in [0, 1], however the model behind it is built, so every user of f (Stage 2's reward,
     the scorer, the curation) reads it alike.
@@ -66,15 +77,10 @@ class ScoringModel(nn.Module):
         self.register_buffer("scale", torch.ones(state_dim + action_dim))
 
     def set_normalisation(self, x: np.ndarray) -> None:
-        """Per input: center = median, scale = IQR / 1.349 (the std of a Gaussian), std where the IQR is 0."""
-        x = np.asarray(x, np.float64)
-        q25, center, q75 = np.percentile(x, [25, 50, 75], axis=0)
-        scale = (q75 - q25) / 1.349
-        flat = scale < 1e-9
-        if flat.any():
-            scale[flat] = x[:, flat].std(axis=0)
+        """Per input: the robust center and scale of `robust_scale`."""
+        center, scale = robust_scale(x)
         self.center.copy_(torch.as_tensor(center, dtype=torch.float32))
-        self.scale.copy_(torch.as_tensor(np.maximum(scale, 1e-6), dtype=torch.float32))
+        self.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
         """The last layer's output: (B, 1) for the paper's f, (B, outputs) logits otherwise."""

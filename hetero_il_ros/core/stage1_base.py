@@ -20,6 +20,8 @@ from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_config import Stage1Config
 
+SHARED_OPTIMUM_MODELS = ("consensus", "mixture")  # π* is what the operators share: nothing to flip to
+
 
 @dataclass(frozen=True)
 class Stage1Progress:
@@ -106,7 +108,7 @@ class Stage1Result:
     def apply_alignment(self, outcome: AlignmentOutcome) -> None:
         """Record the expert's verdict; on a majority inversion what was called optimal trades places with
         its alternative (the paper's model: alpha -> 1 - alpha, f -> 1 - f) in f, alpha and every score."""
-        if outcome.flipped and self.model.head == "consensus":
+        if outcome.flipped and self.config.model in SHARED_OPTIMUM_MODELS:
             # π* is what the operators share: there is no alternative to call optimal instead
             outcome = AlignmentOutcome(AlignmentStatus.INCONSISTENT, outcome.queries, outcome.label_correct)
         if outcome.flipped:
@@ -124,7 +126,7 @@ class Stage1Result:
             return (
                 f"skill looks mixed inside episodes: scoring each sample apart explains the recordings better "
                 f"by {-h:.3f} nats/sample, so pooling over episodes may bias the expertise; if operators change "
-                "skill within an episode, rerun with pool = sample"
+                "skill within an episode, rerun with model = mixture (or pool = sample)"
             )
         if not self.pooled and h > 0:
             return (
@@ -185,8 +187,9 @@ def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
 
 def new_classifier(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
     """An untrained f of the configured model, normalised to the fleet, on the configured device."""
-    outputs = {"paper": 1, "components": len(dataset) + 2, "consensus": len(dataset)}[config.model]
-    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden, outputs, config.model)
+    outputs = {"paper": 1, "components": len(dataset) + 2, "consensus": len(dataset), "mixture": 1}[config.model]
+    head = "paper" if config.model == "mixture" else config.model  # the mixture's f is a one-logit classifier
+    model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden, outputs, head)
     model.set_normalisation(x)
     return model.to(config.device)
 

@@ -7,8 +7,9 @@ from dataclasses import asdict, dataclass
 from hetero_il_ros.core.pooling import POOLS
 
 E_STEPS = ("hard", "soft", "posterior", "hybrid")
-# the paper's T | core/components.py | core/consensus.py | auto: paper or consensus, whichever fits (fit_stage1)
-MODELS = ("paper", "components", "consensus", "auto")
+# the paper's T | core/components.py | core/consensus.py | core/mixture.py | auto: paper or consensus,
+# whichever fits (fit_stage1)
+MODELS = ("paper", "components", "consensus", "mixture", "auto")
 CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
 
 
@@ -25,7 +26,7 @@ class Stage1Config:
     alpha_init: tuple[float, float] = (0.1, 0.9)  # alpha ~ U(low, high) at each restart
     alpha_prime: float = 0.5  # a' of Eq. 5: expected expertise where f is deployed
     dispersion_eps: float = 5e-4  # a restart is kept only if Var(alpha) > eps
-    model: str = "auto"  # auto | paper: Eq. 5's T | consensus | components (MODELS)
+    model: str = "auto"  # auto | paper: Eq. 5's T | consensus | mixture | components (MODELS)
     occam: float = 0.1  # components: weight of the preference for components every operator shares
     e_step: str = "hard"  # paper: hard | soft | posterior | hybrid (components: always the posterior mean)
     posterior_steps: int = 3  # hybrid: how many final E-steps use the posterior rule
@@ -60,7 +61,7 @@ class Stage1Config:
 
     def total_epochs(self) -> int:
         """Training epochs a fit runs (for progress bars): restarts, classifier folds, or both for auto."""
-        per_model = {"consensus": CONSENSUS_FOLDS, "auto": self.restarts + CONSENSUS_FOLDS}
+        per_model = {"consensus": CONSENSUS_FOLDS, "mixture": 1, "auto": self.restarts + CONSENSUS_FOLDS}
         return per_model.get(self.model, self.restarts) * self.epochs
 
     def fingerprint_fields(self) -> dict:

@@ -18,7 +18,7 @@ uint32 selected_restart                   # index of the restart whose model was
 float64 dispersion                        # Var of alpha across demonstrators (unitless)
 string alignment                          # one of the ALIGNMENT_* values above
 string model_dir                          # directory where the selected model was saved
-string model                              # Stage 1 model: paper | components | consensus
+string model                              # Stage 1 model: paper | components | consensus | mixture
 bool trusted                              # false: the estimate failed a trust check; trust_reasons say which and what to do
 string[] trust_reasons                    # empty when trusted
 float64 interval_level                    # nominal coverage of every alpha_low..alpha_high (e.g. 0.9)

@@ -1,0 +1,93 @@
+"""The mixture model (core/mixture.py): expertise of operators whose skill lapses inside episodes, in
+states their own failures led them into."""
+
+import numpy as np
+import pytest
+
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.stage1_mixture import heldout_episodes
+
+FAST = dict(lr=1e-3, epochs=30, batch_size=500, n_queries=0, workers=1)
+
+
+def lapsing_fleet(alphas, samples=2000, episode_length=100, run=20, optimal_anywhere=True, seed=0):
+    """Operator i visits its own region of states (s ~ N(c_i, I), the regions overlapping: a state says
+    much about who recorded it). π*: a = A s; operator i's own failure: a = B_i s + b_i. Skill is a two-state
+    chain inside each episode, good runs `run` steps long on average, good a fraction α_i of steps.
+    `optimal_anywhere=False`: nobody is ever optimal, every operator has only its own failure."""
+    rng = np.random.default_rng(seed)
+    s_dim, a_dim, noise = 4, 2, 0.1
+    gain_opt = rng.normal(size=(a_dim, s_dim))
+    arrays, episodes, truth = {}, {}, {}
+    for i, alpha in enumerate(alphas):
+        center = rng.normal(size=s_dim)
+        gain_bad, offset_bad = gain_opt + rng.normal(size=(a_dim, s_dim)), 2.0 * rng.normal(size=a_dim)
+        leave_good = 1.0 / run
+        leave_bad = leave_good * alpha / (1 - alpha)  # stationary P(good) = alpha
+        good = np.empty(samples, bool)
+        for t in range(samples):
+            if t % episode_length == 0:
+                good[t] = rng.random() < alpha
+            else:
+                stay = 1 - (leave_good if good[t - 1] else leave_bad)
+                good[t] = good[t - 1] if rng.random() < stay else not good[t - 1]
+        good &= optimal_anywhere
+        states = center + rng.normal(size=(samples, s_dim))
+        mean = np.where(good[:, None], states @ gain_opt.T, states @ gain_bad.T + offset_bad)
+        arrays[f"op_{i}"] = (states, mean + noise * rng.normal(size=(samples, a_dim)))
+        episodes[f"op_{i}"] = np.arange(samples) // episode_length
+        truth[f"op_{i}"] = good
+    return FleetDataset.from_arrays(arrays, episodes=episodes), truth
+
+
+def test_the_mixture_recovers_lapsing_expertise_where_the_classifier_of_who_recorded_fails():
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    res = fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
+    assert np.abs(res.alpha - realised).mean() < 0.05
+    assert list(np.argsort(res.alpha)) == list(np.argsort(realised))
+    labels = np.concatenate([truth[i] for i in dataset.ids])
+    assert ((np.concatenate(res.scores) > 0.5) == labels).mean() > 0.9
+    assert res.pooled and res.timing["persistence"] > 0.5  # the chain found the runs of skill
+    # f scores a single pair without its operator: π*'s actions high, the failures low
+    x, _ = dataset.features()
+    f = res.model.score(x)
+    assert f[labels].mean() > 0.8 and f[~labels].mean() < 0.2
+    # the classifier of who recorded a sample tells the operators apart by their states alone
+    consensus = fit_stage1(dataset, Stage1Config(model="consensus", restarts=2, **FAST))
+    assert np.abs(consensus.alpha - realised).mean() > 0.2
+
+
+def test_a_fleet_where_nobody_shares_a_behaviour_is_refused():
+    dataset, _ = lapsing_fleet([0.3, 0.5, 0.7], optimal_anywhere=False)
+    with pytest.raises(NotIdentifiableError, match="held-out gain"):
+        fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
+
+
+def test_a_mixture_f_saves_and_loads_and_an_inversion_is_not_flipped(tmp_path):
+    dataset, _ = lapsing_fleet([0.2, 0.5, 0.8], samples=1000)
+    res = fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
+    x, _ = dataset.features()
+    res.model.save(tmp_path / "m", res.metadata())
+    loaded, meta = ScoringModel.load(tmp_path / "m")
+    np.testing.assert_array_equal(loaded.score(x), res.model.score(x))
+    assert meta["model"] == "mixture"
+    before = res.alpha.copy()
+    res.apply_alignment(AlignmentOutcome(AlignmentStatus.FLIPPED))
+    assert res.alignment.status == AlignmentStatus.INCONSISTENT
+    np.testing.assert_array_equal(res.alpha, before)
+
+
+def test_held_out_rows_are_whole_episodes_and_samples_without_them():
+    dataset, _ = lapsing_fleet([0.3, 0.7], samples=2000, episode_length=100)
+    mask = heldout_episodes(dataset, Stage1Config(holdout=0.1))
+    for d, m in zip(dataset, np.split(mask, np.cumsum(dataset.sizes)[:-1]), strict=True):
+        assert m.sum() == 200  # 2 of 20 episodes
+        held = np.unique(d.episodes[m])
+        assert np.isin(d.episodes, held).sum() == m.sum()  # every sample of a held-out episode
+    bare = FleetDataset.from_arrays({i: (d.states, d.actions) for i, d in zip(dataset.ids, dataset, strict=True)})
+    assert heldout_episodes(bare, Stage1Config(holdout=0.1)).sum() == 400
