@@ -199,7 +199,7 @@ def _train(
     One pool, not one per model: auto's 5 restarts and 3 classifier folds are 8 jobs of about the
     same length, which two workers finish in 4 rounds where two pools in turn take 3 + 2.
     """
-    total = sum(len(p.jobs) for p in plans) * config.epochs
+    total = sum(len(p.jobs) * p.fits_per_job for p in plans) * config.epochs
     done = [0]
     nan_alpha = np.full(len(dataset), np.nan)
 

@@ -91,6 +91,7 @@ class MixtureFit:
     persistence: float  # the skill chain's persistence the last E-step chose (0: none)
     heldout_gain: float  # nats per held-out sample the shared component adds to the alternatives alone
     heldout_t: float
+    heldout_loglik: float  # mean log p(a | s, operator) of the held-out samples
     loss_curve: list[float]
     alpha_trajectory: list[list[float]]
     policy: MixturePolicy
@@ -105,10 +106,15 @@ def fit_mixture(
     hidden: tuple[int, ...],
     seed: int,
     report: Callable[[int, float, np.ndarray], None] = lambda epoch, loss, alpha: None,
+    start: np.ndarray | None = None,
 ) -> MixtureFit:
     """EM of the module docstring on each operator's (states, actions); `episodes` (None: none recorded)
     for the skill chain; `heldout` (all rows, in operator order) rows the M-step never trains on, for
-    the held-out gain; `report(epoch, loss, alpha)` after every epoch."""
+    the held-out gain; `report(epoch, loss, alpha)` after every epoch.
+
+    `start`: each sample's P(π*) to begin from (default 0.5 everywhere). The first M-step then fits the
+    shared component to it and every alternative to all of its operator's samples, so an alternative
+    that a previous fit had settled on π*'s steps starts afresh from its operator's whole behaviour."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     sizes = np.array([len(s) for s in states])
@@ -119,15 +125,17 @@ def fit_mixture(
     policy.set_normalisation(s_all[~torch.as_tensor(heldout)].numpy(), a_all[~torch.as_tensor(heldout)].numpy())
     opt = torch.optim.Adam(policy.parameters(), lr=LR)
     train = torch.as_tensor(np.flatnonzero(~heldout))
-    r = np.full(len(z_all), 0.5)
+    r = np.full(len(z_all), 0.5) if start is None else np.asarray(start, np.float64)
+    own_weight = None if start is None else torch.ones(len(z_all))
     alpha = np.full(len(sizes), 0.5)
     losses, trajectory, persistence = [], [], 0.0
     for epoch in range(1, epochs + 1):
         weight = torch.as_tensor(r, dtype=torch.float32)
+        other = 1 - weight if own_weight is None else own_weight
         total = 0.0
         for idx in train[torch.randperm(len(train), generator=gen)].split(BATCH):
             shared, own = policy.log_likelihoods(s_all[idx], a_all[idx], z_all[idx])
-            loss = -(weight[idx] * shared + (1 - weight[idx]) * own).mean()
+            loss = -(weight[idx] * shared + other[idx] * own).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -137,10 +145,11 @@ def fit_mixture(
             alpha = np.clip(np.bincount(z_all.numpy(), weights=r) / sizes, 1e-3, 1 - 1e-3)
             raw = _posteriors(policy, s_all, a_all, z_all, alpha)
             r, persistence = _smooth(raw, sizes, episodes, alpha)
+            own_weight = None
             alpha = np.bincount(z_all.numpy(), weights=r) / sizes
         trajectory.append(alpha.tolist())
         report(epoch, losses[-1], alpha)
-    gain, t_stat = _heldout_gain(policy, s_all, a_all, z_all, alpha, heldout)
+    gain, t_stat, loglik = _heldout(policy, s_all, a_all, z_all, alpha, heldout)
     split = np.cumsum(sizes)[:-1]
     return MixtureFit(
         alpha,
@@ -149,6 +158,7 @@ def fit_mixture(
         persistence,
         gain,
         t_stat,
+        loglik,
         losses,
         trajectory,
         policy,
@@ -159,6 +169,11 @@ def fit_mixture(
 def _log_odds(policy: MixturePolicy, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor) -> np.ndarray:
     shared, own = policy.log_likelihoods(s, a, z)
     return (shared - own).double().numpy()
+
+
+@torch.no_grad()
+def _own_loglik(policy: MixturePolicy, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor) -> np.ndarray:
+    return policy.log_likelihoods(s, a, z)[1].double().numpy()
 
 
 def _posteriors(policy, s, a, z, alpha: np.ndarray) -> np.ndarray:
@@ -175,14 +190,16 @@ def _smooth(raw: np.ndarray, sizes: np.ndarray, episodes, alpha: np.ndarray) -> 
     return np.concatenate(pooled).astype(np.float64), persistence
 
 
-def _heldout_gain(policy, s, a, z, alpha: np.ndarray, heldout: np.ndarray) -> tuple[float, float]:
-    """Mean log(1 - α + α N*/N_z) on held-out rows: what the shared component adds (nats), and its t."""
+def _heldout(policy, s, a, z, alpha: np.ndarray, heldout: np.ndarray) -> tuple[float, float, float]:
+    """On held-out rows: the mean of log(1 - α + α N*/N_z), what the shared component adds (nats), its t,
+    and the mean log-likelihood of the mixture (normalised units, constants dropped)."""
     rows = np.flatnonzero(heldout)
     if len(rows) < 2:
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), float("nan")
     idx = torch.as_tensor(rows)
     llr = np.clip(_log_odds(policy, s[idx], a[idx], z[idx]), -_CLIP, _CLIP)
     prior = alpha[z[idx].numpy()]
     gains = np.logaddexp(np.log1p(-prior), np.log(prior) + llr)
     gain = float(gains.mean())
-    return gain, float(gain / (gains.std(ddof=1) / np.sqrt(len(gains)) + 1e-12))
+    loglik = float((gains + _own_loglik(policy, s[idx], a[idx], z[idx])).mean())
+    return gain, float(gain / (gains.std(ddof=1) / np.sqrt(len(gains)) + 1e-12)), loglik

@@ -252,6 +252,7 @@ class Plan:
     jobs: list[tuple]
     finish: Callable[[list, float], Stage1Result]
     units: int  # the restarts or folds the model has, as progress reports count them (cached ones too)
+    fits_per_job: int = 1  # units a job trains in turn (each reporting its epochs)
 
 
 def tagged_job(which: int, fn: Callable, job: tuple, report: Callable) -> object:

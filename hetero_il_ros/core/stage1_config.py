@@ -11,6 +11,7 @@ E_STEPS = ("hard", "soft", "posterior", "hybrid")
 # whichever fits (fit_stage1)
 MODELS = ("paper", "components", "consensus", "mixture", "auto")
 CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
+MIXTURE_FITS = 2  # the mixture model's flat start, then a start from its posteriors (core/stage1_mixture.py)
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,7 @@ class Stage1Config:
 
     def total_epochs(self) -> int:
         """Training epochs a fit runs (for progress bars): restarts, classifier folds, or both for auto."""
-        per_model = {"consensus": CONSENSUS_FOLDS, "mixture": 1, "auto": self.restarts + CONSENSUS_FOLDS}
+        per_model = {"consensus": CONSENSUS_FOLDS, "mixture": MIXTURE_FITS, "auto": self.restarts + CONSENSUS_FOLDS}
         return per_model.get(self.model, self.restarts) * self.epochs
 
     def fingerprint_fields(self) -> dict:

@@ -1,6 +1,12 @@
 """Stage 1 with the mixture model (core/mixture.py): the shared π* and each operator's own alternative,
 fitted to how the operators act in the same state, skill smoothed along each episode by a Markov chain.
 
+Two fits: one from the flat start, one from the first's posteriors with every alternative refitted to
+its operator's whole behaviour. Where an operator's failure acts much like π* (a small bias, a short
+lag), the model can explain its steps either way and the two fits part; their spread on each operator
+is what the trust verdict reads as the fit's doubt (core/trust.py), so such an α̂ is flagged rather
+than stated. The fit with the higher held-out likelihood is kept.
+
 The scores are the smoothed posteriors (each sample's P(π*) given its operator and its episode). f, for
 Stage 2 and for new samples, is the paper's one-logit classifier trained on those posteriors as soft
 labels: it scores a single (s, a) without knowing the operator, as every user of f expects. The
@@ -25,37 +31,49 @@ from hetero_il_ros.core import stage1_base as base
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.mixture import fit_mixture
-from hetero_il_ros.core.stage1_config import Stage1Config
+from hetero_il_ros.core.stage1_config import MIXTURE_FITS, Stage1Config
+
+
+MIN_SHARED_ALPHA = 0.02  # an operator with a smaller share of π* steps is not counted as sharing it
 
 
 def mixture_plan(dataset: FleetDataset, config: Stage1Config) -> base.Plan:
-    """One job (the EM and f's training), and its finish."""
+    """One job (both fits in turn, then f's training), and its finish."""
 
     def finish(outputs: list[dict], train_s: float) -> base.Stage1Result:
         return _finish(dataset, config, outputs[0], train_s)
 
-    return base.Plan("mixture", _fit_job, [(dataset, config)], finish, 1)
+    return base.Plan("mixture", _fit_job, [(dataset, config)], finish, MIXTURE_FITS, fits_per_job=MIXTURE_FITS)
 
 
 def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tuple], None]) -> dict:
-    """The mixture EM (`config.epochs` M-step epochs), then f trained on its posteriors for as many."""
-    t0 = time.monotonic()
+    """The mixture EM from the flat start and again from its posteriors (`config.epochs` M-step epochs
+    each), then f trained on the posteriors of the one with the higher held-out likelihood."""
     heldout = heldout_episodes(dataset, config)
-    fit = fit_mixture(
-        [d.states for d in dataset],
-        [d.actions for d in dataset],
-        [d.episodes for d in dataset] if dataset.has_episodes and config.pool != "sample" else None,
-        heldout,
-        config.epochs,
-        config.hidden,
-        config.seed,
-        lambda epoch, loss, alpha: report((0, epoch, loss, alpha)),
-    )
+    episodes = [d.episodes for d in dataset] if dataset.has_episodes and config.pool != "sample" else None
+    fits, start = [], None
+    for unit in range(MIXTURE_FITS):
+        t0 = time.monotonic()
+        fit = fit_mixture(
+            [d.states for d in dataset],
+            [d.actions for d in dataset],
+            episodes,
+            heldout,
+            config.epochs,
+            config.hidden,
+            config.seed + unit,
+            lambda epoch, loss, alpha, unit=unit: report((unit, epoch, loss, alpha)),
+            start,
+        )
+        start = np.concatenate(fit.posteriors)
+        fits.append((fit, time.monotonic() - t0))
+    accepted = [_checks(fit.alpha, fit.heldout_gain, fit.heldout_t, config)[0] for fit, _ in fits]
+    best = max(range(MIXTURE_FITS), key=lambda u: (accepted[u], fits[u][0].heldout_loglik))
     x, _ = dataset.features()
     model = base.new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     gen = torch.Generator().manual_seed(config.seed)
-    targets = torch.as_tensor(np.concatenate(fit.posteriors), dtype=torch.float32)
+    targets = torch.as_tensor(np.concatenate(fits[best][0].posteriors), dtype=torch.float32)
     for _ in range(config.epochs):
         base.train_epoch(
             model,
@@ -67,57 +85,78 @@ def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tupl
             lambda xb, tb: binary_cross_entropy_with_logits(model.logit(xb), tb),
         )
     return {
+        "fits": [_summary(fit, seconds) for fit, seconds in fits],
+        "best": best,
+        "state_dict": {n: v.detach().cpu().clone() for n, v in model.state_dict().items()},
+    }
+
+
+def _summary(fit, seconds: float) -> dict:
+    """What the result keeps of one fit (not its networks: f is what is saved and scores new samples)."""
+    return {
         "alpha": fit.alpha,
         "posteriors": fit.posteriors,
-        "raw_posteriors": fit.raw_posteriors,
         "persistence": fit.persistence,
         "heldout_gain": fit.heldout_gain,
         "heldout_t": fit.heldout_t,
+        "heldout_loglik": fit.heldout_loglik,
         "loss_curve": fit.loss_curve,
         "alpha_trajectory": fit.alpha_trajectory,
-        "state_dict": {n: v.detach().cpu().clone() for n, v in model.state_dict().items()},
-        "seconds": time.monotonic() - t0,
+        "seconds": seconds,
     }
 
 
 def _finish(dataset: FleetDataset, config: Stage1Config, out: dict, train_s: float) -> base.Stage1Result:
-    checks = [base.heldout_check(out["heldout_gain"], out["heldout_t"], config)]
-    accepted, reason = base.acceptance(checks)
-    restart = base.RestartResult(
-        0,
-        config.seed,
-        np.full(len(dataset), 0.5),
-        out["alpha"],
-        out["loss_curve"],
-        out["alpha_trajectory"],
-        float(np.var(out["alpha"])),
-        accepted,
-        reason,
-        out["seconds"],
-        out["heldout_gain"],
-        out["heldout_t"],
-        out["state_dict"],
-    )
-    base.accepted_restarts([restart])  # raises NotIdentifiableError with the reasons when refused
+    """Both fits as restarts (the trust verdict reads their disagreement), the better one selected."""
+    restarts = []
+    for unit, fit in enumerate(out["fits"]):
+        accepted, reason = _checks(fit["alpha"], fit["heldout_gain"], fit["heldout_t"], config)
+        restarts.append(
+            base.RestartResult(
+                unit,
+                config.seed + unit,
+                np.full(len(dataset), 0.5) if unit == 0 else out["fits"][unit - 1]["alpha"],
+                fit["alpha"],
+                fit["loss_curve"],
+                fit["alpha_trajectory"],
+                float(np.var(fit["alpha"])),
+                accepted,
+                reason + f"; held-out log-likelihood {fit['heldout_loglik']:.3f}",
+                fit["seconds"],
+                fit["heldout_gain"],
+                fit["heldout_t"],
+                out["state_dict"] if unit == out["best"] else {},
+            )
+        )
+    best = restarts[out["best"]]
+    base.accepted_restarts([best])  # raises NotIdentifiableError with the reasons when refused
+    chosen = out["fits"][out["best"]]
     x, _ = dataset.features()
     model = base.new_classifier(dataset, x, config)
     model.load_state_dict(out["state_dict"])
     model.eval()
-    smoothed = out["persistence"] > 0
     return base.Stage1Result(
         dataset.ids,
-        np.asarray(out["alpha"], np.float64),
+        np.asarray(chosen["alpha"], np.float64),
         model,
-        list(out["posteriors"]),
-        [restart],
-        0,
+        list(chosen["posteriors"]),
+        restarts,
+        out["best"],
         AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
         config,
-        {"train_s": train_s, "restart_s": [out["seconds"]], "persistence": out["persistence"]},
+        {"train_s": train_s, "restart_s": [f["seconds"] for f in out["fits"]], "persistence": chosen["persistence"]},
         dataset.dropped,
-        smoothed,
+        chosen["persistence"] > 0,
         None,  # the chain chooses its persistence: there is no pooling choice for the evidence to contradict
     )
+
+
+def _checks(alpha: np.ndarray, gain: float, t_stat: float, config: Stage1Config) -> tuple[bool, str]:
+    """The held-out test, and that the shared behaviour is shared: used by one operator alone, it is that
+    operator's own behaviour as much as π* (a fleet with no optimal steps at all ends there)."""
+    users = int((np.asarray(alpha) >= MIN_SHARED_ALPHA).sum())
+    shared = (users >= 2, f"{users} operators share the behaviour called optimal (α̂ >= {MIN_SHARED_ALPHA:g}), need 2")
+    return base.acceptance([base.heldout_check(gain, t_stat, config), shared])
 
 
 def heldout_episodes(dataset: FleetDataset, config: Stage1Config) -> np.ndarray:
