@@ -122,8 +122,8 @@ def _score(args: argparse.Namespace) -> int:
     print(expertise_table(result.ids, result.alpha, dataset.sizes.tolist(), true_alpha, interval))
     accepted = sum(r.accepted for r in result.restarts)
     print(
-        f"restarts accepted {accepted}/{len(result.restarts)}, selected {result.selected}, "
-        f"alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
+        f"model {result.config.model}: restarts accepted {accepted}/{len(result.restarts)}, "
+        f"selected {result.selected}, alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
     )
     print(verdict_line(trust.trusted, trust.reasons))
     if viewer is not None:

@@ -91,3 +91,30 @@ def test_held_out_rows_are_whole_episodes_and_samples_without_them():
         assert np.isin(d.episodes, held).sum() == m.sum()  # every sample of a held-out episode
     bare = FleetDataset.from_arrays({i: (d.states, d.actions) for i, d in zip(dataset.ids, dataset, strict=True)})
     assert heldout_episodes(bare, Stage1Config(holdout=0.1)).sum() == 400
+
+
+def test_score_with_the_mixture_model_from_bags_writes_its_expertise_intervals_and_verdict(tmp_path, capsys):
+    """The command line on a recorded fleet: the model is named in the run, and each α̂ has an interval."""
+    import json
+
+    from hetero_il_ros.bag_io.writer import DemoBagWriter
+    from hetero_il_ros.cli import main
+
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6], samples=1500)
+    fleet = tmp_path / "fleet"
+    for d in dataset:
+        with DemoBagWriter(fleet / d.demonstrator_id, d.demonstrator_id) as w:
+            for i in range(len(d)):
+                w.write(int(d.episodes[i]), i % 100, 1_000_000_000 + i * 8_000_000, d.states[i], d.actions[i])
+    args = ["score", "--fleet", str(fleet), "--model", "mixture", "--epochs", "30", "--lr", "1e-3"]
+    code = main([*args, "--batch-size", "500", "--queries", "0", "--out", str(tmp_path / "run"), "--accept-untrusted"])
+    assert code == 0, capsys.readouterr().err
+    run = tmp_path / "run"
+    meta = json.loads((run / "model" / "model.json").read_text())
+    assert meta["model"] == "mixture" and len(meta["restarts"]) == 2
+    alpha = json.loads((run / "expertise.json").read_text())
+    realised = {i: float(truth[i].mean()) for i in dataset.ids}
+    assert np.mean([abs(alpha[i] - realised[i]) for i in dataset.ids]) < 0.05
+    intervals = json.loads((run / "trust.json").read_text())["intervals"]
+    assert all(lo <= alpha[i] <= hi for i, (lo, hi) in intervals.items())
+    assert "model mixture: restarts accepted 2/2" in capsys.readouterr().out

@@ -33,7 +33,6 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.mixture import fit_mixture
 from hetero_il_ros.core.stage1_config import MIXTURE_FITS, Stage1Config
 
-
 MIN_SHARED_ALPHA = 0.02  # an operator with a smaller share of π* steps is not counted as sharing it
 
 
