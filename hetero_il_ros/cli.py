@@ -26,12 +26,18 @@ from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
 
 
 def _progress_bar(config):
+    """(update for each Stage1Progress, close once the fit has ended)."""
     import numpy as np
     from tqdm import tqdm
 
     bar = tqdm(total=config.total_epochs(), desc="Stage 1", unit="epoch", file=sys.stderr, mininterval=0.5)
+    planned = {config.model} if config.model != "auto" else {"paper", "consensus"}
 
     def update(ev) -> None:
+        if ev.model not in planned:  # auto fits the mixture model too when skill switches inside episodes
+            planned.add(ev.model)
+            bar.total += ev.restarts * ev.epochs
+            bar.refresh()
         bar.update(1)
         # auto trains the paper's restarts and the consensus model's folds side by side: name the unit
         unit = "fold" if ev.model == "consensus" else "restart"
@@ -39,10 +45,8 @@ def _progress_bar(config):
         if np.isfinite(ev.dispersion):  # folds have no α̂ of their own until the shares are fitted
             shown["var"] = f"{ev.dispersion:.2e}"
         bar.set_postfix(shown)
-        if bar.n >= bar.total:  # every model's every epoch (auto runs both models' jobs side by side)
-            bar.close()
 
-    return update
+    return update, bar.close
 
 
 def cmd_score(args: argparse.Namespace) -> int:
@@ -95,7 +99,7 @@ def _score(args: argparse.Namespace) -> int:
     except (ViewerError, ValueError) as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_USAGE
-    bar = _progress_bar(config)
+    bar, close_bar = _progress_bar(config)
     try:
         result = fit_stage1(
             dataset,
@@ -104,7 +108,9 @@ def _score(args: argparse.Namespace) -> int:
             progress=bar if viewer is None else lambda ev: (bar(ev), viewer.on_progress(ev)),
             cache_dir=Path(args.out) / "restarts" if args.out else None,
         )
+        close_bar()
     except BaseException as err:  # the recording keeps what the fit showed, and why it ended
+        close_bar()
         if viewer is not None:
             viewer.close(f"{type(err).__name__}: {err}")
         if not isinstance(err, NotIdentifiableError):

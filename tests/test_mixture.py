@@ -118,3 +118,17 @@ def test_score_with_the_mixture_model_from_bags_writes_its_expertise_intervals_a
     intervals = json.loads((run / "trust.json").read_text())["intervals"]
     assert all(lo <= alpha[i] <= hi for i, (lo, hi) in intervals.items())
     assert "model mixture: restarts accepted 2/2" in capsys.readouterr().out
+
+
+def test_auto_fits_the_mixture_when_skill_switches_inside_episodes_and_keeps_consensus_otherwise():
+    from test_components import per_operator_fleet
+
+    lapsing, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    res = fit_stage1(lapsing, Stage1Config(model="auto", restarts=2, **FAST))
+    assert res.config.model == "mixture" and res.model_choice["chosen"] == "mixture"
+    assert res.model_choice["evidence_within_episodes"] < -0.1
+    realised = np.array([truth[i].mean() for i in lapsing.ids])
+    assert np.abs(res.alpha - realised).mean() < 0.05
+    whole, _ = per_operator_fleet([0.1, 0.5, 0.9])  # whole episodes of one skill
+    kept = fit_stage1(whole, Stage1Config(model="auto", restarts=2, **FAST))
+    assert kept.config.model != "mixture" and "evidence_within_episodes" not in kept.model_choice

@@ -69,6 +69,7 @@ from hetero_il_ros.core.workers import default_workers, run_jobs
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
 # classifier's: then one shared π_sub explains who recorded what as well as an unconstrained model
 ADEQUACY = 0.9
+LAPSE_EVIDENCE = 0.1  # nats/sample against whole-episode skill beyond which auto fits the mixture (_lapses)
 
 
 def e_step(scores: list[np.ndarray], alpha: np.ndarray, mode: str, alpha_prime: float = 0.5) -> np.ndarray:
@@ -176,7 +177,41 @@ def _fit(
             fits[plan.name] = plan.finish(out, train_s)
         except NotIdentifiableError as err:
             fits[plan.name] = err
-    return _choose(fits)
+    chosen = _choose(fits)
+    if chosen.config.model != "consensus" or chosen.homogeneity is None or chosen.homogeneity > -LAPSE_EVIDENCE:
+        return chosen
+    return _lapses(dataset, config, chosen, progress, started)
+
+
+def _lapses(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    consensus: Stage1Result,
+    progress: Callable[[Stage1Progress], None] | None,
+    started: float,
+) -> Stage1Result:
+    """auto, when the consensus fit's own evidence says skill switches inside episodes: the mixture model.
+
+    The consensus classifier sees states, and a lapsing operator's good steps lie in states its own
+    failures led it into, so there its α̂ fall far short (bench: 0.27-0.45 mean error on lapsing fleets
+    of four tasks, against 0.07-0.20 for the mixture). The evidence (pooling.homogeneity_evidence) was
+    -0.23 to -0.41 nats/sample on those fleets and never below -0.034 on fleets of whole-episode skill,
+    hence LAPSE_EVIDENCE. A refusal by the mixture model keeps the consensus fit.
+    """
+    plan = mixture_plan(dataset, replace(config, model="mixture"))
+    outputs = _train(dataset, [plan], config, progress, started)[0]
+    reason = (
+        f"skill switches inside episodes (evidence {consensus.homogeneity:.3f} nats/sample, below "
+        f"-{LAPSE_EVIDENCE:g}): the mixture model judges each operator by its actions in a state"
+    )
+    choice = {**consensus.model_choice, "evidence_within_episodes": consensus.homogeneity}
+    try:
+        result = plan.finish(outputs, time.monotonic() - started)
+    except NotIdentifiableError as err:
+        consensus.model_choice = {**choice, "mixture_refused": str(err)}
+        return consensus
+    result.model_choice = {**choice, "chosen": "mixture", "reason": reason}
+    return result
 
 
 def _plan(dataset: FleetDataset, config: Stage1Config, cache_dir: str | Path | None) -> Plan:
