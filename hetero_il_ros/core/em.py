@@ -193,10 +193,11 @@ def _lapses(
     """auto, when the consensus fit's own evidence says skill switches inside episodes: the mixture model.
 
     The consensus classifier sees states, and a lapsing operator's good steps lie in states its own
-    failures led it into, so there its α̂ fall far short (bench: 0.27-0.45 mean error on lapsing fleets
-    of four tasks, against 0.07-0.20 for the mixture). The evidence (pooling.homogeneity_evidence) was
-    -0.23 to -0.41 nats/sample on those fleets and never below -0.034 on fleets of whole-episode skill,
-    hence LAPSE_EVIDENCE. A refusal by the mixture model keeps the consensus fit.
+    failures led it into, so there its α̂ fall far short. Measured (bench/stage1.py, lapses, L = 20):
+    on the five lapsing fleets whose evidence (pooling.homogeneity_evidence) fell below the threshold
+    (Hopper, HalfCheetah, Walker2d; -0.23 to -0.41 nats/sample) the mean α error was 0.27-0.45 for
+    the consensus fit and 0.07-0.29 for the mixture. On fleets of whole-episode skill the evidence was
+    never below -0.034, hence LAPSE_EVIDENCE. A refusal by the mixture model keeps the consensus fit.
     """
     plan = mixture_plan(dataset, replace(config, model="mixture"))
     outputs = _train(dataset, [plan], config, progress, started)[0]
