@@ -63,20 +63,24 @@ def test_close_expertise_is_an_estimate_for_the_consensus_model_not_a_collapse()
     assert all("Var(alpha)" not in r.reason for r in res.restarts)  # only the held-out test decides
 
 
-def test_a_consensus_f_scores_new_samples_as_saved_and_cannot_be_flipped(tmp_path):
+@pytest.mark.parametrize("model", ["consensus", "mixture"])
+def test_a_shared_optimum_f_scores_new_samples_as_saved_and_an_inversion_is_not_flipped(model, tmp_path):
+    """π* is what the operators share (consensus, mixture): there is no alternative to call optimal instead."""
+    from hetero_il_ros.core.alignment import AlignmentOutcome
+
     dataset, _ = per_operator_fleet([0.2, 0.5, 0.8], samples=1000)
-    res = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
+    res = fit_stage1(dataset, Stage1Config(model=model, **FAST))
     x, _ = dataset.features()
     res.model.save(tmp_path / "m", res.metadata())
     loaded, meta = ScoringModel.load(tmp_path / "m")
-    assert meta["head"] == "consensus" and meta["model"] == "consensus"
+    assert meta["model"] == model
     np.testing.assert_array_equal(loaded.score(x), res.model.score(x))
     assert 0.0 <= loaded.score(x).min() and loaded.score(x).max() <= 1.0
-    with pytest.raises(ValueError, match="no alternative"):
-        loaded.flip()
+    if model == "consensus":  # its f is the shares W itself: it cannot be inverted at all
+        assert meta["head"] == "consensus"
+        with pytest.raises(ValueError, match="no alternative"):
+            loaded.flip()
     # an expert who calls the confident π* samples wrong makes the verdict inconsistent: no flip
-    from hetero_il_ros.core.alignment import AlignmentOutcome
-
     alpha = res.alpha.copy()
     res.apply_alignment(AlignmentOutcome("flipped"))
     assert res.alignment.status == "inconsistent"

@@ -4,11 +4,9 @@ states their own failures led them into."""
 import numpy as np
 import pytest
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_mixture import heldout_episodes
 
 FAST = dict(lr=1e-3, epochs=30, batch_size=500, n_queries=0, workers=1)
@@ -66,20 +64,6 @@ def test_a_fleet_where_nobody_shares_a_behaviour_is_refused():
     dataset, _ = lapsing_fleet([0.3, 0.5, 0.7], optimal_anywhere=False)
     with pytest.raises(NotIdentifiableError, match="held-out gain"):
         fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
-
-
-def test_a_mixture_f_saves_and_loads_and_an_inversion_is_not_flipped(tmp_path):
-    dataset, _ = lapsing_fleet([0.2, 0.5, 0.8], samples=1000)
-    res = fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
-    x, _ = dataset.features()
-    res.model.save(tmp_path / "m", res.metadata())
-    loaded, meta = ScoringModel.load(tmp_path / "m")
-    np.testing.assert_array_equal(loaded.score(x), res.model.score(x))
-    assert meta["model"] == "mixture"
-    before = res.alpha.copy()
-    res.apply_alignment(AlignmentOutcome(AlignmentStatus.FLIPPED))
-    assert res.alignment.status == AlignmentStatus.INCONSISTENT
-    np.testing.assert_array_equal(res.alpha, before)
 
 
 def test_held_out_rows_are_whole_episodes_and_samples_without_them():

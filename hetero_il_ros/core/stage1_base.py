@@ -194,6 +194,17 @@ def new_classifier(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -
     return model.to(config.device)
 
 
+def episode_groups(demo, min_groups: int) -> tuple[np.ndarray, int]:
+    """Each sample's group and the number of groups: its episode, or the sample itself when the
+    demonstrator recorded no episodes or fewer than `min_groups` (too few to cut whole)."""
+    groups = np.asarray(demo.episodes) if demo.episodes is not None else np.arange(len(demo))
+    _, group = np.unique(groups, return_inverse=True)
+    n_groups = int(group.max()) + 1
+    if n_groups < min_groups:
+        return np.arange(len(demo)), len(demo)
+    return group, n_groups
+
+
 def acceptance(checks: list[tuple[bool, str]]) -> tuple[bool, str]:
     """(all checks passed, each check's text marked ok / FAILED): a restart's verdict as it is reported."""
     return all(ok for ok, _ in checks), "; ".join(("ok: " if ok else "FAILED: ") + text for ok, text in checks)

@@ -134,11 +134,7 @@ def _folds(dataset: FleetDataset, config) -> np.ndarray:
     rng = np.random.default_rng(config.seed + 104_729)
     out = []
     for d in dataset:
-        groups = np.asarray(d.episodes) if d.episodes is not None else np.arange(len(d))
-        _, group = np.unique(groups, return_inverse=True)
-        n_groups = int(group.max()) + 1
-        if n_groups < CONSENSUS_FOLDS:  # too few episodes to keep them whole: cut by sample
-            group, n_groups = np.arange(len(d)), len(d)
+        group, n_groups = base.episode_groups(d, CONSENSUS_FOLDS)
         fold_of_group = np.empty(n_groups, np.int64)
         fold_of_group[rng.permutation(n_groups)] = np.arange(n_groups) % CONSENSUS_FOLDS
         out.append(fold_of_group[group])

@@ -20,6 +20,7 @@ persistence grid reaches whole-episode skill.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -165,11 +166,7 @@ def heldout_episodes(dataset: FleetDataset, config: Stage1Config) -> np.ndarray:
     rng = np.random.default_rng(config.seed + 7919)
     masks = []
     for d in dataset:
-        groups = np.asarray(d.episodes) if d.episodes is not None else np.arange(len(d))
-        _, group = np.unique(groups, return_inverse=True)
-        n_groups = int(group.max()) + 1
-        if config.holdout > 0 and n_groups * config.holdout < 1:
-            group, n_groups = np.arange(len(d)), len(d)
+        group, n_groups = base.episode_groups(d, math.ceil(1 / config.holdout) if config.holdout > 0 else 1)
         k = min(n_groups - 1, round(config.holdout * n_groups))
         held = np.zeros(n_groups, bool)
         held[rng.choice(n_groups, size=k, replace=False)] = True
