@@ -149,6 +149,23 @@ def test_auto_keeps_the_papers_model_for_one_shared_failure_and_consensus_for_ma
     assert res.metadata()["model_choice"]["chosen"] == "consensus"
 
 
+def test_auto_does_not_keep_the_papers_model_when_its_restarts_disagree():
+    from hetero_il_ros.core.em import _choose
+
+    shared, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=1, episode_length=50)
+    paper = fit_stage1(shared, Stage1Config(model="paper", **FAST))
+    consensus = fit_stage1(shared, Stage1Config(model="consensus", **FAST))
+    assert _choose({"paper": paper, "consensus": consensus}).config.model == "paper"
+    # another accepted restart that parts from the selected one on an operator by 0.5
+    other = next(r for r in paper.restarts if r.restart != paper.selected)
+    other.accepted = True
+    other.alpha = paper.alpha + np.array([0.5, 0.0, 0.0])
+    other.sigma = 1.0 - other.alpha
+    chosen = _choose({"paper": paper, "consensus": consensus})
+    assert chosen.config.model == "consensus"
+    assert "the paper's restarts disagree by up to 0.50" in chosen.model_choice["reason"]
+
+
 def test_a_stop_request_during_parallel_restarts_ends_the_fit_at_once():
     import time
 

@@ -113,6 +113,6 @@ def test_auto_fits_the_mixture_when_skill_switches_inside_episodes_and_keeps_con
     assert res.model_choice["evidence_within_episodes"] < -0.1
     realised = np.array([truth[i].mean() for i in lapsing.ids])
     assert np.abs(res.alpha - realised).mean() < 0.05
-    whole, _ = per_operator_fleet([0.1, 0.5, 0.9])  # whole episodes of one skill
-    kept = fit_stage1(whole, Stage1Config(model="auto", restarts=2, **FAST))
-    assert kept.config.model != "mixture" and "evidence_within_episodes" not in kept.model_choice
+    whole, _ = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9])  # whole episodes of one skill
+    kept = fit_stage1(whole, Stage1Config(model="auto", restarts=3, **FAST))
+    assert kept.config.model == "consensus" and "evidence_within_episodes" not in kept.model_choice

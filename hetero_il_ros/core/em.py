@@ -64,6 +64,7 @@ from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.stage1_consensus import consensus_plan
 from hetero_il_ros.core.stage1_mixture import mixture_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
+from hetero_il_ros.core.trust import MAX_RESTART_SPREAD, restart_range
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
@@ -262,8 +263,12 @@ def _choose(fits: dict[str, Stage1Result | NotIdentifiableError]) -> Stage1Resul
     Adequate: its held-out gain (nats per sample by which it predicts who recorded a sample better
     than the priors) is at least ADEQUACY x the cross-fitted classifier's, which assumes nothing
     about how operators fail. Where operators fail each their own way the paper's one-dimensional
-    model falls far short of that, and the consensus model is kept. A model that refuses the fleet
-    (not identifiable) is out; both refusing is a refusal.
+    model falls far short of that, and the consensus model is kept. The paper's model is also not
+    adequate when its accepted restarts disagree (on some operator by more than the trust verdict's
+    MAX_RESTART_SPREAD): on per-operator fleets of whole-episode skill its gain passed the first test
+    while its restarts parted by 0.4-1.0 and its α̂ were off by 0.16-0.51, where the consensus model
+    was off by 0.04 (Hopper, bench/stage1_trust.py identifiable-separate). A model that refuses the
+    fleet (not identifiable) is out; both refusing is a refusal.
     """
     usable = {k: v for k, v in fits.items() if isinstance(v, Stage1Result)}
     if not usable:
@@ -273,11 +278,16 @@ def _choose(fits: dict[str, Stage1Result | NotIdentifiableError]) -> Stage1Resul
         chosen = next(iter(usable))
         reason = f"the other model refused the fleet: {fits['consensus' if chosen == 'paper' else 'paper']}"
     else:
-        adequate = gains["paper"] >= ADEQUACY * gains["consensus"]
+        low, high = restart_range(usable["paper"])
+        spread = float((high - low).max())
+        agrees = spread <= MAX_RESTART_SPREAD
+        adequate = gains["paper"] >= ADEQUACY * gains["consensus"] and agrees
         chosen = "paper" if adequate else "consensus"
         reason = (
             f"the paper's model gains {gains['paper']:.4f} nats/sample on held-out samples, the unconstrained "
-            f"classifier {gains['consensus']:.4f}: "
+            f"classifier {gains['consensus']:.4f}"
+            + ("" if agrees else f", and the paper's restarts disagree by up to {spread:.2f}")
+            + ": "
             + ("one shared suboptimal behaviour explains the fleet" if adequate else "operators fail in their own ways")
         )
     result = usable[chosen]
