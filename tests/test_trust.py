@@ -42,3 +42,21 @@ def test_a_tiny_operator_makes_the_result_untrusted_and_says_who():
     verdict = assess(res, dataset)
     assert not verdict.trusted
     assert any("'demo_0' has only 150 samples" in r for r in verdict.reasons)
+
+
+def test_a_fleet_that_holds_almost_no_optimal_behaviour_is_untrusted_and_says_so():
+    """One operator optimal at a tenth of its episodes, the rest never: whatever the model calls
+    optimal is a sliver of the fleet, and the verdict says the recordings may hold nobody's π*."""
+    from test_components import per_operator_fleet
+
+    dataset, _ = per_operator_fleet([0.0, 0.0, 0.0, 0.1], samples=2000)
+    res = fit_stage1(dataset, Stage1Config(model="consensus", lr=1e-3, epochs=20, restarts=2, n_queries=0))
+    verdict = assess(res, dataset)
+    share = float(np.dot(res.alpha, dataset.sizes) / dataset.sizes.sum())
+    assert share < 0.05
+    assert not verdict.trusted
+    assert any(f"only {share:.1%} of the fleet's samples are called optimal" in r for r in verdict.reasons)
+    # a fleet whose operators are optimal at 20-80 % of their steps is not
+    clear, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
+    fit = fit_stage1(clear, Stage1Config(lr=1e-3, epochs=20, restarts=3, n_queries=0, pool="sample"))
+    assert not any("called optimal" in r for r in assess(fit, clear).reasons)

@@ -31,6 +31,9 @@ BOOTSTRAPS = 400
 MAX_WIDTH = 0.3  # an interval wider than this says the data do not pin α down
 MAX_RESTART_SPREAD = 0.15  # accepted restarts further apart than this on one operator disagree
 MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an α̂
+# a fleet with a smaller share of its samples called optimal may hold nobody's π*: fleets where no
+# operator was ever optimal came out at 0.005-0.037, the lowest levels benchmarked (0.05-0.15) at 0.1
+MIN_OPTIMAL_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,12 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
         )
     for i in np.flatnonzero((high - low) > MAX_WIDTH):
         reasons.append(f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on")
+    share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
+    if share < MIN_OPTIMAL_SHARE:
+        reasons.append(
+            f"only {share:.1%} of the fleet's samples are called optimal (fewer than {MIN_OPTIMAL_SHARE:.0%}): "
+            "these recordings may hold no operator's π* at all; record some known-good demonstrations"
+        )
     for i in np.flatnonzero(dataset.sizes < MIN_SAMPLES):
         reasons.append(f"{result.ids[i]!r} has only {dataset.sizes[i]} samples (fewer than {MIN_SAMPLES})")
     return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high)
