@@ -19,9 +19,10 @@ so the shared component keeps the actions the operators have in common. The same
 shared component absorb a failure every operator shares (the paper's construction): that fleet is the
 paper's model's (core/em.py).
 
-The start is r = 0.5 everywhere: measured on a lapsing Hopper fleet, starting from the consensus
-model's posteriors locked each alternative onto the π* steps it had been handed (error 0.21 against
-0.07 from the flat start).
+The first start is r = 0.5 everywhere, which needs no other model. Starting instead from the
+consensus model's posteriors was measured and not kept: better on a lapsing Hopper fleet (α error
+0.069 against 0.115) but worse on a per-operator low-level one (0.12 against 0.005), where it locked
+an alternative onto π* steps the consensus fit had handed it.
 """
 
 from __future__ import annotations
