@@ -24,7 +24,7 @@
     torch_threads: 1
     # fleet location: a folder with one bag (or sub-folder) per demonstrator, or a fleet.yaml manifest; the fleet settings (state_topic, ...) override the manifest's
     fleet: ""
-    # auto: the paper's one shared suboptimal policy where it fits the fleet, else consensus (pi* is what every operator shares); paper; consensus; mixture (pi* shared, judged by the action in each state, skill switching inside episodes: for operators who lapse); components (one of paper | components | consensus | mixture | auto)
+    # auto: the paper's one shared suboptimal policy where it fits the fleet, else consensus (pi* is what every operator shares), or mixture where skill switches inside episodes; paper; consensus; mixture (pi* shared, judged by the action in each state, skill switching inside episodes: for operators who lapse); components (one of paper | components | consensus | mixture | auto)
     model: "auto"
     # expertise update rule (one of hard | soft | posterior | hybrid)
     e_step: "hard"

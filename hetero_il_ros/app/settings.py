@@ -160,8 +160,9 @@ class Stage1Settings:
     model: str = setting(
         _S1.model,
         "auto: the paper's one shared suboptimal policy where it fits the fleet, else consensus (pi* is what every "
-        "operator shares); paper; consensus; mixture (pi* shared, judged by the action in each state, skill "
-        "switching inside episodes: for operators who lapse); components",
+        "operator shares), or mixture where skill switches inside episodes; paper; consensus; mixture (pi* "
+        "shared, judged by the action in each state, skill switching inside episodes: for operators who lapse); "
+        "components",
         choices=MODELS,
     )
     e_step: str = setting(_S1.e_step, "expertise update rule", choices=E_STEPS)

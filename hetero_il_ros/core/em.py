@@ -258,7 +258,8 @@ def _train(
 
 
 def _choose(fits: dict[str, Stage1Result | NotIdentifiableError]) -> Stage1Result:
-    """auto: the paper's model where it is adequate, else the consensus model.
+    """auto: the paper's model where it is adequate, else the consensus model (which `_lapses` may
+    then replace by the mixture model).
 
     Adequate: its held-out gain (nats per sample by which it predicts who recorded a sample better
     than the priors) is at least ADEQUACY x the cross-fitted classifier's, which assumes nothing

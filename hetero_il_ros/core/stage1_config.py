@@ -8,7 +8,7 @@ from hetero_il_ros.core.pooling import POOLS
 
 E_STEPS = ("hard", "soft", "posterior", "hybrid")
 # the paper's T | core/components.py | core/consensus.py | core/mixture.py | auto: paper or consensus,
-# whichever fits (fit_stage1)
+# whichever fits, and the mixture where skill switches inside episodes (fit_stage1)
 MODELS = ("paper", "components", "consensus", "mixture", "auto")
 CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
 MIXTURE_FITS = 2  # the mixture model's flat start, then a start from its posteriors (core/stage1_mixture.py)
