@@ -183,7 +183,11 @@ def test_a_stop_request_during_parallel_restarts_ends_the_fit_at_once():
     assert time.monotonic() - t0 < 10  # 4 restarts x 200 epochs would take minutes
     import multiprocessing
 
-    assert multiprocessing.active_children() == []  # no worker left behind
+    # no worker left behind: a killed worker may take a moment to be reaped on a loaded machine, a
+    # worker left running would still be training its 200 epochs long after this
+    for p in multiprocessing.active_children():
+        p.join(timeout=10)
+    assert [p for p in multiprocessing.active_children() if p.is_alive()] == []
 
 
 def test_a_flip_of_the_papers_model_turns_alpha_into_one_minus_alpha():
