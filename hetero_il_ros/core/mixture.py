@@ -88,7 +88,6 @@ def _mlp(d_in: int, hidden: tuple[int, ...], d_out: int) -> nn.Sequential:
 class MixtureFit:
     alpha: np.ndarray  # per operator, the mean posterior of its samples
     posteriors: list[np.ndarray]  # per operator, each sample's smoothed P(π*)
-    raw_posteriors: list[np.ndarray]  # the same before smoothing along the episode
     persistence: float  # the skill chain's persistence the last E-step chose (0: none)
     heldout_gain: float  # nats per held-out sample the shared component adds to the alternatives alone
     heldout_t: float
@@ -155,7 +154,6 @@ def fit_mixture(
     return MixtureFit(
         alpha,
         np.split(r.astype(np.float32), split),
-        np.split(raw.astype(np.float32), split),
         persistence,
         gain,
         t_stat,
@@ -167,14 +165,14 @@ def fit_mixture(
 
 
 @torch.no_grad()
-def _log_odds(policy: MixturePolicy, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor) -> np.ndarray:
+def _log_likelihoods(policy: MixturePolicy, s, a, z) -> tuple[np.ndarray, np.ndarray]:
     shared, own = policy.log_likelihoods(s, a, z)
-    return (shared - own).double().numpy()
+    return shared.double().numpy(), own.double().numpy()
 
 
-@torch.no_grad()
-def _own_loglik(policy: MixturePolicy, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor) -> np.ndarray:
-    return policy.log_likelihoods(s, a, z)[1].double().numpy()
+def _log_odds(policy: MixturePolicy, s, a, z) -> np.ndarray:
+    shared, own = _log_likelihoods(policy, s, a, z)
+    return shared - own
 
 
 def _posteriors(policy, s, a, z, alpha: np.ndarray) -> np.ndarray:
@@ -198,9 +196,10 @@ def _heldout(policy, s, a, z, alpha: np.ndarray, heldout: np.ndarray) -> tuple[f
     if len(rows) < 2:
         return float("nan"), float("nan"), float("nan")
     idx = torch.as_tensor(rows)
-    llr = np.clip(_log_odds(policy, s[idx], a[idx], z[idx]), -_CLIP, _CLIP)
+    shared, own = _log_likelihoods(policy, s[idx], a[idx], z[idx])
+    llr = np.clip(shared - own, -_CLIP, _CLIP)
     prior = alpha[z[idx].numpy()]
     gains = np.logaddexp(np.log1p(-prior), np.log(prior) + llr)
     gain = float(gains.mean())
-    loglik = float((gains + _own_loglik(policy, s[idx], a[idx], z[idx])).mean())
+    loglik = float((gains + own).mean())
     return gain, float(gain / (gains.std(ddof=1) / np.sqrt(len(gains)) + 1e-12)), loglik

@@ -185,12 +185,14 @@ def accepted_restarts(results: list[RestartResult]) -> list[RestartResult]:
     return accepted
 
 
-def new_classifier(dataset: FleetDataset, x: np.ndarray, config: Stage1Config) -> ScoringModel:
-    """An untrained f of the configured model, normalised to the fleet, on the configured device."""
+def new_classifier(dataset: FleetDataset, x: np.ndarray | None, config: Stage1Config) -> ScoringModel:
+    """An untrained f of the configured model, normalised to the fleet's features `x`, on the configured
+    device; `x` None for an f whose trained weights (normalisation buffers included) are loaded next."""
     outputs = {"paper": 1, "components": len(dataset) + 2, "consensus": len(dataset), "mixture": 1}[config.model]
     head = "paper" if config.model == "mixture" else config.model  # the mixture's f is a one-logit classifier
     model = ScoringModel(dataset.state_dim, dataset.action_dim, config.hidden, outputs, head)
-    model.set_normalisation(x)
+    if x is not None:
+        model.set_normalisation(x)
     return model.to(config.device)
 
 

@@ -67,8 +67,8 @@ def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tupl
         )
         start = np.concatenate(fit.posteriors)
         fits.append((fit, time.monotonic() - t0))
-    accepted = [_checks(fit.alpha, fit.heldout_gain, fit.heldout_t, config)[0] for fit, _ in fits]
-    best = max(range(MIXTURE_FITS), key=lambda u: (accepted[u], fits[u][0].heldout_loglik))
+    checks = [_checks(fit.alpha, fit.heldout_gain, fit.heldout_t, config) for fit, _ in fits]
+    best = max(range(MIXTURE_FITS), key=lambda u: (checks[u][0], fits[u][0].heldout_loglik))
     x, _ = dataset.features()
     model = base.new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -85,15 +85,18 @@ def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tupl
             lambda xb, tb: binary_cross_entropy_with_logits(model.logit(xb), tb),
         )
     return {
-        "fits": [_summary(fit, seconds) for fit, seconds in fits],
+        "fits": [_summary(fit, seconds, check) for (fit, seconds), check in zip(fits, checks, strict=True)],
         "best": best,
         "state_dict": {n: v.detach().cpu().clone() for n, v in model.state_dict().items()},
     }
 
 
-def _summary(fit, seconds: float) -> dict:
-    """What the result keeps of one fit (not its networks: f is what is saved and scores new samples)."""
+def _summary(fit, seconds: float, check: tuple[bool, str]) -> dict:
+    """What the result keeps of one fit and its verdict (not its networks: f is what is saved and scores
+    new samples)."""
     return {
+        "accepted": check[0],
+        "reason": check[1],
         "alpha": fit.alpha,
         "posteriors": fit.posteriors,
         "persistence": fit.persistence,
@@ -110,7 +113,6 @@ def _finish(dataset: FleetDataset, config: Stage1Config, out: dict, train_s: flo
     """Both fits as restarts (the trust verdict reads their disagreement), the better one selected."""
     restarts = []
     for unit, fit in enumerate(out["fits"]):
-        accepted, reason = _checks(fit["alpha"], fit["heldout_gain"], fit["heldout_t"], config)
         restarts.append(
             base.RestartResult(
                 unit,
@@ -120,8 +122,8 @@ def _finish(dataset: FleetDataset, config: Stage1Config, out: dict, train_s: flo
                 fit["loss_curve"],
                 fit["alpha_trajectory"],
                 float(np.var(fit["alpha"])),
-                accepted,
-                reason + f"; held-out log-likelihood {fit['heldout_loglik']:.3f}",
+                fit["accepted"],
+                fit["reason"] + f"; held-out log-likelihood {fit['heldout_loglik']:.3f}",
                 fit["seconds"],
                 fit["heldout_gain"],
                 fit["heldout_t"],
@@ -131,8 +133,7 @@ def _finish(dataset: FleetDataset, config: Stage1Config, out: dict, train_s: flo
     best = restarts[out["best"]]
     base.accepted_restarts([best])  # raises NotIdentifiableError with the reasons when refused
     chosen = out["fits"][out["best"]]
-    x, _ = dataset.features()
-    model = base.new_classifier(dataset, x, config)
+    model = base.new_classifier(dataset, None, config)  # its normalisation comes with the weights
     model.load_state_dict(out["state_dict"])
     model.eval()
     return base.Stage1Result(
