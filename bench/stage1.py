@@ -260,6 +260,8 @@ def main() -> None:
                         trust=trust.summary(),
                         covered=((trust.low <= true_alpha) & (true_alpha <= trust.high)).tolist(),
                         alignment=res.alignment.status,
+                        model=res.config.model,
+                        model_choice=res.model_choice,
                         **confusion(res.scores, labels),
                         restart_s=res.timing["restart_s"],
                         total_s=res.timing["total_s"],

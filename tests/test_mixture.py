@@ -4,7 +4,8 @@ states their own failures led them into."""
 import numpy as np
 import pytest
 
-from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
+from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.stage1_mixture import heldout_episodes
@@ -116,3 +117,30 @@ def test_auto_fits_the_mixture_when_skill_switches_inside_episodes_and_keeps_con
     whole, _ = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9])  # whole episodes of one skill
     kept = fit_stage1(whole, Stage1Config(model="auto", restarts=3, **FAST))
     assert kept.config.model == "consensus" and "evidence_within_episodes" not in kept.model_choice
+
+
+def test_the_expert_keeps_the_mixture_fit_it_verifies_and_brings_back_the_consensus_fit_it_agrees_with_more():
+    """auto's mixture fit carries the consensus fit it replaced; the answers to one query judge both."""
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    careful = GroundTruthOracle(dataset, GroundTruth(truth))
+    config = Stage1Config(model="auto", restarts=2, **{**FAST, "n_queries": 8})
+    res = fit_stage1(dataset, config, query=careful)
+    assert res.config.model == "mixture" and res.alignment.status == AlignmentStatus.VERIFIED
+    assert res.replaced is not None and res.replaced.config.model == "consensus"
+
+    # an expert whose "good" is what the consensus fit calls good: the mixture's labels are contradicted
+    def consensus_minded(queries):
+        consensus = res.replaced
+        row = {d: k for k, d in enumerate(consensus.ids)}
+        return [bool(consensus.scores[row[q.demonstrator_id]][q.index] > 0.5) == q.predicted_optimal for q in queries]
+
+    again = fit_stage1(dataset, config, query=consensus_minded)
+    asked = again.alignment.queries
+    assert again.config.model == "consensus" and again.replaced is None
+    assert "agree more with the consensus fit" in again.model_choice["reason"]
+    assert again.alignment.status == AlignmentStatus.VERIFIED and all(again.alignment.label_correct)
+    # the same samples, each now shown with the consensus fit's label and score
+    row = {d: k for k, d in enumerate(again.ids)}
+    for q in asked:
+        assert q.score == float(again.scores[row[q.demonstrator_id]][q.index])
+    assert "alignment_s" in again.timing and "total_s" in again.timing

@@ -312,15 +312,17 @@ class ScoringSession:
                     f"this model already has its verdict ({self._verdict}); to replace it, submit again with "
                     "override: true",
                 )
-            outcome = decide(entry.queries, answers)
-            replaced = self._verdict
-            self.result.apply_alignment(outcome)
+            replaced, fitted = self._verdict, self.result.config.model
+            self.result = kept = self.result.aligned(decide(entry.queries, answers))
+            outcome = kept.alignment  # as applied, to the fit kept
             del self._queries[query_id]
             self._close(query_id, "is already answered")
             self._publish_results()
             self._verdict = f"{outcome.status}, {sum(answers)}/{len(answers)} labels right"
         self.phase = ScorerPhase.DONE
         self.message = f"expert verdict: {outcome.status} ({sum(answers)}/{len(answers)} labels right)"
+        if kept.config.model != fitted:
+            self.message += f"; the {kept.config.model} fit is kept: {kept.model_choice['reason']}"
         if replaced is not None:
             self.log.warning(f"verdict override: {self.message} replaces the earlier verdict ({replaced})")
         else:

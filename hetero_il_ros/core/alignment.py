@@ -8,7 +8,7 @@ a person at a terminal, a ROS service, a simulated oracle — implements `QueryC
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -138,6 +138,22 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     else:
         status = AlignmentStatus.FLIPPED if _lean(answers) < 0 else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
+
+
+def reread(outcome: AlignmentOutcome, ids: Sequence[str], scores: Sequence[np.ndarray]) -> AlignmentOutcome:
+    """The expert's answers read for another fit's labels of the same samples, decided anew.
+
+    Each answer says what a sample truly is (the label it was shown, or the other one), so the
+    answers judge any fit of the same fleet without asking again; `ids` and `scores` are that
+    fit's demonstrators and per-sample scores.
+    """
+    row = {demo_id: d for d, demo_id in enumerate(ids)}
+    queries, answers = [], []
+    for q, right in zip(outcome.queries, outcome.label_correct, strict=True):
+        score = float(scores[row[q.demonstrator_id]][q.index])
+        queries.append(replace(q, score=score, predicted_optimal=score > 0.5))
+        answers.append((score > 0.5) == (q.predicted_optimal == right))
+    return decide(queries, answers)
 
 
 def _lean(answers: Sequence[bool]) -> int:

@@ -213,6 +213,7 @@ def _lapses(
         consensus.model_choice = {**choice, "mixture_refused": str(err)}
         return consensus
     result.model_choice = {**choice, "chosen": "mixture", "reason": reason}
+    result.replaced = consensus
     return result
 
 
@@ -344,7 +345,7 @@ def _align(
     if query is not None and config.n_queries > 0:
         t_align = time.monotonic()
         queries = result.alignment_queries(dataset, config.n_queries)
-        result.apply_alignment(decide(queries, query(queries)))
+        result = result.aligned(decide(queries, query(queries)))
         result.timing["alignment_s"] = time.monotonic() - t_align
     result.timing["total_s"] = time.monotonic() - started
     return result

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, AlignmentStatus, select_queries
+from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, AlignmentStatus, reread, select_queries
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.scoring_model import ScoringModel
@@ -93,6 +93,9 @@ class Stage1Result:
     model_choice: dict | None = None  # model "auto": which model was kept, and the evidence
     sigma: np.ndarray | None = None  # the alternative's share per demonstrator (paper: 1 - alpha)
     alt_scores: list[np.ndarray] | None = None  # each sample's posterior of that alternative
+    # auto: the fit this one replaced (the consensus fit, by the mixture), which the expert's answers
+    # can bring back (`aligned`); in memory only, never saved
+    replaced: Stage1Result | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.sigma is None:
@@ -116,6 +119,35 @@ class Stage1Result:
             self.alpha, self.sigma = self.sigma, self.alpha
             self.scores, self.alt_scores = self.alt_scores, self.scores
         self.alignment = outcome
+
+    def aligned(self, outcome: AlignmentOutcome) -> Stage1Result:
+        """This result with the expert's verdict applied, or the fit it replaced, with the same answers
+        read for its labels, when the answers do not verify this one and label more of the asked
+        samples right under the other.
+
+        Measured (bench/stage1.py, lapses): on HalfCheetah seed 1 the mixture fit called failures
+        optimal (precision 0.21, α error 0.37) and the five answers contradicted it, where the
+        consensus fit it replaced was off by 0.22.
+        """
+        other = self.replaced
+        if other is not None and outcome.answered and outcome.status != AlignmentStatus.VERIFIED:
+            reread_outcome = reread(outcome, other.ids, other.scores)
+            right, other_right = sum(outcome.label_correct), sum(reread_outcome.label_correct)
+            if other_right > right:
+                n = len(outcome.label_correct)
+                other.model_choice = {
+                    **(self.model_choice or {}),
+                    "chosen": other.config.model,
+                    "reason": (
+                        f"the expert's answers contradict the {self.config.model} fit ({right}/{n} labels right) "
+                        f"and agree more with the {other.config.model} fit it replaced ({other_right}/{n})"
+                    ),
+                }
+                other.timing = self.timing  # the run's, which trained both
+                other.apply_alignment(reread_outcome)
+                return other
+        self.apply_alignment(outcome)
+        return self
 
     def pooling_advice(self) -> str | None:
         """A warning when the recordings contradict the pooling choice (homogeneity evidence), else None."""
