@@ -4,32 +4,26 @@ import numpy as np
 
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.synthetic import synthetic_fleet
-from hetero_il_ros.core.trust import MIN_SAMPLES, assess, label_intervals
+from hetero_il_ros.core.trust import MIN_SAMPLES, assess, bootstrap_intervals
 
 
-def test_label_intervals_hold_the_realised_fraction_at_their_nominal_rate():
-    """Scores that are the true probabilities of whole episodes (one coin per episode): the realised
-    fraction falls inside the interval about 90 % of the time (the bound is exact for whole-episode coins)."""
+def test_bootstrap_intervals_cover_the_mean_at_their_nominal_rate():
     rng = np.random.default_rng(0)
-    hits, trials = 0, 400
-    episodes = np.repeat(np.arange(40), 25)
+    hits, trials = 0, 200
     for _ in range(trials):
-        p = np.repeat(rng.beta(0.5, 0.5, size=40), 25)  # many episodes sure, some not
-        realised = (np.repeat(rng.random(40), 25) < p).mean()
-        low, high = label_intervals([p], [p], [episodes])
-        hits += low[0] <= realised <= high[0]
-    assert 0.85 <= hits / trials <= 0.95
+        episodes = np.repeat(np.arange(40), 25)
+        skill = np.repeat(rng.random(40) < 0.3, 25).astype(float)  # whole episodes good or not
+        low, high = bootstrap_intervals([skill], [episodes], seed=int(rng.integers(1 << 30)))
+        hits += low[0] <= 0.3 <= high[0]
+    assert 0.82 <= hits / trials <= 0.97  # nominal 0.9
 
 
-def test_sure_labels_give_a_narrow_interval_however_few_the_episodes_and_shared_doubt_widens_it():
-    episodes = np.repeat(np.arange(8), 500)
-    sure = np.repeat(np.arange(8) % 3 == 0, 500) * 0.998 + 0.001  # 8 whole episodes, each labelled surely
-    low, high = label_intervals([sure], [sure], [episodes])
-    assert high[0] - low[0] < 0.05
-    unsure = np.full(4000, 0.5)
-    apart = label_intervals([unsure], [unsure], [None])
-    together = label_intervals([unsure], [unsure], [episodes])
-    assert together[1][0] - together[0][0] > 10 * (apart[1][0] - apart[0][0])
+def test_episodes_widen_the_interval_over_samples_alone():
+    episodes = np.repeat(np.arange(20), 50)
+    skill = np.repeat(np.arange(20) % 3 == 0, 50).astype(float)
+    by_episode = bootstrap_intervals([skill], [episodes])
+    by_sample = bootstrap_intervals([skill], [None])
+    assert by_episode[1][0] - by_episode[0][0] > 3 * (by_sample[1][0] - by_sample[0][0])
 
 
 def test_a_clear_fleet_is_trusted_and_its_intervals_hold_the_truth():

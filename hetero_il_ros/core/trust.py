@@ -1,19 +1,14 @@
 """How far a Stage 1 result can be trusted: an interval for every α̂, and a verdict with its reasons.
 
-Intervals (nominal `LEVEL`) are for the fraction of each operator's recorded samples that are
-optimal, the quantity α̂ estimates, and join three sources of doubt, taking the wider bound of each:
-  - the labels: each sample's score is the probability that it is optimal, so given the scores the
-    fraction is a sum of coins; samples of one episode are treated as one coin (their doubts add
-    up, not in quadrature), because pooling and the skill chain decide them together;
+Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound of each:
+  - sampling: a bootstrap over whole episodes (single samples when there are none) of each
+    operator's own labelled scores — episodes, because samples within one are far from independent;
   - the fit: the range of the α̂ that every accepted restart reached, each read in the selected
     restart's orientation — restarts that agree on a wrong answer do not widen it, but restarts
     that disagree show that the data do not settle the answer;
   - the labelling: the fraction of samples labelled optimal (f > 0.5) and the mean posterior that
     a sample is optimal are both consistent estimates of α when f is right; where f is unsure, they
-    part, and the truth has so far lain between or near them (a bias the scores alone cannot show).
-The interval is not one for an operator's skill on recordings still to come: that depends on how
-many episodes it recorded (a bootstrap over its episodes measures it), and an operator of whole
-good and bad episodes may be labelled exactly on a handful of them.
+    part, and the truth has so far lain between or near them (a bias the bootstrap cannot see).
 A result is untrusted when any check in `assess` fails; the reasons say which, in words a user can
 act on. Untrusted results are still written and published, marked so everywhere.
 """
@@ -21,7 +16,6 @@ act on. Untrusted results are still written and published, marked so everywhere.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from statistics import NormalDist
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,6 +27,7 @@ if TYPE_CHECKING:
     from hetero_il_ros.core.em import Stage1Result
 
 LEVEL = 0.9  # nominal coverage of the intervals
+BOOTSTRAPS = 400
 MAX_WIDTH = 0.3  # an interval wider than this says the data do not pin α down
 MAX_RESTART_SPREAD = 0.15  # accepted restarts further apart than this on one operator disagree
 MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an α̂
@@ -77,25 +72,19 @@ def per_sample_expertise(result: Stage1Result) -> list[np.ndarray]:
     return [np.asarray(s, np.float64) for s in result.scores]
 
 
-def label_intervals(
-    values: list[np.ndarray], scores: list[np.ndarray], groups: list[np.ndarray | None], level: float = LEVEL
+def bootstrap_intervals(
+    values: list[np.ndarray], groups: list[np.ndarray | None], level: float = LEVEL, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per operator, the mean of `values` ± z·sd, sd bounding the spread of its realised optimal
-    fraction given each sample's probability of being optimal (`scores`) as
-
-        Var <= sum over episodes e of (sum over samples j in e of sqrt(p_j (1 - p_j)))^2 / n^2,
-
-    which holds however the samples of an episode are correlated (`groups` None: samples independent)."""
-    z = NormalDist().inv_cdf(0.5 + level / 2)
+    """Percentile intervals of each operator's mean of `values`, resampling its groups (episodes) whole."""
+    rng = np.random.default_rng(seed)
     low, high = np.empty(len(values)), np.empty(len(values))
-    for i, (v, s, g) in enumerate(zip(values, scores, groups, strict=True)):
-        p = np.clip(np.asarray(s, np.float64), 0.0, 1.0)
-        doubt = np.sqrt(p * (1.0 - p))
-        if g is not None:
-            _, group = np.unique(g, return_inverse=True)
-            doubt = np.bincount(group, weights=doubt)
-        half = z * float(np.sqrt(np.sum(doubt**2))) / len(p)
-        low[i], high[i] = float(np.mean(v)) - half, float(np.mean(v)) + half
+    tail = (1 - level) / 2
+    for i, (v, g) in enumerate(zip(values, groups, strict=True)):
+        _, group = np.unique(np.arange(len(v)) if g is None else g, return_inverse=True)
+        sums, counts = np.bincount(group, weights=v), np.bincount(group).astype(np.float64)
+        draws = rng.integers(0, len(sums), size=(BOOTSTRAPS, len(sums)))
+        means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+        low[i], high[i] = np.quantile(means, [tail, 1 - tail])
     return low, high
 
 
@@ -121,11 +110,11 @@ def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
 def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
     """The intervals and the verdict (module docstring) for `result` on the fleet it was fitted to."""
     values = per_sample_expertise(result)
-    coin_low, coin_high = label_intervals(values, result.scores, [d.episodes for d in dataset])
+    boot_low, boot_high = bootstrap_intervals(values, [d.episodes for d in dataset], seed=result.config.seed)
     fit_low, fit_high = restart_range(result)
     label_low, label_high = labelling_range(result)
-    low = np.clip(np.minimum.reduce([coin_low, fit_low, label_low]), 0.0, 1.0)
-    high = np.clip(np.maximum.reduce([coin_high, fit_high, label_high]), 0.0, 1.0)
+    low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]), 0.0, 1.0)
+    high = np.clip(np.maximum.reduce([boot_high, fit_high, label_high]), 0.0, 1.0)
     reasons = []
     if result.alignment.status == AlignmentStatus.INCONSISTENT:
         reasons.append("the expert's answers contradict the labels: which samples are optimal is in doubt")
