@@ -60,3 +60,16 @@ def test_a_fleet_that_holds_almost_no_optimal_behaviour_is_untrusted_and_says_so
     clear, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
     fit = fit_stage1(clear, Stage1Config(lr=1e-3, epochs=20, restarts=3, n_queries=0, pool="sample"))
     assert not any("called optimal" in r for r in assess(fit, clear).reasons)
+
+
+def test_a_wide_interval_from_few_whole_episodes_says_to_record_more_of_them():
+    """Operators of 10 whole episodes each: α̂ can be right, but the skill they sample is not pinned
+    down, and the verdict says which operator and what to record."""
+    from test_components import per_operator_fleet
+
+    dataset, truth = per_operator_fleet([0.2, 0.5, 0.8], samples=1000, episode_length=100)
+    res = fit_stage1(dataset, Stage1Config(model="consensus", lr=1e-3, epochs=20, n_queries=0))
+    verdict = assess(res, dataset)
+    wide = [r for r in verdict.reasons if "too wide to act on" in r]
+    assert wide and not verdict.trusted
+    assert all("it recorded 10 episodes, too few to pin its skill down: record more episodes of it" in r for r in wide)

@@ -88,6 +88,15 @@ def bootstrap_intervals(
     return low, high
 
 
+def _width_advice(episodes: np.ndarray | None, bootstrap_width: float, width: float) -> str:
+    """What to do about a wide interval: when the bootstrap over few episodes is what makes it wide,
+    more episodes of that operator (its skill is known only as well as its episodes sample it)."""
+    if episodes is None or bootstrap_width < width - 1e-9:
+        return ""
+    n = len(np.unique(episodes))
+    return f" (it recorded {n} episodes, too few to pin its skill down: record more episodes of it)"
+
+
 def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
     """Per operator, the lowest and highest α̂ of the accepted restarts, each in the selected one's orientation.
 
@@ -128,7 +137,10 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
             "the recordings do not settle its expertise (more restarts, more data, or more alignment queries)"
         )
     for i in np.flatnonzero((high - low) > MAX_WIDTH):
-        reasons.append(f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on")
+        reasons.append(
+            f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on"
+            + _width_advice(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i], high[i] - low[i])
+        )
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
         reasons.append(
