@@ -67,7 +67,7 @@ def test_a_wide_interval_from_few_whole_episodes_says_to_record_more_of_them():
     down, and the verdict says which operator and what to record."""
     from test_components import per_operator_fleet
 
-    dataset, truth = per_operator_fleet([0.2, 0.5, 0.8], samples=1000, episode_length=100)
+    dataset, _ = per_operator_fleet([0.2, 0.5, 0.8], samples=1000, episode_length=100)
     res = fit_stage1(dataset, Stage1Config(model="consensus", lr=1e-3, epochs=20, n_queries=0))
     verdict = assess(res, dataset)
     wide = [r for r in verdict.reasons if "too wide to act on" in r]
