@@ -131,6 +131,8 @@ def _score(args: argparse.Namespace) -> int:
         f"model {result.config.model}: restarts accepted {accepted}/{len(result.restarts)}, "
         f"selected {result.selected}, alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
     )
+    if result.model_choice:  # auto: why this model and not another
+        print(f"model choice: {result.model_choice['reason']}")
     print(verdict_line(trust.trusted, trust.reasons))
     if viewer is not None:
         viewer.on_result(result, trust)

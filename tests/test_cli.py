@@ -66,7 +66,10 @@ def test_a_trusted_result_exits_0_and_says_so(tmp_path, capsys):
     import json
 
     assert main([*SCORE_FAST, "--samples", "800", "--out", str(tmp_path / "run")]) == 0
-    assert capsys.readouterr().out.strip().splitlines()[-1] == "TRUSTED"
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1] == "TRUSTED"
+    # auto says which model it kept and why
+    assert out[-2].startswith("model choice: the paper's model gains ") and "held-out samples" in out[-2]
     trust = json.loads((tmp_path / "run" / "trust.json").read_text())
     assert trust["trusted"] is True and trust["reasons"] == []
     assert all(high - low < 0.3 for low, high in trust["intervals"].values())

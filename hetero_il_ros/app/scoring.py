@@ -202,6 +202,8 @@ class ScoringSession:
                 self._publish_results()
                 self.phase, self.message = ScorerPhase.DONE, "orientation not verified by an expert"
         self.log.info(f"Stage 1 finished in {result.timing['total_s']:.1f} s: {self.message}")
+        if result.model_choice:
+            self.log.info(f"model {result.config.model}: {result.model_choice['reason']}")
         if advice := result.pooling_advice():
             self.log.warning(advice)
 
