@@ -157,3 +157,30 @@ def test_a_fleet_of_other_sizes_than_the_model_s_fails_the_training(tmp_path, ho
     session.start(dataset)
     assert session.phase == TrainerPhase.FAILED and reports[-1].phase == TrainerPhase.FAILED
     assert "the fleet received has [200, 200] samples, the expertise scored [200, 199]" in reports[-1].message
+
+
+def test_a_verdict_that_contradicts_the_mixture_fit_publishes_the_consensus_fit_it_replaced(tmp_path):
+    """auto on a lapsing fleet fits the mixture; answers that agree with the consensus fit it
+    replaced, not with it, bring that fit back: published, saved, and said in the verdict's message."""
+    from test_mixture import lapsing_fleet
+
+    from hetero_il_ros.core.em import Stage1Config
+
+    dataset, _ = lapsing_fleet([0.2, 0.4, 0.6])
+    config = Stage1Config(model="auto", restarts=2, lr=1e-3, epochs=30, batch_size=500, n_queries=6, workers=1)
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3)
+    session = ScoringSession(settings, config, LOG, published.append)
+    session.tick(assembled(dataset))
+    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, timeout=300)
+    assert session.result.config.model == "mixture"
+    consensus = session.result.replaced
+    asked = session.query(0)
+    row = {d: k for k, d in enumerate(consensus.ids)}
+    answers = [bool(consensus.scores[row[q.demonstrator_id]][q.index] > 0.5) == q.predicted_optimal for q in asked.queries]
+    took = session.verdict(asked.query_id, answers, False)
+    assert took.ok and "the consensus fit is kept: the expert's answers contradict the mixture fit" in took.message
+    assert published[-1].result.config.model == "consensus"
+    saved = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
+    assert saved["model"] == "consensus" and saved["alignment"] == AlignmentStatus.VERIFIED
+    assert saved["model_choice"]["chosen"] == "consensus"
