@@ -43,6 +43,16 @@ def lapsing_fleet(alphas, samples=2000, episode_length=100, run=20, optimal_anyw
     return FleetDataset.from_arrays(arrays, episodes=episodes), truth
 
 
+def agreeing_with(fit):
+    """An expert whose "optimal" is whatever `fit` calls optimal (a QueryCallback)."""
+    row = {d: k for k, d in enumerate(fit.ids)}
+
+    def answer(queries):
+        return [bool(fit.scores[row[q.demonstrator_id]][q.index] > 0.5) == q.predicted_optimal for q in queries]
+
+    return answer
+
+
 def test_the_mixture_recovers_lapsing_expertise_where_the_classifier_of_who_recorded_fails():
     dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
     realised = np.array([truth[i].mean() for i in dataset.ids])
@@ -129,12 +139,7 @@ def test_the_expert_keeps_the_mixture_fit_it_verifies_and_brings_back_the_consen
     assert res.replaced is not None and res.replaced.config.model == "consensus"
 
     # an expert whose "good" is what the consensus fit calls good: the mixture's labels are contradicted
-    def consensus_minded(queries):
-        consensus = res.replaced
-        row = {d: k for k, d in enumerate(consensus.ids)}
-        return [bool(consensus.scores[row[q.demonstrator_id]][q.index] > 0.5) == q.predicted_optimal for q in queries]
-
-    again = fit_stage1(dataset, config, query=consensus_minded)
+    again = fit_stage1(dataset, config, query=agreeing_with(res.replaced))
     asked = again.alignment.queries
     assert again.config.model == "consensus" and again.replaced is None
     assert "agree more with the consensus fit" in again.model_choice["reason"]

@@ -162,7 +162,7 @@ def test_a_fleet_of_other_sizes_than_the_model_s_fails_the_training(tmp_path, ho
 def test_a_verdict_that_contradicts_the_mixture_fit_publishes_the_consensus_fit_it_replaced(tmp_path):
     """auto on a lapsing fleet fits the mixture; answers that agree with the consensus fit it
     replaced, not with it, bring that fit back: published, saved, and said in the verdict's message."""
-    from test_mixture import lapsing_fleet
+    from test_mixture import agreeing_with, lapsing_fleet
 
     from hetero_il_ros.core.em import Stage1Config
 
@@ -174,10 +174,8 @@ def test_a_verdict_that_contradicts_the_mixture_fit_publishes_the_consensus_fit_
     session.tick(assembled(dataset))
     run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, timeout=300)
     assert session.result.config.model == "mixture"
-    consensus = session.result.replaced
     asked = session.query(0)
-    row = {d: k for k, d in enumerate(consensus.ids)}
-    answers = [bool(consensus.scores[row[q.demonstrator_id]][q.index] > 0.5) == q.predicted_optimal for q in asked.queries]
+    answers = agreeing_with(session.result.replaced)(asked.queries)
     took = session.verdict(asked.query_id, answers, False)
     assert took.ok and "the consensus fit is kept: the expert's answers contradict the mixture fit" in took.message
     assert published[-1].result.config.model == "consensus"
