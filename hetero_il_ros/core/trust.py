@@ -88,10 +88,10 @@ def bootstrap_intervals(
     return low, high
 
 
-def _width_advice(episodes: np.ndarray | None, bootstrap_width: float, width: float) -> str:
-    """What to do about a wide interval: when the bootstrap over few episodes is what makes it wide,
+def _width_advice(episodes: np.ndarray | None, bootstrap_width: float) -> str:
+    """What to do about a wide interval: when the bootstrap over few episodes alone makes it too wide,
     more episodes of that operator (its skill is known only as well as its episodes sample it)."""
-    if episodes is None or bootstrap_width < width - 1e-9:
+    if episodes is None or bootstrap_width <= MAX_WIDTH:
         return ""
     n = len(np.unique(episodes))
     return f" (it recorded {n} episodes, too few to pin its skill down: record more episodes of it)"
@@ -139,7 +139,7 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
     for i in np.flatnonzero((high - low) > MAX_WIDTH):
         reasons.append(
             f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on"
-            + _width_advice(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i], high[i] - low[i])
+            + _width_advice(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i])
         )
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
