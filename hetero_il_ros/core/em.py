@@ -195,10 +195,11 @@ def _lapses(
 
     The consensus classifier sees states, and a lapsing operator's good steps lie in states its own
     failures led it into, so there its α̂ fall far short. Measured (bench/stage1.py, lapses, L = 20):
-    on seven lapsing fleets of Hopper, HalfCheetah and Walker2d (evidence, pooling.homogeneity_evidence,
-    -0.23 to -0.41 nats/sample where printed) the mean α error was 0.32 for the consensus fit and 0.18
-    for the mixture, better on six. On fleets of whole-episode skill the evidence was never below
-    -0.034, hence LAPSE_EVIDENCE. A refusal by the mixture model keeps the consensus fit.
+    on 19 lapsing fleets of four tasks (evidence, pooling.homogeneity_evidence, -0.53 to -0.21
+    nats/sample) the mean α error was 0.26 without the mixture and 0.20 with it, better on 12; the
+    expert's answers can still bring the consensus fit back (Stage1Result.aligned), which made it
+    0.17. On fleets of whole-episode skill the evidence was never below -0.034, hence LAPSE_EVIDENCE.
+    A refusal by the mixture model keeps the consensus fit.
     """
     plan = mixture_plan(dataset, replace(config, model="mixture"))
     outputs = _train(dataset, [plan], config, progress, started)[0]

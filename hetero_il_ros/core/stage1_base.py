@@ -125,9 +125,9 @@ class Stage1Result:
         read for its labels, when the answers do not verify this one and label more of the asked
         samples right under the other.
 
-        Measured (bench/stage1.py, lapses): on HalfCheetah seed 1 the mixture fit called failures
-        optimal (precision 0.21, α error 0.37) and the five answers contradicted it, where the
-        consensus fit it replaced was off by 0.22.
+        Measured (bench/stage1.py, lapses, 20 fleets): on 5 of them the mixture fit called failures
+        optimal (precision 0.16-0.28), the five answers contradicted it and favoured the consensus
+        fit it replaced, and keeping that fit cut the mean α error of those 5 from 0.39 to 0.24.
         """
         other = self.replaced
         if other is not None and outcome.answered and outcome.status != AlignmentStatus.VERIFIED:
