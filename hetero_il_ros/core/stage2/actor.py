@@ -14,8 +14,6 @@ still the plain MLP that core.demonstrators plays.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -58,7 +56,7 @@ def behaviour_cloning(
 ) -> float:
     """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss."""
     actor = model.actor
-    optimizer = getattr(actor.optimizer, "inner", actor.optimizer)  # plain Adam, also under CloningActorOptimizer
+    optimizer = actor.optimizer
     obs = torch.as_tensor(states, dtype=torch.float32)
     target = torch.as_tensor(scaled_actions(model, actions))
     total = 0.0
@@ -86,51 +84,3 @@ def actor_log_prob(model, states: np.ndarray, actions: np.ndarray, batch: int = 
         dist = actor.action_dist.proba_distribution(mean, log_std)
         out[start : start + len(obs)] = dist.log_prob(torch.as_tensor(scaled[start : start + batch])).numpy()
     return out
-
-
-class CloningActorOptimizer:
-    """SAC's actor optimiser with behaviour cloning of the positive set added to every actor step.
-
-    SB3's SAC calls `actor.optimizer.step()` once per gradient step, right after the actor loss's
-    backward pass. This wrapper adds the gradient of `weight · mean|Q| · MSE` (the actor's
-    deterministic action against a minibatch of positives) before the inner step, so the actor
-    minimises SAC's loss plus a cloning term — TD3+BC's objective, whose mean|Q| factor keeps the
-    two terms on one scale as the critic's values grow. Everything else (state_dict, param_groups,
-    the learning-rate schedule) is the inner optimiser's, so SB3 saves and loads it unchanged.
-    """
-
-    def __init__(
-        self,
-        model,
-        positives: Callable[[], tuple[torch.Tensor, torch.Tensor]],
-        weight: float,
-        batch: int,
-        rng: np.random.Generator,
-    ):
-        self.inner, self.model, self.positives = model.actor.optimizer, model, positives
-        self.weight, self.batch, self.rng = weight, batch, rng
-        self.losses: list[float] = []  # MSE per actor step since the last `take_losses`
-
-    def __getattr__(self, name: str):
-        if name == "inner":  # not set yet (copy, unpickling): no recursion
-            raise AttributeError(name)
-        return getattr(self.inner, name)
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        self.inner.zero_grad(set_to_none=set_to_none)
-
-    def step(self, closure=None):
-        states, targets = self.positives()
-        idx = torch.from_numpy(self.rng.integers(0, len(states), size=self.batch))
-        obs, actions = states[idx], self.model.actor(states[idx], deterministic=True)
-        with torch.no_grad():
-            q = torch.min(torch.cat(self.model.critic(obs, actions), dim=1), dim=1).values.abs().mean()
-        mse = F.mse_loss(actions, targets[idx])
-        (self.weight * q * mse).backward()
-        self.losses.append(mse.item())
-        return self.inner.step(closure)
-
-    def take_losses(self) -> float | None:
-        """The mean cloning MSE since the last call (None if SAC took no actor step)."""
-        losses, self.losses = self.losses, []
-        return float(np.mean(losses)) if losses else None

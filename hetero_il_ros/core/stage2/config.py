@@ -106,7 +106,7 @@ class Stage2Config:
     bc_steps: int = 1000  # behaviour cloning: actor updates per iteration
     bc_batch: int = 256
     bc_init_steps: int = 0  # RL methods: actor updates of behaviour cloning on the positive set before SAC starts
-    bc_weight: float = 0.0  # RL methods: + bc_weight · mean|Q| · MSE on the positives in SAC's actor loss (actor.py)
+    bc_weight: float = 0.0  # RL methods: + bc_weight · mean|Q| · MSE on the positives in SAC's actor loss (learner.py)
     demo_ratio: float = 0.0  # RL methods: share of each SAC minibatch drawn from the positives' transitions
     critic_layer_norm: bool = False  # RL methods: LayerNorm critics (critics.py)
     standardise_states: bool = True

@@ -87,8 +87,12 @@ class DemoReplayBuffer(ReplayBuffer):
     def set_rewards(self, rewards: np.ndarray) -> None:
         self._rewards = np.asarray(rewards, np.float32).reshape(-1)
 
+    def demo_count(self, batch_size: int) -> int:
+        """How many rows of a `batch_size` sample are demonstration transitions: the last ones."""
+        return round(self.demo_ratio * batch_size) if len(self._active) else 0
+
     def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
-        n_demo = round(self.demo_ratio * batch_size) if len(self._active) else 0
+        n_demo = self.demo_count(batch_size)
         agent = super().sample(batch_size - n_demo, env)
         if n_demo == 0:
             return agent

@@ -32,9 +32,9 @@ class CheckpointError(ValueError):
 
 
 def optimizers(sac) -> dict[str, torch.optim.Optimizer]:
-    """SAC's optimisers by name; the actor's is the plain Adam even when cloning wraps it."""
+    """SAC's optimisers by name."""
     found = {
-        "actor": getattr(sac.actor.optimizer, "inner", sac.actor.optimizer),
+        "actor": sac.actor.optimizer,
         "critic": sac.critic.optimizer,
     }
     if sac.ent_coef_optimizer is not None:

@@ -29,7 +29,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import SAC
 
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate, policy_from_sb3
@@ -37,13 +36,7 @@ from hetero_il_ros.core.em import Stage1Result
 from hetero_il_ros.core.errors import FleetError
 from hetero_il_ros.core.pooling import pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
-from hetero_il_ros.core.stage2.actor import (
-    CloningActorOptimizer,
-    actor_log_prob,
-    behaviour_cloning,
-    scaled_actions,
-    standardisation_kwargs,
-)
+from hetero_il_ros.core.stage2.actor import actor_log_prob, behaviour_cloning, scaled_actions, standardisation_kwargs
 from hetero_il_ros.core.stage2.checkpoint import (
     capture_rng,
     checkpoint_name,
@@ -54,6 +47,7 @@ from hetero_il_ros.core.stage2.checkpoint import (
 from hetero_il_ros.core.stage2.config import Stage2Config
 from hetero_il_ros.core.stage2.critics import LayerNormSACPolicy
 from hetero_il_ros.core.stage2.demo_replay import DemoReplayBuffer, successor_rows
+from hetero_il_ros.core.stage2.learner import Cloning, Stage2SAC
 from hetero_il_ros.core.stage2.refinement import Refiner, wgail_weights
 from hetero_il_ros.core.stage2.reward import LogScoreReward, buffer_transitions, log_score, relabel_replay_buffer
 from hetero_il_ros.core.stage2.sac_state import CheckpointError, load_sac, save_sac
@@ -223,17 +217,14 @@ class Stage2Trainer:
             kwargs["replay_buffer_class"] = DemoReplayBuffer
             kwargs["replay_buffer_kwargs"] = {"demo_ratio": config.demo_ratio}
         policy = LayerNormSACPolicy if config.critic_layer_norm else "MlpPolicy"
-        self.sac = SAC(policy, env, seed=config.seed, device="cpu", verbose=0, **kwargs)
+        self.sac = Stage2SAC(policy, env, seed=config.seed, device="cpu", verbose=0, **kwargs)
         if config.demo_ratio:
             states, actions = self._split(self.x)
             demos = self.sac.replay_buffer
             demos.set_demonstrations(states, scaled_actions(self.sac, actions), successor_rows(dataset))
         self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
         if config.bc_weight:
-            cloning = CloningActorOptimizer(
-                self.sac, self._cloning_targets, config.bc_weight, config.bc_batch, self.rng
-            )
-            self.sac.actor.optimizer = cloning
+            self.sac.cloning = Cloning(config.bc_weight, self._cloning_targets, config.bc_batch, self.rng)
         mu = dataset.sizes / dataset.num_samples
         refines = f is not None and config.learns_from_reward  # BC on D_opt only ranks with f
         self.refiner = Refiner(f, self.x, z, self.alpha, mu, config) if refines else None
@@ -333,7 +324,7 @@ class Stage2Trainer:
         timing["sac_s"] = time.monotonic() - t0
         timing["sac_steps_per_s"] = cfg.env_steps / timing["sac_s"]
         if cfg.bc_weight:
-            measured["bc_loss"] = self.sac.actor.optimizer.take_losses()
+            measured["bc_loss"] = self.sac.cloning.take_losses()
         measured["surrogate_reward"] = _mean(self._reward(*buffer_transitions(self.sac, cfg.env_steps)))
         return measured
 
