@@ -24,9 +24,10 @@ Per round and learner:
 
 Learners:
   sb3           stable_baselines3.SAC as it is
-  sb3_fused     SB3's SAC with the same update maths written leaner: fused Adam (one kernel per network),
-                the target update as one torch._foreach_lerp_, losses read back once per train() call
-  sb3_compiled  sb3_fused with its actor and critic losses under torch.compile (inductor, CPU)
+  sb3_fused     Stage 2's learner (hetero_il_ros.core.stage2.learner.Stage2SAC) without its cloning term:
+                SB3's update maths with fused Adam (one kernel per network), the target update as one
+                torch._foreach_lerp_, losses read back once per train() call
+  sb3_compiled  sb3_fused with its actor pass and both losses under torch.compile (inductor, CPU)
   sbx           sbx.SAC (SB3's API on JAX/flax)
 
 `--profile-steps` gradient steps of plain SB3 are run under cProfile first and summarised by phase.
@@ -52,13 +53,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-import torch.nn.functional as F
 from run_meta import run_meta
 from stable_baselines3 import SAC
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.stage2.learner import Stage2SAC
 
 JAX_ONE_THREAD = {  # read by jax when first imported
     "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
@@ -76,78 +75,14 @@ SAC_KWARGS: dict[str, Any] = {
 }
 
 
-LOGGED = ("actor_loss", "critic_loss", "ent_coef_loss", "ent_coef")  # what SB3's SAC.train logs
-
-
-class FusedSAC(SAC):
-    """SB3's SAC update (ent_coef "auto", target update every step), fewer kernels and less Python.
-
-    The maths and its order are SB3's: the actor's sample is drawn before the critic step and its loss is
-    taken against the critic after it. `compile_losses` puts the actor's sampling and both losses under
-    torch.compile.
-    """
-
-    def __init__(self, *args: Any, compile_losses: bool = False, **kwargs: Any) -> None:
-        self.compile_losses = compile_losses
-        super().__init__(*args, **kwargs)
+class CompiledSAC(Stage2SAC):
+    """Stage 2's SAC update with its actor pass and both losses under torch.compile (inductor, CPU)."""
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        assert self.log_ent_coef is not None and self.target_update_interval == 1
-        self.ent_coef_optimizer = torch.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
-        self.critic_params = list(self.critic.parameters())
-        self.target_params = list(self.critic_target.parameters())
-        wrap: Callable[[Callable], Callable] = torch.compile if self.compile_losses else lambda f: f
-        self.sample_pi = wrap(self.actor.action_log_prob)
-        self.critic_loss = wrap(self._critic_loss)
-        self.actor_loss = wrap(self._actor_loss)
-
-    def _critic_loss(self, data: ReplayBufferSamples, ent_coef: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
-            next_q = torch.cat(self.critic_target(data.next_observations, next_actions), dim=1).min(1, keepdim=True)[0]
-            next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
-            target = data.rewards + (1 - data.dones) * self.gamma * next_q
-        return 0.5 * sum(F.mse_loss(q, target) for q in self.critic(data.observations, data.actions))
-
-    def _actor_loss(
-        self, obs: torch.Tensor, actions_pi: torch.Tensor, log_prob: torch.Tensor, ent_coef: torch.Tensor
-    ) -> torch.Tensor:
-        min_q = torch.cat(self.critic(obs, actions_pi), dim=1).min(1, keepdim=True)[0]
-        return (ent_coef * log_prob.reshape(-1, 1) - min_q).mean()
-
-    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        assert self.log_ent_coef is not None and self.ent_coef_optimizer is not None
-        assert isinstance(self.replay_buffer, ReplayBuffer) and isinstance(self.target_entropy, float)
-        self.policy.set_training_mode(True)
-        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer])
-        losses = []
-        for _ in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            actions_pi, log_prob = self.sample_pi(data.observations)
-            ent_coef = torch.exp(self.log_ent_coef.detach())
-            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
-            self.ent_coef_optimizer.zero_grad()
-            ent_coef_loss.backward()
-            self.ent_coef_optimizer.step()
-
-            critic_loss = self.critic_loss(data, ent_coef)
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
-
-            actor_loss = self.actor_loss(data.observations, actions_pi, log_prob, ent_coef)
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor.optimizer.step()
-
-            with torch.no_grad():
-                torch._foreach_lerp_(self.target_params, self.critic_params, self.tau)
-            losses.append(torch.stack([actor_loss.detach(), critic_loss.detach(), ent_coef_loss.detach(), ent_coef[0]]))
-        self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for key, value in zip(LOGGED, torch.stack(losses).mean(0).tolist(), strict=True):
-            self.logger.record(f"train/{key}", value)
+        self._actor_pass = torch.compile(self._actor_pass)
+        self._critic_loss = torch.compile(self._critic_loss)
+        self._actor_loss = torch.compile(self._actor_loss)
 
 
 def make(name: str, env_id: str, seed: int, learning_starts: int) -> Any:
@@ -159,14 +94,8 @@ def make(name: str, env_id: str, seed: int, learning_starts: int) -> Any:
         return SbxSAC("MlpPolicy", gym.make(env_id), **kwargs)
     if name == "sb3":
         return SAC("MlpPolicy", gym.make(env_id), device="cpu", **kwargs)
-    policy_kwargs = {**SAC_KWARGS["policy_kwargs"], "optimizer_kwargs": {"fused": True}}
-    return FusedSAC(
-        "MlpPolicy",
-        gym.make(env_id),
-        device="cpu",
-        compile_losses=name == "sb3_compiled",
-        **{**kwargs, "policy_kwargs": policy_kwargs},
-    )
+    learner = CompiledSAC if name == "sb3_compiled" else Stage2SAC
+    return learner("MlpPolicy", gym.make(env_id), device="cpu", **kwargs)
 
 
 def timed(fn: Callable[[], Any]) -> float:

@@ -8,8 +8,11 @@
 For every (test, seed) a fleet is recorded afresh (Table 6 levels, 6 x 5000 samples by default)
 and Stage 1 is fitted on it (Stage1Config defaults, the ground truth answering the alignment
 queries as an expert would); then every method trains from that fit with the same budget, and
-plain SB3 SAC on the true reward runs the same env-step budget in the same process, as the
-throughput reference and an upper bound on return. The deterministic actor is evaluated on the
+plain SAC on the true reward runs the same env-step budget in the same process, as the
+throughput reference and an upper bound on return. Plain SAC is the trainer's own learner
+(core/stage2/learner.py: SB3's SAC update, leaner) with none of Stage 2's additions, so that the
+time ratio of a method to it is what Stage 2 adds (`bench/sac_speed.py` compares the learner with
+SB3's own SAC). The deterministic actor is evaluated on the
 true reward after every iteration (the same start states for every method and iteration).
 
 Writes <out>/stage2.json (every iteration's record), and per task a learning-curve PNG and
@@ -39,11 +42,12 @@ from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import evaluate, policy_from_sb3
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
+from hetero_il_ros.core.stage2.learner import Stage2SAC
 from hetero_il_ros.core.stage2.reward import log_score, relabel_replay_buffer
 from hetero_il_ros.core.stage2.trainer import EVAL_SEED
 
 LAST = 5  # the paper reports the mean over the last five checkpoints
-SAC_TRUE = "sac_true_reward_oracle"  # plain SB3 SAC on the env's reward: reads what imitation may not
+SAC_TRUE = "sac_true_reward_oracle"  # plain SAC on the env's reward: reads what imitation may not
 
 
 def main() -> None:
@@ -201,11 +205,9 @@ def run_method(env_id, dataset, truth, fit, method: str, config, iterations: int
 
 
 def run_sac_reference(env_id: str, budget: dict, seed: int, iterations: int) -> dict:
-    """Plain SB3 SAC, same hyper-parameters and env-step schedule, on the env's own reward."""
-    from stable_baselines3 import SAC
-
+    """Plain SAC (the trainer's learner), same hyper-parameters and env-step schedule, on the env's own reward."""
     sac_config: SACConfig = budget["sac"]
-    model = SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, **sac_config.kwargs())
+    model = Stage2SAC("MlpPolicy", gym.make(env_id), seed=seed, device="cpu", verbose=0, **sac_config.kwargs())
     log, learn_s = [], 0.0
     for it in range(1, iterations + 1):
         steps = budget["env_steps"] + (sac_config.learning_starts if it == 1 else 0)

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from stable_baselines3 import SAC
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from hetero_il_ros.core.stage2.demo_replay import DemoReplayBuffer
 
@@ -79,25 +80,62 @@ class Stage2SAC(SAC):
         buffer = self.replay_buffer
         return buffer.demo_count(batch_size) if isinstance(buffer, DemoReplayBuffer) else 0
 
+    def _actor_pass(self, obs: torch.Tensor, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One actor pass: tanh(μ) of every row of `obs`; a ~ π(·|s) and log π(a|s) of its first `batch_size`."""
+        mean, log_std, kwargs = self.actor.get_action_dist_params(obs)
+        actions_pi, log_prob = self.actor.action_dist.log_prob_from_params(
+            mean[:batch_size], log_std[:batch_size], **kwargs
+        )
+        return torch.tanh(mean), actions_pi, log_prob.reshape(-1, 1)
+
+    def _critic_loss(self, data: ReplayBufferSamples, ent_coef: torch.Tensor) -> torch.Tensor:
+        """SAC's soft Bellman error of both critics against the min of the target critics."""
+        with torch.no_grad():
+            next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
+            next_q = torch.cat(self.critic_target(data.next_observations, next_actions), dim=1)
+            next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
+            target_q = data.rewards + (1 - data.dones) * self.gamma * next_q
+        return 0.5 * sum(F.mse_loss(q, target_q) for q in self.critic(data.observations, data.actions))
+
+    def _actor_loss(
+        self,
+        obs: torch.Tensor,
+        actions_pi: torch.Tensor,
+        log_prob: torch.Tensor,
+        ent_coef: torch.Tensor,
+        cloned: torch.Tensor,
+        targets: torch.Tensor,
+        weight: float,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """SAC's actor loss + weight · mean|Q| · MSE(cloned, targets) (an empty clone adds nothing); and the MSE."""
+        min_q = torch.cat(self.critic(obs, actions_pi), dim=1).min(dim=1, keepdim=True).values
+        loss = (ent_coef * log_prob - min_q).mean()
+        if not len(targets):
+            return loss, torch.zeros(())
+        mse = F.mse_loss(cloned, targets)
+        return loss + weight * min_q.detach().abs().mean() * mse, mse
+
+    def _cloning_batch(self, data: ReplayBufferSamples, demo_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The extra states the actor pass takes (maybe none), and the clone's target actions (maybe none)."""
+        none = data.actions[:0]
+        if self.cloning is None:
+            return data.observations[:0], none
+        if demo_rows:  # the minibatch's own demonstration rows are positives
+            return data.observations[:0], data.actions[-demo_rows:]
+        states, targets = self.cloning.positives()  # positives drawn apart, through the same actor pass
+        idx = torch.from_numpy(self.cloning.rng.integers(0, len(states), size=self.cloning.batch))
+        return states[idx], targets[idx]
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer])
         demo_rows = self._cloning_rows(batch_size)
+        weight = 0.0 if self.cloning is None else self.cloning.weight
         losses = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            obs, clone_actions = data.observations, None
-            if self.cloning is not None and demo_rows:  # the minibatch's demonstration rows are positives
-                clone_actions = data.actions[-demo_rows:]
-            elif self.cloning is not None:  # positives drawn apart, through the same actor pass
-                states, targets = self.cloning.positives()
-                idx = torch.from_numpy(self.cloning.rng.integers(0, len(states), size=self.cloning.batch))
-                obs, clone_actions = torch.cat([obs, states[idx]]), targets[idx]
-            mean, log_std, kwargs = self.actor.get_action_dist_params(obs)
-            actions_pi, log_prob = self.actor.action_dist.log_prob_from_params(
-                mean[:batch_size], log_std[:batch_size], **kwargs
-            )
-            log_prob = log_prob.reshape(-1, 1)
+            extra, targets = self._cloning_batch(data, demo_rows)
+            deterministic, actions_pi, log_prob = self._actor_pass(torch.cat([data.observations, extra]), batch_size)
 
             ent_coef = torch.exp(self.log_ent_coef.detach())
             ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
@@ -105,22 +143,15 @@ class Stage2SAC(SAC):
             ent_coef_loss.backward()
             self.ent_coef_optimizer.step()
 
-            with torch.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
-                next_q = torch.cat(self.critic_target(data.next_observations, next_actions), dim=1)
-                next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
-                target_q = data.rewards + (1 - data.dones) * self.gamma * next_q
-            critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in self.critic(data.observations, data.actions))
+            critic_loss = self._critic_loss(data, ent_coef)
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            min_q = torch.cat(self.critic(data.observations, actions_pi), dim=1).min(dim=1, keepdim=True).values
-            actor_loss = (ent_coef * log_prob - min_q).mean()
-            mse = torch.zeros(())
-            if clone_actions is not None:
-                mse = F.mse_loss(torch.tanh(mean[-len(clone_actions) :]), clone_actions)
-                actor_loss = actor_loss + self.cloning.weight * min_q.detach().abs().mean() * mse
+            cloned = deterministic[len(deterministic) - len(targets) :]
+            actor_loss, mse = self._actor_loss(
+                data.observations, actions_pi, log_prob, ent_coef, cloned, targets, weight
+            )
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
             self.actor.optimizer.step()
