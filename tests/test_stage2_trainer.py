@@ -119,7 +119,7 @@ def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
     np.testing.assert_array_equal(before, np.flatnonzero(pooled > 0.5))  # Stage 1's f, pooled over episodes
 
 
-@pytest.mark.parametrize("name", ["scoring", "bc_d_opt", "scoring_rlpd"])
+@pytest.mark.parametrize("name", ["scoring", "bc_d_opt", "scoring_rlpd", "scoring_bc"])
 def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, name):
     config = tiny(name)
     straight = trainer(fleet, config, checkpoint_dir=tmp_path / "a")
@@ -223,12 +223,13 @@ def test_bc_init_clones_d_opt_before_sac_starts(fleet):
         dataclasses.replace(METHODS["bc"], bc_init_steps=10)
 
 
-def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet):
+@pytest.mark.parametrize("name", ["scoring_bc", "scoring_rlpd_bc"])  # positives drawn apart / the minibatch's own
+def test_cloning_in_the_actor_loss_keeps_the_actor_on_d_opt(fleet, name):
     errors = {}
     for weight in (0.0, 0.4):
         # an actor step per env step, so that 3 tiny iterations move an uncloned actor far enough to compare
         sac = dataclasses.replace(TINY["sac"], train_freq=1)
-        t = trainer(fleet, tiny("scoring_bc", bc_init_steps=300, bc_weight=weight, sac=sac))
+        t = trainer(fleet, tiny(name, bc_init_steps=300, bc_weight=weight, sac=sac))
         records = t.run(3)
         errors[weight] = clone_error(t)
         if weight:  # the cloning term's MSE is logged per iteration, the clone's apart from it
