@@ -6,7 +6,9 @@
 
 One recorded fleet (Table 6 levels, 6 x 5000) and its Stage 1 fit; then one trainer per config
 (a method name, optionally with `+FIELD=VALUE` changes) and plain SAC on the true reward (the
-trainer's learner with none of Stage 2's additions, as `bench/stage2.py` runs it). After a first
+trainer's learner with none of Stage 2's additions, as `bench/stage2.py` runs it), once with
+SB3's critics and once with the LayerNorm critics of `critic_layer_norm` (what that choice of
+critic costs by itself). After a first
 iteration each, every round runs one more iteration of every trainer and `--chunk` env steps of
 plain SAC, in turn, so that each sees the same machine load; medians over rounds.
 
@@ -36,9 +38,11 @@ from run_meta import run_meta
 
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
+from hetero_il_ros.core.stage2.critics import LayerNormSACPolicy
 from hetero_il_ros.core.stage2.learner import Stage2SAC
 
 PLAIN = "plain SAC, true reward"
+PLAIN_LN = "plain SAC with LayerNorm critics, true reward"
 
 
 def parse_config(text: str) -> Stage2Config:
@@ -72,18 +76,21 @@ def main() -> None:
         trainers[text] = Stage2Trainer.from_stage1(env_id, fleet.dataset, fleet.fit, config)
         trainers[text].step()  # BC start, warm-up, first f update: not part of an iteration's cost
     sac = SACConfig()
-    plain = Stage2SAC("MlpPolicy", gym.make(env_id), seed=args.seed, device="cpu", verbose=0, **sac.kwargs())
-    plain.learn(sac.learning_starts + args.chunk, progress_bar=False)
+    plains = {}
+    for name, policy in ((PLAIN, "MlpPolicy"), (PLAIN_LN, LayerNormSACPolicy)):
+        plains[name] = Stage2SAC(policy, gym.make(env_id), seed=args.seed, device="cpu", verbose=0, **sac.kwargs())
+        plains[name].learn(sac.learning_starts + args.chunk, progress_bar=False)
 
-    samples: dict[str, list[dict]] = {name: [] for name in [*trainers, PLAIN]}
+    samples: dict[str, list[dict]] = {name: [] for name in [*trainers, *plains]}
     for r in range(args.rounds):
         for name, trainer in trainers.items():
             timing = trainer.step().timing
             fixed = timing["f_s"] + timing["relabel_s"]
             samples[name].append({"sac_s": timing["sac_s"], "fixed_s": fixed})
-        t0 = time.monotonic()
-        plain.learn(args.chunk, reset_num_timesteps=False, progress_bar=False)
-        samples[PLAIN].append({"sac_s": time.monotonic() - t0, "fixed_s": 0.0})
+        for name, model in plains.items():
+            t0 = time.monotonic()
+            model.learn(args.chunk, reset_num_timesteps=False, progress_bar=False)
+            samples[name].append({"sac_s": time.monotonic() - t0, "fixed_s": 0.0})
         print(f"round {r + 1}/{args.rounds} done", file=sys.stderr, flush=True)
 
     scale = args.iteration_steps / args.chunk
