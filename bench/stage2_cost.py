@@ -10,7 +10,9 @@ trainer's learner with none of Stage 2's additions, as `bench/stage2.py` runs it
 SB3's critics and once with the LayerNorm critics of `critic_layer_norm` (what that choice of
 critic costs by itself). After a first
 iteration each, every round runs one more iteration of every trainer and `--chunk` env steps of
-plain SAC, in turn, so that each sees the same machine load; medians over rounds.
+plain SAC, in turn, so that each sees the same machine load; each round's times are divided by
+the plain learners' of the same round, and the table gives the median ratio over rounds with its
+range.
 
 An iteration's fixed costs (the f updates, the relabelling of the replay buffer and of the
 demonstration transitions) do not grow with its env steps, and its SAC phase does; the cost of a
@@ -94,20 +96,21 @@ def main() -> None:
         print(f"round {r + 1}/{args.rounds} done", file=sys.stderr, flush=True)
 
     scale = args.iteration_steps / args.chunk
-    medians = {
-        name: {k: statistics.median(s[k] for s in runs) for k in ("sac_s", "fixed_s")} for name, runs in samples.items()
-    }
-    base = medians[PLAIN]["sac_s"] * scale
     rows = []
-    for name, m in medians.items():
-        sac_s = m["sac_s"] * scale
+    for name, runs in samples.items():
+        iteration = [r["sac_s"] * scale + r["fixed_s"] for r in runs]
+        per_round = {  # each round's ratio to the plain learners of the same round: the load is shared
+            "sac_phase_ratio": [r["sac_s"] / p["sac_s"] for r, p in zip(runs, samples[PLAIN], strict=True)],
+            "iteration_ratio": [t / (p["sac_s"] * scale) for t, p in zip(iteration, samples[PLAIN], strict=True)],
+            "iteration_ratio_ln": [t / (p["sac_s"] * scale) for t, p in zip(iteration, samples[PLAIN_LN], strict=True)],
+        }
         rows.append(
             {
                 "config": name,
-                "sac_phase_s": sac_s,
-                "fixed_s": m["fixed_s"],
-                "sac_phase_ratio": sac_s / base,
-                "iteration_ratio": (sac_s + m["fixed_s"]) / base,
+                "sac_phase_s": statistics.median(r["sac_s"] for r in runs) * scale,
+                "fixed_s": statistics.median(r["fixed_s"] for r in runs),
+                **{key: statistics.median(values) for key, values in per_round.items()},
+                **{f"{key}_range": [min(values), max(values)] for key, values in per_round.items()},
             }
         )
     meta = run_meta(env_id=env_id, test=args.test, chunk=args.chunk, iteration_steps=args.iteration_steps)
@@ -115,14 +118,15 @@ def main() -> None:
     atomic_write_text(args.out, json.dumps({"meta": meta, "rows": rows, "samples": samples}, indent=1))
     print(
         f"| config | SAC phase of a {args.iteration_steps}-step iteration | f updates + relabelling | "
-        "SAC phase ÷ plain SAC | iteration ÷ plain SAC |"
+        "SAC phase ÷ plain SAC | iteration ÷ plain SAC | iteration ÷ plain SAC with LayerNorm critics |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     for row in rows:
-        print(
-            f"| {row['config']} | {row['sac_phase_s']:.1f} s | {row['fixed_s']:.1f} s | "
-            f"{row['sac_phase_ratio']:.2f} | {row['iteration_ratio']:.2f} |"
+        ratios = " | ".join(
+            f"{row[k]:.2f} ({row[k + '_range'][0]:.2f}–{row[k + '_range'][1]:.2f})"
+            for k in ("sac_phase_ratio", "iteration_ratio", "iteration_ratio_ln")
         )
+        print(f"| {row['config']} | {row['sac_phase_s']:.1f} s | {row['fixed_s']:.1f} s | {ratios} |")
 
 
 if __name__ == "__main__":
