@@ -285,7 +285,7 @@ def plot(path: Path, rows: list[dict], title: str, meta: dict) -> None:
     for name, value in meta["reference_returns"].items():
         if value is not None:
             ax.axhline(value, color="grey", lw=0.8, ls=":")
-            ax.annotate(f"π_{name}", (1, value), color="grey", fontsize=8)
+            ax.annotate("π*" if name == "*" else f"π_{name}", (1, value), color="grey", fontsize=8)
     ax.set_xlabel(f"iteration ({meta['budget']['env_steps']} env steps each; BC: {METHODS['bc'].bc_steps} updates)")
     ax.set_ylabel("true return (deterministic actor)")
     ax.set_title(title)
