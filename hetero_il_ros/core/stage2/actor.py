@@ -56,7 +56,6 @@ def behaviour_cloning(
 ) -> float:
     """`steps` Adam updates of the actor (its own SB3 optimiser) on MSE; returns the mean loss."""
     actor = model.actor
-    optimizer = actor.optimizer
     obs = torch.as_tensor(states, dtype=torch.float32)
     target = torch.as_tensor(scaled_actions(model, actions))
     total = 0.0
@@ -64,9 +63,9 @@ def behaviour_cloning(
     for _ in range(steps):
         idx = torch.from_numpy(rng.integers(0, len(obs), size=batch))
         loss = F.mse_loss(actor(obs[idx], deterministic=True), target[idx])
-        optimizer.zero_grad(set_to_none=True)
+        actor.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        optimizer.step()
+        actor.optimizer.step()
         total += loss.item()
     actor.set_training_mode(False)
     return total / steps

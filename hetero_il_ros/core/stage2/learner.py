@@ -117,9 +117,8 @@ class Stage2SAC(SAC):
 
     def _cloning_batch(self, data: ReplayBufferSamples, demo_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The extra states the actor pass takes (maybe none), and the clone's target actions (maybe none)."""
-        none = data.actions[:0]
         if self.cloning is None:
-            return data.observations[:0], none
+            return data.observations[:0], data.actions[:0]
         if demo_rows:  # the minibatch's own demonstration rows are positives
             return data.observations[:0], data.actions[-demo_rows:]
         states, targets = self.cloning.positives()  # positives drawn apart, through the same actor pass
@@ -135,7 +134,8 @@ class Stage2SAC(SAC):
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             extra, targets = self._cloning_batch(data, demo_rows)
-            deterministic, actions_pi, log_prob = self._actor_pass(torch.cat([data.observations, extra]), batch_size)
+            obs = torch.cat([data.observations, extra]) if len(extra) else data.observations
+            deterministic, actions_pi, log_prob = self._actor_pass(obs, batch_size)
 
             ent_coef = torch.exp(self.log_ent_coef.detach())
             ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
