@@ -201,7 +201,7 @@ def _lapses(
     0.17. On fleets of whole-episode skill the evidence was never below -0.034, hence LAPSE_EVIDENCE.
     A refusal by the mixture model keeps the consensus fit.
     """
-    plan = mixture_plan(dataset, replace(config, model="mixture"))
+    plan = mixture_plan(dataset, replace(config, model="mixture"), start=consensus.scores)
     outputs = _train(dataset, [plan], config, progress, started)[0]
     reason = (
         f"skill switches inside episodes (evidence {consensus.homogeneity:.3f} nats/sample, below "
@@ -238,7 +238,7 @@ def _train(
     One pool, not one per model: auto's 5 restarts and 3 classifier folds are 8 jobs of about the
     same length, which two workers finish in 4 rounds where two pools in turn take 3 + 2.
     """
-    total = sum(len(p.jobs) * p.fits_per_job for p in plans) * config.epochs
+    total = sum(p.fits for p in plans) * config.epochs
     done = [0]
     nan_alpha = np.full(len(dataset), np.nan)
 

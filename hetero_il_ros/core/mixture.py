@@ -19,10 +19,11 @@ so the shared component keeps the actions the operators have in common. The same
 shared component absorb a failure every operator shares (the paper's construction): that fleet is the
 paper's model's (core/em.py).
 
-The first start is r = 0.5 everywhere, which needs no other model. Starting instead from the
-consensus model's posteriors was measured and not kept: better on a lapsing Hopper fleet (α error
-0.069 against 0.115) but worse on a per-operator low-level one (0.12 against 0.005), where it locked
-an alternative onto π* steps the consensus fit had handed it.
+The first start is r = 0.5 everywhere, which needs no other model. A start from the consensus
+model's posteriors instead of it was worse on a per-operator low-level fleet of whole episodes (0.12
+against 0.005: it locked an alternative onto π* steps the consensus fit had handed it), so it is
+added beside the flat start, not put in its place, and only where auto fits the mixture (fleets
+whose skill lapses inside episodes; core/stage1_mixture.py says what it gained there).
 """
 
 from __future__ import annotations

@@ -297,7 +297,12 @@ class Plan:
     jobs: list[tuple]
     finish: Callable[[list, float], Stage1Result]
     units: int  # the restarts or folds the model has, as progress reports count them (cached ones too)
-    fits_per_job: int = 1  # units a job trains in turn (each reporting its epochs)
+    job_fits: tuple[int, ...] | None = None  # units each job trains in turn, each reporting its epochs (None: one)
+
+    @property
+    def fits(self) -> int:
+        """Units the jobs train, all told (cached restarts are not jobs)."""
+        return len(self.jobs) if self.job_fits is None else sum(self.job_fits)
 
 
 def tagged_job(which: int, fn: Callable, job: tuple, report: Callable) -> object:

@@ -2,10 +2,22 @@
 fitted to how the operators act in the same state, skill smoothed along each episode by a Markov chain.
 
 Two fits: one from the flat start, one from the first's posteriors with every alternative refitted to
-its operator's whole behaviour. Where an operator's failure acts much like π* (a small bias, a short
-lag), the model can explain its steps either way and the two fits part; their spread on each operator
-is what the trust verdict reads as the fit's doubt (core/trust.py), so such an α̂ is flagged rather
-than stated. The fit with the higher held-out likelihood is kept.
+its operator's whole behaviour; and, where another model's posteriors are given (auto passes the
+consensus fit's), a third fit from those, in a worker beside the first two. Where an operator's
+failure acts much like π* (a small bias, a short lag), the model can explain its steps either way and
+the fits part; their spread on each operator is what the trust verdict reads as the fit's doubt
+(core/trust.py), so such an α̂ is flagged rather than stated. The fit with the higher held-out
+likelihood is kept.
+
+Why the third start: which split the EM reaches from the flat start is largely chance (on lapsing
+HalfCheetah fleets the same fleet gave 0.37 or 0.015 mean abs α error with another seed), while the
+consensus fit's posteriors, wrong as they are where skill lapses (0.17-0.45), lie in the right
+basin more often. Measured on 11 lapsing fleets (scratch runs of `fit_mixture` outside the
+repository, seed 0): the flat fits alone 0.163, with the consensus-started fit in the choice 0.099
+(HalfCheetah 0.173 -> 0.041, Hopper 0.127 -> 0.156). bench/lapse_separability.py shows the other
+half: started at the true labels, the fit keeps them and has the higher held-out likelihood on
+HalfCheetah (a search problem, which a better start solves), but drifts to a likelier wrong split on
+Hopper, whose noise and bias failures lie as close to π* as the shared network's own error.
 
 The scores are the smoothed posteriors (each sample's P(π*) given its operator and its episode). f, for
 Stage 2 and for new samples, is the paper's one-logit classifier trained on those posteriors as soft
@@ -37,23 +49,35 @@ from hetero_il_ros.core.stage1_config import MIXTURE_FITS, Stage1Config
 MIN_SHARED_ALPHA = 0.02  # an operator with a smaller share of π* steps is not counted as sharing it
 
 
-def mixture_plan(dataset: FleetDataset, config: Stage1Config) -> base.Plan:
-    """One job (both fits in turn, then f's training), and its finish."""
+def mixture_plan(dataset: FleetDataset, config: Stage1Config, start: list[np.ndarray] | None = None) -> base.Plan:
+    """The flat start and its refit as one job; given `start` (another model's P(π*) of every sample, per
+    operator), a fit from it as a second job beside the first. The fit with the higher held-out
+    likelihood is kept (`_finish`)."""
+    jobs = [(dataset, config, None)] + ([] if start is None else [(dataset, config, np.concatenate(start))])
 
     def finish(outputs: list[dict], train_s: float) -> base.Stage1Result:
-        return _finish(dataset, config, outputs[0], train_s)
+        return _finish(dataset, config, outputs, train_s)
 
-    return base.Plan("mixture", _fit_job, [(dataset, config)], finish, MIXTURE_FITS, fits_per_job=MIXTURE_FITS)
+    job_fits = (MIXTURE_FITS, 1)[: len(jobs)]
+    return base.Plan("mixture", _fit_job, jobs, finish, sum(job_fits), job_fits=job_fits)
 
 
-def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tuple], None]) -> dict:
-    """The mixture EM from the flat start and again from its posteriors (`config.epochs` M-step epochs
-    each), then f trained on the posteriors of the one with the higher held-out likelihood."""
+def _fit_job(
+    dataset: FleetDataset, config: Stage1Config, start: np.ndarray | None, report: Callable[[tuple], None]
+) -> dict:
+    """Without `start`: the mixture EM from the flat start and again from its posteriors (units 0 and 1);
+    with it: one fit from `start` (unit MIXTURE_FITS). `config.epochs` M-step epochs each; then f trained
+    on the posteriors of the job's fit with the higher held-out likelihood."""
     heldout = heldout_episodes(dataset, config)
     episodes = [d.episodes for d in dataset] if dataset.has_episodes and config.pool != "sample" else None
-    fits, start = [], None
-    for unit in range(MIXTURE_FITS):
+    units = range(MIXTURE_FITS) if start is None else [MIXTURE_FITS]
+    fits = []
+    sizes = np.cumsum([len(d) for d in dataset])[:-1]
+    for unit in units:
         t0 = time.monotonic()
+        alpha_init = (
+            np.full(len(dataset), 0.5) if start is None else np.array([p.mean() for p in np.split(start, sizes)])
+        )
         fit = fit_mixture(
             [d.states for d in dataset],
             [d.actions for d in dataset],
@@ -66,9 +90,9 @@ def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tupl
             start,
         )
         start = np.concatenate(fit.posteriors)
-        fits.append((fit, time.monotonic() - t0))
-    checks = [_checks(fit.alpha, fit.heldout_gain, fit.heldout_t, config) for fit, _ in fits]
-    best = max(range(MIXTURE_FITS), key=lambda u: (checks[u][0], fits[u][0].heldout_loglik))
+        fits.append((fit, time.monotonic() - t0, alpha_init))
+    checks = [_checks(fit.alpha, fit.heldout_gain, fit.heldout_t, config) for fit, _, _ in fits]
+    best = max(range(len(fits)), key=lambda u: _rank(checks[u][0], fits[u][0].heldout_loglik))
     x, _ = dataset.features()
     model = base.new_classifier(dataset, x, config)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -85,18 +109,25 @@ def _fit_job(dataset: FleetDataset, config: Stage1Config, report: Callable[[tupl
             lambda xb, tb: binary_cross_entropy_with_logits(model.logit(xb), tb),
         )
     return {
-        "fits": [_summary(fit, seconds, check) for (fit, seconds), check in zip(fits, checks, strict=True)],
+        "units": list(units),
+        "fits": [_summary(*fit, check) for fit, check in zip(fits, checks, strict=True)],
         "best": best,
         "state_dict": {n: v.detach().cpu().clone() for n, v in model.state_dict().items()},
     }
 
 
-def _summary(fit, seconds: float, check: tuple[bool, str]) -> dict:
+def _rank(accepted: bool, heldout_loglik: float) -> tuple[bool, float]:
+    """How fits compare: one that passes the checks first, then the higher held-out log-likelihood."""
+    return accepted, heldout_loglik
+
+
+def _summary(fit, seconds: float, alpha_init: np.ndarray, check: tuple[bool, str]) -> dict:
     """What the result keeps of one fit and its verdict (not its networks: f is what is saved and scores
     new samples)."""
     return {
         "accepted": check[0],
         "reason": check[1],
+        "alpha_init": alpha_init,
         "alpha": fit.alpha,
         "posteriors": fit.posteriors,
         "persistence": fit.persistence,
@@ -109,32 +140,36 @@ def _summary(fit, seconds: float, check: tuple[bool, str]) -> dict:
     }
 
 
-def _finish(dataset: FleetDataset, config: Stage1Config, out: dict, train_s: float) -> base.Stage1Result:
-    """Both fits as restarts (the trust verdict reads their disagreement), the better one selected."""
-    restarts = []
-    for unit, fit in enumerate(out["fits"]):
-        restarts.append(
-            base.RestartResult(
-                unit,
-                config.seed + unit,
-                np.full(len(dataset), 0.5) if unit == 0 else out["fits"][unit - 1]["alpha"],
-                fit["alpha"],
-                fit["loss_curve"],
-                fit["alpha_trajectory"],
-                float(np.var(fit["alpha"])),
-                fit["accepted"],
-                fit["reason"] + f"; held-out log-likelihood {fit['heldout_loglik']:.3f}",
-                fit["seconds"],
-                fit["heldout_gain"],
-                fit["heldout_t"],
-                out["state_dict"] if unit == out["best"] else {},
+def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], train_s: float) -> base.Stage1Result:
+    """Every fit of every job as a restart (the trust verdict reads their disagreement); the best one selected."""
+    restarts, state_dicts = [], {}
+    for out in outputs:
+        for k, (unit, fit) in enumerate(zip(out["units"], out["fits"], strict=True)):
+            restarts.append(
+                base.RestartResult(
+                    unit,
+                    config.seed + unit,
+                    fit["alpha_init"],
+                    fit["alpha"],
+                    fit["loss_curve"],
+                    fit["alpha_trajectory"],
+                    float(np.var(fit["alpha"])),
+                    fit["accepted"],
+                    fit["reason"] + f"; held-out log-likelihood {fit['heldout_loglik']:.3f}",
+                    fit["seconds"],
+                    fit["heldout_gain"],
+                    fit["heldout_t"],
+                    out["state_dict"] if k == out["best"] else {},
+                )
             )
-        )
-    best = restarts[out["best"]]
-    base.accepted_restarts([best])  # raises NotIdentifiableError with the reasons when refused
-    chosen = out["fits"][out["best"]]
+            if k == out["best"]:
+                state_dicts[len(restarts) - 1] = out["state_dict"]
+    fits = [fit for out in outputs for fit in out["fits"]]
+    selected = max(state_dicts, key=lambda i: _rank(fits[i]["accepted"], fits[i]["heldout_loglik"]))
+    base.accepted_restarts([restarts[selected]])  # raises NotIdentifiableError with the reasons when refused
+    chosen = fits[selected]
     model = base.new_classifier(dataset, None, config)  # its normalisation comes with the weights
-    model.load_state_dict(out["state_dict"])
+    model.load_state_dict(state_dicts[selected])
     model.eval()
     return base.Stage1Result(
         dataset.ids,
@@ -142,10 +177,10 @@ def _finish(dataset: FleetDataset, config: Stage1Config, out: dict, train_s: flo
         model,
         list(chosen["posteriors"]),
         restarts,
-        out["best"],
+        selected,
         AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
         config,
-        {"train_s": train_s, "restart_s": [f["seconds"] for f in out["fits"]], "persistence": chosen["persistence"]},
+        {"train_s": train_s, "restart_s": [f["seconds"] for f in fits], "persistence": chosen["persistence"]},
         dataset.dropped,
         chosen["persistence"] > 0,
         None,  # the chain chooses its persistence: there is no pooling choice for the evidence to contradict

@@ -1,0 +1,200 @@
+"""Why the mixture model misses on lapsing fleets: how separable each operator's failures are, and
+how much of that the model's shared component can see.
+
+    .venv/bin/python bench/lapse_separability.py --policies bags/policies/Hopper-v5 --seeds 1 3 \
+        --out bench/results/issue12/lapses/separability_hopper.json
+
+For every seed a per-operator lapsing fleet (Table 6 general levels, 6 x 5000, mean good run
+--lapse-length) is recorded as bench/stage1.py records it, then three things are measured:
+
+1. Separability with the true π*: per operator, its failure kind and the distance
+   ||a - π*(s)|| / half-range of its bad steps (median and 10th percentile). π* acts by its mean,
+   so its own steps are at distance 0: with π* known, every failure is visible in every step.
+2. The shared component's precision: the mixture model's shared network (core/mixture.py: the same
+   MLP, Adam learning rate, batch and input normalisation), trained by least squares on the truly
+   optimal steps only (90 % of them; the rest held out) for each of --epochs. Its residual is the
+   best the shared component can do with perfect labels; failures closer to π* than that blur into π*.
+3. Does the objective prefer the truth? `fit_mixture` from its flat start and from the true labels
+   (the same EM, only the start changes): α error and held-out log-likelihood of each. When the
+   true-labels start drifts away and ends with the higher likelihood, the model's objective itself
+   prefers a wrong split of these data, and no search or restart can fix it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from recorded_fleet import load_policies
+from run_meta import run_meta
+
+from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
+from hetero_il_ros.bag_io.record import record_fleet
+from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.em import Stage1Config
+from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, suboptimal_policies, table6_alphas
+from hetero_il_ros.core.mixture import BATCH, LR, MixturePolicy, fit_mixture
+from hetero_il_ros.core.operators import load_calibration
+from hetero_il_ros.core.stage1_mixture import heldout_episodes
+
+KIND_OF_CLASS = {
+    "DemonstratorPolicy": "checkpoint",
+    "NoisyPolicy": "noise",
+    "LaggedPolicy": "lag",
+    "BiasedPolicy": "bias",
+    "RandomPolicy": "random",
+}
+
+
+def separability(optimal, dataset, labels, subs) -> list[dict]:
+    """Per operator: its failure kind, realised α and how far its bad steps are from π*(s)."""
+    half = (optimal.action_high - optimal.action_low) / 2
+    rows = []
+    for demo, good, sub in zip(dataset, labels, subs, strict=True):
+        mu = np.stack([optimal.act(s) for s in demo.states])
+        dist = np.linalg.norm((demo.actions - mu) / half, axis=1)
+        bad = dist[~good]
+        rows.append(
+            {
+                "kind": KIND_OF_CLASS[type(sub).__name__],
+                "good_distance_median": float(np.median(dist[good])) if good.any() else None,
+                "bad_distance_median": float(np.median(bad)) if len(bad) else None,
+                "bad_distance_q10": float(np.quantile(bad, 0.1)) if len(bad) else None,
+            }
+        )
+    return rows
+
+
+def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int], seed: int, half) -> list[dict]:
+    """The shared network fitted to the truly optimal steps: residual ||a - μ*(s)|| / half-range."""
+    states = torch.as_tensor(np.concatenate([d.states for d in dataset]), dtype=torch.float32)
+    actions = torch.as_tensor(np.concatenate([d.actions for d in dataset]), dtype=torch.float32)
+    good = np.flatnonzero(np.concatenate(labels))
+    rng = np.random.default_rng(seed)
+    rng.shuffle(good)
+    train, test = good[: int(0.9 * len(good))], good[int(0.9 * len(good)) :]
+    torch.manual_seed(seed)
+    policy = MixturePolicy(states.shape[1], actions.shape[1], 1, hidden)
+    policy.set_normalisation(states[train].numpy(), actions[train].numpy())
+    opt = torch.optim.Adam(policy.shared.parameters(), lr=LR)
+
+    def predict(rows: np.ndarray) -> torch.Tensor:
+        s = ((states[rows] - policy.s_center) / policy.s_scale).clamp(-10, 10)
+        return policy.shared(s) * policy.a_scale + policy.a_center
+
+    half_t = torch.as_tensor(half, dtype=torch.float32)
+    out, done = [], 0
+    for target in sorted(epochs):
+        for _ in range(target - done):
+            for idx in torch.as_tensor(train)[torch.randperm(len(train))].split(BATCH):
+                loss = (((predict(idx.numpy()) - actions[idx]) / policy.a_scale) ** 2).sum(-1).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+        done = target
+        with torch.no_grad():
+            res = {
+                name: ((predict(rows) - actions[rows]) / half_t).norm(dim=1).numpy()
+                for name, rows in (("train", train), ("heldout", test))
+            }
+        out.append({"epochs": target, **{f"{k}_median": float(np.median(v)) for k, v in res.items()}})
+    return out
+
+
+def objective_check(dataset, labels, true_alpha, config: Stage1Config) -> dict:
+    """The mixture EM from its flat start and from the true labels: α error and held-out log-likelihood."""
+    heldout = heldout_episodes(dataset, config)
+    result = {}
+    for name, start in (("flat", None), ("truth", np.concatenate(labels).astype(np.float64))):
+        fit = fit_mixture(
+            [d.states for d in dataset],
+            [d.actions for d in dataset],
+            [d.episodes for d in dataset],
+            heldout,
+            config.epochs,
+            config.hidden,
+            config.seed,
+            start=start,
+        )
+        result[name] = {
+            "alpha": fit.alpha.tolist(),
+            "mean_abs_error": float(np.abs(fit.alpha - true_alpha).mean()),
+            "heldout_loglik": fit.heldout_loglik,
+            "persistence": fit.persistence,
+        }
+        print(
+            f"  {name:5s} start: α error {result[name]['mean_abs_error']:.3f}, "
+            f"held-out log-likelihood {fit.heldout_loglik:.3f}",
+            flush=True,
+        )
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policies", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--samples", type=int, default=5000)
+    parser.add_argument("--lapse-length", type=float, default=LAPSE_LENGTH)
+    parser.add_argument(
+        "--epochs", type=int, nargs="+", default=[50, 200], help="least-squares epochs of the shared network"
+    )
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    optimal, sub = load_policies(args.policies)
+    env_id = optimal.metadata["env_id"]
+    calibration = load_calibration(args.policies)
+    half = (optimal.action_high - optimal.action_low) / 2
+    rows = []
+    for seed in args.seeds:
+        subs = suboptimal_policies("per-operator", optimal, sub, 6, seed, calibration)
+        with tempfile.TemporaryDirectory() as tmp:
+            fleet = Path(tmp) / "fleet"
+            record_fleet(
+                env_id,
+                optimal,
+                subs,
+                table6_alphas(6, "general"),
+                args.samples,
+                fleet,
+                seed=seed,
+                mode="lapses",
+                lapse_length=args.lapse_length,
+            )
+            dataset, recordings, _ = load_fleet(fleet)
+            truth = load_ground_truth(fleet, recordings)
+        labels, true_alpha = truth.aligned(dataset), truth.realised_alphas(dataset)
+        config = Stage1Config(model="mixture", seed=seed)
+        print(f"{env_id} seed {seed}", flush=True)
+        operators = separability(optimal, dataset, labels, subs)
+        for op, a in zip(operators, true_alpha, strict=True):
+            print(
+                f"  {op['kind']:10s} α {a:.3f}: bad steps at {op['bad_distance_median']:.3f} "
+                f"(10 %: {op['bad_distance_q10']:.3f}) from π*"
+            )
+        precision = shared_precision(dataset, labels, config.hidden, args.epochs, seed, half)
+        for p in precision:
+            print(
+                f"  shared network on the optimal steps, {p['epochs']} epochs: "
+                f"residual {p['train_median']:.3f} (held out {p['heldout_median']:.3f})"
+            )
+        rows.append(
+            {
+                "env": env_id,
+                "seed": seed,
+                "alpha_true": true_alpha.tolist(),
+                "operators": operators,
+                "shared_precision": precision,
+                "objective": objective_check(dataset, labels, true_alpha, config),
+            }
+        )
+    atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
