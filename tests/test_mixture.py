@@ -124,6 +124,13 @@ def test_auto_fits_the_mixture_when_skill_switches_inside_episodes_and_keeps_con
     assert res.model_choice["evidence_within_episodes"] < -0.1
     realised = np.array([truth[i].mean() for i in lapsing.ids])
     assert np.abs(res.alpha - realised).mean() < 0.05
+    # the flat start, its refit, and a fit started from the consensus fit it replaced; the likeliest kept
+    assert [r.restart for r in res.restarts] == [0, 1, 2]
+    np.testing.assert_allclose(res.restarts[2].alpha_init, res.replaced.alpha, atol=1e-6)
+    np.testing.assert_allclose(res.restarts[1].alpha_init, res.restarts[0].alpha, atol=1e-6)
+    loglik = [float(r.reason.rsplit("held-out log-likelihood ", 1)[1]) for r in res.restarts]
+    assert all(r.accepted for r in res.restarts) and loglik[res.selected] >= max(loglik) - 1e-3
+    assert res.restarts[res.selected].state_dict
     whole, _ = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9])  # whole episodes of one skill
     kept = fit_stage1(whole, Stage1Config(model="auto", restarts=3, **FAST))
     assert kept.config.model == "consensus" and "evidence_within_episodes" not in kept.model_choice
