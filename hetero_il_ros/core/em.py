@@ -198,7 +198,8 @@ def _lapses(
     on 19 lapsing fleets of four tasks (evidence, pooling.homogeneity_evidence, -0.53 to -0.21
     nats/sample) the mean α error was 0.26 without the mixture and 0.20 with it, better on 12; the
     expert's answers can still bring the consensus fit back (Stage1Result.aligned), which made it
-    0.17. On fleets of whole-episode skill the evidence was never below -0.034, hence LAPSE_EVIDENCE.
+    0.17, and the mixture's third start, from the consensus fit's posteriors, 0.091 (20 fleets).
+    On fleets of whole-episode skill the evidence was never below -0.034, hence LAPSE_EVIDENCE.
     A refusal by the mixture model keeps the consensus fit.
     """
     plan = mixture_plan(dataset, replace(config, model="mixture"), start=consensus.scores)

@@ -12,12 +12,13 @@ likelihood is kept.
 Why the third start: which split the EM reaches from the flat start is largely chance (on lapsing
 HalfCheetah fleets the same fleet gave 0.37 or 0.015 mean abs α error with another seed), while the
 consensus fit's posteriors, wrong as they are where skill lapses (0.17-0.45), lie in the right
-basin more often. Measured on 11 lapsing fleets (scratch runs of `fit_mixture` outside the
-repository, seed 0): the flat fits alone 0.163, with the consensus-started fit in the choice 0.099
-(HalfCheetah 0.173 -> 0.041, Hopper 0.127 -> 0.156). bench/lapse_separability.py shows the other
-half: started at the true labels, the fit keeps them and has the higher held-out likelihood on
-HalfCheetah (a search problem, which a better start solves), but drifts to a likelier wrong split on
-Hopper, whose noise and bias failures lie as close to π* as the shared network's own error.
+basin more often. Measured (bench/stage1.py, lapses, L = 20, 4 tasks x 5 seeds, `auto`): mean abs α
+error 0.091 against 0.170 with the flat fits alone, HalfCheetah 0.165 -> 0.060, Swimmer 0.222 ->
+0.085, Walker2d 0.132 -> 0.097, Hopper 0.160 -> 0.122. bench/lapse_separability.py shows why
+Hopper gains least: started at the true labels, the fit keeps them and has the higher held-out
+likelihood on HalfCheetah and Swimmer (a search problem, which a better start solves), but drifts to
+a likelier wrong split on Hopper, whose noise and bias failures lie as close to π* as the shared
+network's own error.
 
 The scores are the smoothed posteriors (each sample's P(π*) given its operator and its episode). f, for
 Stage 2 and for new samples, is the paper's one-logit classifier trained on those posteriors as soft
