@@ -36,31 +36,23 @@ from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.em import Stage1Config
-from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, suboptimal_policies, table6_alphas
+from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, operator_kinds, suboptimal_policies, table6_alphas
 from hetero_il_ros.core.mixture import BATCH, LR, MixturePolicy, fit_mixture
 from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.stage1_mixture import heldout_episodes
 
-KIND_OF_CLASS = {
-    "DemonstratorPolicy": "checkpoint",
-    "NoisyPolicy": "noise",
-    "LaggedPolicy": "lag",
-    "BiasedPolicy": "bias",
-    "RandomPolicy": "random",
-}
 
-
-def separability(optimal, dataset, labels, subs) -> list[dict]:
+def separability(optimal, dataset, labels, kinds: list[str]) -> list[dict]:
     """Per operator: its failure kind, realised α and how far its bad steps are from π*(s)."""
     half = (optimal.action_high - optimal.action_low) / 2
     rows = []
-    for demo, good, sub in zip(dataset, labels, subs, strict=True):
+    for demo, good, kind in zip(dataset, labels, kinds, strict=True):
         mu = np.stack([optimal.act(s) for s in demo.states])
         dist = np.linalg.norm((demo.actions - mu) / half, axis=1)
         bad = dist[~good]
         rows.append(
             {
-                "kind": KIND_OF_CLASS[type(sub).__name__],
+                "kind": kind,
                 "good_distance_median": float(np.median(dist[good])) if good.any() else None,
                 "bad_distance_median": float(np.median(bad)) if len(bad) else None,
                 "bad_distance_q10": float(np.quantile(bad, 0.1)) if len(bad) else None,
@@ -171,7 +163,7 @@ def main() -> None:
         labels, true_alpha = truth.aligned(dataset), truth.realised_alphas(dataset)
         config = Stage1Config(model="mixture", seed=seed)
         print(f"{env_id} seed {seed}", flush=True)
-        operators = separability(optimal, dataset, labels, subs)
+        operators = separability(optimal, dataset, labels, operator_kinds(6, seed, calibration))
         for op, a in zip(operators, true_alpha, strict=True):
             print(
                 f"  {op['kind']:10s} α {a:.3f}: bad steps at {op['bad_distance_median']:.3f} "

@@ -54,6 +54,8 @@ VARIANTS = {  # the paper's model unless a variant names another
     # core/consensus.py: π* is what every operator shares; auto: it or the paper's, by held-out fit
     "consensus": Stage1Config(model="consensus", pool="episode"),
     "auto": Stage1Config(model="auto", pool="episode"),
+    # the default in float32 arithmetic where auto trains in bfloat16 (core/precision.py)
+    "auto-float32": Stage1Config(model="auto", pool="episode", precision="float32"),
     "auto-markov": Stage1Config(model="auto", pool="markov"),
     # core/mixture.py: shared π* and each operator's own alternative, by action given state, skill chain
     "mixture": Stage1Config(model="mixture"),

@@ -1,17 +1,18 @@
 """Stage 1 wall time: restarts (and consensus folds) in turn against side by side, in one run.
 
     .venv/bin/python bench/stage1_speed.py --fleet bags/default_fleet --models paper auto \
-        --out bench/results/stage1_speed.json
+        --precisions float32 bfloat16 --out bench/results/stage1_speed.json
 
 Each model is fitted on the same fleet with `workers=1` (in turn, in this process) and with one
-worker per core, with the same seed; the two fits must give the same α (they are bit-identical by
-construction, and this checks it). Prints one markdown row per (model, workers).
+worker per core, with the same seed, in each training precision (core/precision.py); the two
+worker counts must give the same α (they are bit-identical by construction, and this checks it),
+and the last column says how far each precision's α lies from the first precision's. Prints one
+markdown row per (model, precision, workers).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import time
@@ -24,6 +25,7 @@ from run_meta import run_meta
 from hetero_il_ros.bag_io.fleet import load_fleet
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
+from hetero_il_ros.core.precision import PRECISIONS, resolve_precision
 from hetero_il_ros.core.stage1_config import MODELS
 from hetero_il_ros.core.workers import default_workers
 
@@ -32,6 +34,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fleet", type=Path, default=Path("bags/default_fleet"))
     parser.add_argument("--models", nargs="+", default=["paper", "auto"], choices=MODELS)
+    parser.add_argument("--precisions", nargs="+", default=["auto"], choices=PRECISIONS)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
@@ -39,22 +42,41 @@ def main() -> None:
     dataset, _, _ = load_fleet(args.fleet)
     parallel = default_workers(Stage1Config().restarts)
     rows = []
-    print("| model | workers | wall s (mean of repeats) | α identical to workers=1 |\n|---|---|---|---|")
+    print(
+        "| model | precision | workers | wall s (mean of repeats) | α identical to workers=1 "
+        f"| max abs α difference to {args.precisions[0]} |\n|---|---|---|---|---|---|"
+    )
     for model in args.models:
-        alphas = {}
-        for workers in (1, parallel):
-            cfg = dataclasses.replace(Stage1Config(model=model, n_queries=0), workers=workers)
-            times = []
-            for _ in range(args.repeats):
-                t0 = time.monotonic()
-                res = fit_stage1(dataset, cfg)
-                times.append(time.monotonic() - t0)
-            alphas[workers] = res.alpha
-            same = bool(np.array_equal(alphas[1], res.alpha))
-            rows.append(
-                {"model": model, "workers": workers, "seconds": times, "alpha": res.alpha.tolist(), "same": same}
-            )
-            print(f"| {model} | {workers} | {np.mean(times):.1f} | {same} |", flush=True)
+        first = None
+        for precision in args.precisions:
+            alphas = {}
+            for workers in (1, parallel):
+                cfg = Stage1Config(model=model, n_queries=0, workers=workers, precision=precision)
+                times = []
+                for _ in range(args.repeats):
+                    t0 = time.monotonic()
+                    res = fit_stage1(dataset, cfg)
+                    times.append(time.monotonic() - t0)
+                alphas[workers] = res.alpha
+                first = res.alpha if first is None else first
+                same = bool(np.array_equal(alphas[1], res.alpha))
+                apart = float(np.abs(res.alpha - first).max())
+                rows.append(
+                    {
+                        "model": model,
+                        "precision": resolve_precision(precision),
+                        "workers": workers,
+                        "seconds": times,
+                        "alpha": res.alpha.tolist(),
+                        "same": same,
+                        "alpha_apart": apart,
+                    }
+                )
+                print(
+                    f"| {model} | {resolve_precision(precision)} | {workers} | {np.mean(times):.1f} | {same} "
+                    f"| {apart:.1e} |",
+                    flush=True,
+                )
     meta = {**run_meta(), "samples": dataset.num_samples, "demonstrators": len(dataset), "cores": os.cpu_count()}
     atomic_write_text(args.out, json.dumps({"meta": meta, "rows": rows}, indent=1))
 

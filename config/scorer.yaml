@@ -46,6 +46,8 @@
     seed: 0
     # torch device: cpu, or cuda where present
     device: "cpu"
+    # arithmetic of f's training steps: auto (bfloat16 where the CPU computes it natively, else float32), float32, or bfloat16; scoring is float32 always (one of auto | float32 | bfloat16)
+    precision: "auto"
     # fraction of each demonstrator held out to test that f predicts (0 to 0.49)
     holdout: 0.1
     # a restart must beat the priors on held-out data by this many standard errors (>= 0)

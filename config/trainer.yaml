@@ -14,6 +14,8 @@
     env_steps: 5000
     # Adam updates of the reward model f per iteration (>= 1)
     f_steps: 200
+    # arithmetic of the reward model f's training steps: auto (bfloat16 where the CPU computes it natively, else float32), float32, or bfloat16; scoring is float32 always (one of auto | float32 | bfloat16)
+    f_precision: "auto"
     # evaluation episodes per iteration (>= 1)
     eval_episodes: 5
     # random seed (env, SAC, f updates) (>= 0)

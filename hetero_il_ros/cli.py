@@ -73,6 +73,7 @@ def _score(args: argparse.Namespace) -> int:
     from hetero_il_ros.core.alignment import GroundTruthOracle
     from hetero_il_ros.core.em import fit_stage1
     from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
+    from hetero_il_ros.core.precision import resolve_precision
     from hetero_il_ros.core.trust import LEVEL, assess
     from hetero_il_ros.run_output import save_run
     from hetero_il_ros.tables import expertise_table, verdict_line
@@ -129,7 +130,8 @@ def _score(args: argparse.Namespace) -> int:
     accepted = sum(r.accepted for r in result.restarts)
     print(
         f"model {result.config.model}: restarts accepted {accepted}/{len(result.restarts)}, "
-        f"selected {result.selected}, alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s"
+        f"selected {result.selected}, alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s "
+        f"({resolve_precision(result.config.precision, result.config.device)} training)"
     )
     if result.model_choice:  # auto: why this model and not another
         print(f"model choice: {result.model_choice['reason']}")

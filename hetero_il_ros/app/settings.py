@@ -21,6 +21,7 @@ from typing import Any
 from hetero_il_ros.core.alignment import MAX_QUERY_SAMPLES
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.pooling import POOLS
+from hetero_il_ros.core.precision import PRECISIONS
 from hetero_il_ros.core.stage1_config import E_STEPS, MODELS, Stage1Config
 
 
@@ -142,6 +143,16 @@ def torch_threads() -> Any:
     return setting(1, "torch threads for training", low=1, flag="--threads")
 
 
+def training_precision_setting(default: str, what: str) -> Any:
+    """The arithmetic of `what`'s training steps, one declaration for Stage 1 and the trainer."""
+    return setting(
+        default,
+        f"arithmetic of {what}'s training steps: auto (bfloat16 where the CPU computes it natively, else "
+        "float32), float32, or bfloat16; scoring is float32 always",
+        choices=PRECISIONS,
+    )
+
+
 def fleet_location() -> Any:
     return setting(
         "",
@@ -175,6 +186,7 @@ class Stage1Settings:
     n_queries: int = setting(_S1.n_queries, "alignment queries asked of the expert", low=0, flag="--queries")
     seed: int = setting(_S1.seed, "random seed", low=0)
     device: str = setting(_S1.device, "torch device: cpu, or cuda where present")
+    precision: str = training_precision_setting(_S1.precision, "f")
     holdout: float = setting(
         _S1.holdout, "fraction of each demonstrator held out to test that f predicts", low=0.0, high=0.49
     )

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from hetero_il_ros.app.contracts import DONE_PREFIX, FAILED_PREFIX, Log, TrainerPhase
-from hetero_il_ros.app.settings import setting, torch_threads
+from hetero_il_ros.app.settings import setting, torch_threads, training_precision_setting
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.scoring_model import ScoringModel
@@ -44,6 +44,7 @@ class TrainerSettings:
     )
     env_steps: int = setting(_S2.env_steps, "SAC env steps per iteration", low=1)
     f_steps: int = setting(_S2.f_steps, "Adam updates of the reward model f per iteration", low=1)
+    f_precision: str = training_precision_setting(_S2.f_precision, "the reward model f")
     eval_episodes: int = setting(_S2.eval_episodes, "evaluation episodes per iteration", low=1)
     seed: int = setting(_S2.seed, "random seed (env, SAC, f updates)", low=0)
     learning_starts: int = setting(_S2.sac.learning_starts, "random warm-up env steps before iteration 1", low=0)
@@ -51,7 +52,12 @@ class TrainerSettings:
 
     def config(self) -> Stage2Config:
         base = METHODS[self.method]
-        changes = {"env_steps": self.env_steps, "f_steps": self.f_steps, "eval_episodes": self.eval_episodes}
+        changes = {
+            "env_steps": self.env_steps,
+            "f_steps": self.f_steps,
+            "f_precision": self.f_precision,
+            "eval_episodes": self.eval_episodes,
+        }
         sac = dataclasses.replace(base.sac, learning_starts=self.learning_starts)
         return dataclasses.replace(base, **changes, seed=self.seed, sac=sac)
 

@@ -214,11 +214,15 @@ def suboptimal_policies(
         raise ValueError(
             "per-operator fleets need the task's operator calibration (operators.json beside the policies)"
         )
-    usable = [k for k in OPERATOR_KINDS if calibration["kinds"][k]["ok"]]
-    rng = np.random.default_rng(seed + 4242)
-    deal = [usable[i % len(usable)] for i in range(m)]
-    order = rng.permutation(m)
     return [
-        make_operator(deal[j], calibration["kinds"][deal[j]]["strength"], optimal, checkpoint, seed * 100 + i)
-        for i, j in enumerate(order)
+        make_operator(kind, calibration["kinds"][kind]["strength"], optimal, checkpoint, seed * 100 + i)
+        for i, kind in enumerate(operator_kinds(m, seed, calibration))
     ]
+
+
+def operator_kinds(m: int, seed: int, calibration: Mapping) -> list[str]:
+    """The failure kind of each of `m` per-operator demonstrators, in operator order, as
+    `suboptimal_policies` deals them."""
+    usable = [k for k in OPERATOR_KINDS if calibration["kinds"][k]["ok"]]
+    deal = [usable[i % len(usable)] for i in range(m)]
+    return [deal[j] for j in np.random.default_rng(seed + 4242).permutation(m)]

@@ -36,6 +36,7 @@ import torch
 from torch import nn
 
 from hetero_il_ros.core.pooling import markov_pool
+from hetero_il_ros.core.precision import training_precision
 from hetero_il_ros.core.scoring_model import robust_scale
 
 LR = 1e-3  # Adam on both components: the Gaussian likelihood needs larger steps than the classifiers' 1e-4
@@ -66,13 +67,14 @@ class MixturePolicy(nn.Module):
             getattr(self, f"{name}_scale").copy_(torch.as_tensor(scale, dtype=torch.float32))
 
     def log_likelihoods(self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """log N(a; μ*(s), σ*²) and log N(a; μ_z(s), σ_z²) per row (normalised units, constants dropped)."""
+        """log N(a; μ*(s), σ*²) and log N(a; μ_z(s), σ_z²) per row (normalised units, constants dropped),
+        in float32 even when the networks computed in bfloat16 (core/precision.py)."""
         s = ((s - self.s_center) / self.s_scale).clamp(-10, 10)
         a = (a - self.a_center) / self.a_scale
-        mu_own = self.own(s).view(-1, self.operators, self.action_dim)[torch.arange(len(z)), z]
+        mu_own = self.own(s).float().view(-1, self.operators, self.action_dim)[torch.arange(len(z)), z]
         shared_ls = self.shared_log_std.clamp_min(MIN_LOG_STD)
         own_ls = self.own_log_std[z].clamp_min(MIN_LOG_STD)
-        shared = (-0.5 * ((a - self.shared(s)) / shared_ls.exp()) ** 2 - shared_ls).sum(-1)
+        shared = (-0.5 * ((a - self.shared(s).float()) / shared_ls.exp()) ** 2 - shared_ls).sum(-1)
         own = (-0.5 * ((a - mu_own) / own_ls.exp()) ** 2 - own_ls).sum(-1)
         return shared, own
 
@@ -108,6 +110,7 @@ def fit_mixture(
     seed: int,
     report: Callable[[int, float, np.ndarray], None] = lambda epoch, loss, alpha: None,
     start: np.ndarray | None = None,
+    precision: str = "auto",
 ) -> MixtureFit:
     """EM of the module docstring on each operator's (states, actions); `episodes` (None: none recorded)
     for the skill chain; `heldout` (all rows, in operator order) rows the M-step never trains on, for
@@ -115,7 +118,8 @@ def fit_mixture(
 
     `start`: each sample's P(π*) to begin from (default 0.5 everywhere). The first M-step then fits the
     shared component to it and every alternative to all of its operator's samples, so an alternative
-    that a previous fit had settled on π*'s steps starts afresh from its operator's whole behaviour."""
+    that a previous fit had settled on π*'s steps starts afresh from its operator's whole behaviour.
+    `precision`: the M-step's arithmetic (core/precision.py); the E-steps are float32."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     sizes = np.array([len(s) for s in states])
@@ -135,7 +139,8 @@ def fit_mixture(
         other = 1 - weight if own_weight is None else own_weight
         total = 0.0
         for idx in train[torch.randperm(len(train), generator=gen)].split(BATCH):
-            shared, own = policy.log_likelihoods(s_all[idx], a_all[idx], z_all[idx])
+            with training_precision(precision):
+                shared, own = policy.log_likelihoods(s_all[idx], a_all[idx], z_all[idx])
             loss = -(weight[idx] * shared + other[idx] * own).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()

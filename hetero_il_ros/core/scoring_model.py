@@ -83,8 +83,9 @@ class ScoringModel(nn.Module):
         self.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
-        """The last layer's output: (B, 1) for the paper's f, (B, outputs) logits otherwise."""
-        return self.net(((x - self.center) / self.scale).clamp(-CLIP, CLIP))
+        """The last layer's output: (B, 1) for the paper's f, (B, outputs) logits otherwise; float32 even
+        when the layers computed in bfloat16 (core/precision.py), so the heads and losses never do."""
+        return self.net(((x - self.center) / self.scale).clamp(-CLIP, CLIP)).float()
 
     def logit(self, x: torch.Tensor) -> torch.Tensor:
         out = self.raw(x)

@@ -17,6 +17,7 @@ import torch
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, AlignmentStatus, reread, select_queries
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.precision import training_precision
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_config import Stage1Config
 
@@ -275,7 +276,8 @@ def train_epoch(
     total = 0.0
     for start in range(0, len(perm), config.batch_size):
         idx = perm[start : start + config.batch_size]
-        loss = loss_of(x[idx].to(config.device), z[idx].to(config.device))
+        with training_precision(config.precision, config.device):
+            loss = loss_of(x[idx].to(config.device), z[idx].to(config.device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -89,6 +89,7 @@ def _fit_job(
             config.seed + unit,
             lambda epoch, loss, alpha, unit=unit: report((unit, epoch, loss, alpha)),
             start,
+            config.precision,
         )
         start = np.concatenate(fit.posteriors)
         fits.append((fit, time.monotonic() - t0, alpha_init))
@@ -143,7 +144,7 @@ def _summary(fit, seconds: float, alpha_init: np.ndarray, check: tuple[bool, str
 
 def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], train_s: float) -> base.Stage1Result:
     """Every fit of every job as a restart (the trust verdict reads their disagreement); the best one selected."""
-    restarts, state_dicts = [], {}
+    restarts = []
     for out in outputs:
         for k, (unit, fit) in enumerate(zip(out["units"], out["fits"], strict=True)):
             restarts.append(
@@ -163,14 +164,13 @@ def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], tr
                     out["state_dict"] if k == out["best"] else {},
                 )
             )
-            if k == out["best"]:
-                state_dicts[len(restarts) - 1] = out["state_dict"]
     fits = [fit for out in outputs for fit in out["fits"]]
-    selected = max(state_dicts, key=lambda i: _rank(fits[i]["accepted"], fits[i]["heldout_loglik"]))
+    trained = [i for i, restart in enumerate(restarts) if restart.state_dict]  # each job's best, which has an f
+    selected = max(trained, key=lambda i: _rank(fits[i]["accepted"], fits[i]["heldout_loglik"]))
     base.accepted_restarts([restarts[selected]])  # raises NotIdentifiableError with the reasons when refused
     chosen = fits[selected]
     model = base.new_classifier(dataset, None, config)  # its normalisation comes with the weights
-    model.load_state_dict(state_dicts[selected])
+    model.load_state_dict(restarts[selected].state_dict)
     model.eval()
     return base.Stage1Result(
         dataset.ids,

@@ -9,7 +9,7 @@ Table 13 where that does not fit (each departure says why):
   f_steps 200 Adam updates per iteration (Table 13: "500 epochs"). Read as full passes over D
     (30k samples / 1024) that is 15k updates, minutes per iteration and more than the policy
     gets; read as updates it is one per 30 env steps, i.e. ~170 at 5k steps. 200 keeps that
-    ratio and costs ~3 s (a few % of an iteration).
+    ratio and costs ~3 s in float32, ~1.1 s in bfloat16 where the CPU has it (f_precision).
   SAC batch 256, lr 3e-4 (SB3 defaults; Table 13: 1024, 2e-3, which runs at ~25 steps/s here,
     a third of the defaults' speed).
   train_freq 2 (SB3: 1): one gradient step per two env steps. Plain SAC on Hopper ran 1.9x the
@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from hetero_il_ros.core.pooling import POOLS
+from hetero_il_ros.core.precision import PRECISIONS
 
 REWARD_MODELS = ("scoring", "gail", "none")
 DEMO_SETS = ("d_opt", "all", "oracle_optimal")
@@ -77,6 +78,9 @@ class Stage2Config:
     demo_ratio    RL methods: this share of every SAC minibatch is the positive set's own
                   transitions (s, a, s'), rewarded by the same learned reward (RLPD's symmetric
                   sampling is 0.5; demo_replay.py). Needs the fleet's episode and step numbers.
+    f_precision   the arithmetic of f's updates (core/precision.py): auto is bfloat16 where the CPU
+                  computes it natively, which cut an iteration's f updates and relabelling from 3.1 s
+                  to 1.8 s on Hopper and moved f by 2e-4 against float32's 0.28 (tests/test_precision.py).
     critic_layer_norm  SAC's critics with LayerNorm after each hidden layer (critics.py), which keeps
                   Q bounded on the actions demonstration replay shows the critic but the agent never takes.
     """
@@ -94,6 +98,7 @@ class Stage2Config:
     f_steps: int = 200  # Adam updates of f per iteration (see the module docstring)
     f_batch: int = 1024  # per term of Eq. 8 (Table 13)
     f_lr: float = 1e-4  # Table 13
+    f_precision: str = "auto"  # f's training steps: auto | float32 | bfloat16 (core/precision.py)
     f_hidden: tuple[int, ...] = (256, 256)  # only for a fresh discriminator (gail); scoring keeps Stage 1's
     agent_window: int | None = None  # most recent agent samples the penalty sees; None: env_steps
     agent_weight: float = 1.0  # weight of the agent-matching penalty in Eq. 8
@@ -138,6 +143,7 @@ class Stage2Config:
             "demo_ratio and critic_layer_norm shape SAC: they need a reward model",
         )
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
+        check(self.f_precision in PRECISIONS, f"f_precision must be one of {PRECISIONS}, got {self.f_precision!r}")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
         budgets = (self.env_steps, self.f_steps, self.f_batch, self.bc_steps, self.bc_batch, self.eval_episodes)
         check(min(budgets) >= 1, "budgets and batch sizes must be >= 1")

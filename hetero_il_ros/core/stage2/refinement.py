@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hetero_il_ros.core.precision import training_precision
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2.config import Stage2Config
 from hetero_il_ros.core.transition import surrogate_loss
@@ -101,13 +102,14 @@ class Refiner:
             agent_batch = agent[rng.integers(0, len(agent), size=cfg.f_batch)]
             mix_agent = agent[rng.integers(0, len(agent), size=cfg.f_batch)]
             lam = torch.from_numpy(rng.random(cfg.f_batch, dtype=np.float32))
-            if cfg.reward_model == "scoring":
-                idx = rng.integers(0, len(self.x), size=cfg.f_batch)
-                demo = surrogate_loss(self.model(self.x[idx]), self.z[idx], self.alpha, self.mu, cfg.alpha_prime)
-            else:
-                demo = positive_loss(self.model, pos)
-            penalty = agent_penalty(self.model, agent_batch)
-            mix = mixup_loss(self.model, pos, mix_agent, lam)
+            with training_precision(cfg.f_precision):
+                if cfg.reward_model == "scoring":
+                    idx = rng.integers(0, len(self.x), size=cfg.f_batch)
+                    demo = surrogate_loss(self.model(self.x[idx]), self.z[idx], self.alpha, self.mu, cfg.alpha_prime)
+                else:
+                    demo = positive_loss(self.model, pos)
+                penalty = agent_penalty(self.model, agent_batch)
+                mix = mixup_loss(self.model, pos, mix_agent, lam)
             total = demo + cfg.agent_weight * penalty + cfg.mixup_weight * mix
             self.optimizer.zero_grad(set_to_none=True)
             total.backward()
