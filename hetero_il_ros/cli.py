@@ -28,9 +28,10 @@ from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
 def _progress_bar(config):
     """(update for each Stage1Progress, close once the fit has ended)."""
     import numpy as np
-    from tqdm import tqdm
 
-    bar = tqdm(total=config.total_epochs(), desc="Stage 1", unit="epoch", file=sys.stderr, mininterval=0.5)
+    from hetero_il_ros.progress import progress_bar
+
+    bar = progress_bar(total=config.total_epochs(), desc="Stage 1", unit="epoch")
     planned = {config.model} if config.model != "auto" else {"paper", "consensus"}
 
     def update(ev) -> None:
@@ -44,7 +45,7 @@ def _progress_bar(config):
         shown = {"model": ev.model, unit: f"{ev.restart + 1}/{ev.restarts}", "loss": f"{ev.loss:.4f}"}
         if np.isfinite(ev.dispersion):  # folds have no α̂ of their own until the shares are fitted
             shown["var"] = f"{ev.dispersion:.2e}"
-        bar.set_postfix(shown)
+        bar.set_postfix(shown, refresh=False)
 
     return update, bar.close
 
@@ -165,13 +166,12 @@ def _load_fleet(args: argparse.Namespace):
 
 def cmd_record(args: argparse.Namespace) -> int:
     """Record a simulated fleet (one bag per demonstrator) from shipped demonstrator checkpoints."""
-    from tqdm import tqdm
-
     from hetero_il_ros.bag_io.record import record_fleet
     from hetero_il_ros.bag_io.writer import BagExistsError
     from hetero_il_ros.core.demonstrators import DemonstratorPolicy
     from hetero_il_ros.core.fleet_sim import fleet_alphas, suboptimal_policies
     from hetero_il_ros.core.operators import load_calibration
+    from hetero_il_ros.progress import progress_bar
 
     try:
         optimal = DemonstratorPolicy.load(Path(args.policies) / "optimal.safetensors")
@@ -183,7 +183,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         alphas = fleet_alphas(spec, args.demonstrators)
         calibration = load_calibration(args.policies) if args.suboptimal == "per-operator" else None
         subs = suboptimal_policies(args.suboptimal, optimal, checkpoint, len(alphas), args.seed, calibration)
-        with tqdm(total=len(alphas), desc="recording", unit="demonstrator", file=sys.stderr) as bar:
+        with progress_bar(total=len(alphas), desc="recording", unit="demonstrator") as bar:
             out = record_fleet(
                 env_id,
                 optimal,

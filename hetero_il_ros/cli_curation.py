@@ -150,11 +150,10 @@ def _input_errors() -> tuple[type[Exception], ...]:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Curated subset (--top-k or --threshold) and/or scored bags (--scored-bags) of a scored fleet."""
-    from tqdm import tqdm
-
     from hetero_il_ros.bag_io.manifest import inside
     from hetero_il_ros.bag_io.scored import write_scored_bag
     from hetero_il_ros.curation import export_curated, select
+    from hetero_il_ros.progress import progress_bar
 
     out = Path(args.out)
     rule = "top_k" if args.top_k is not None else ("threshold" if args.threshold is not None else None)
@@ -186,13 +185,13 @@ def cmd_export(args: argparse.Namespace) -> int:
                 "arguments": {k: v for k, v in vars(args).items() if k != "func"},
                 "trust": run.trust_document(),
             }
-            with tqdm(total=selection.kept, desc="curated bags", unit="sample", file=sys.stderr) as bar:
+            with progress_bar(total=selection.kept, desc="curated bags", unit="sample") as bar:
                 export_curated(staging, demos, selection, provenance, progress=bar.update, weights=args.weights)
             loading = _export_format(args, staging, out, demos, selection, run, read)
         if args.scored_bags:
-            with tqdm(desc="scored bags", unit="msg", file=sys.stderr, mininterval=0.5) as bar:
+            with progress_bar(desc="scored bags", unit="msg") as bar:
                 for d in demos:
-                    bar.set_postfix(demonstrator=d.demonstrator_id)
+                    bar.set_postfix(demonstrator=d.demonstrator_id, refresh=False)
                     keys = np.stack([d.episodes, d.steps], axis=1)
                     write_scored_bag(
                         d.source_bag,
@@ -230,7 +229,7 @@ def _untrusted_export_warning(run: ScoringRun) -> str:
 
 def _export_format(args: argparse.Namespace, staging: Path, out: Path, demos, selection, run: ScoringRun, read):
     """OUT/lerobot or OUT/minari beside the native files, for --format lerobot | minari; how to load it."""
-    from tqdm import tqdm
+    from hetero_il_ros.progress import progress_bar
 
     if args.format == "lerobot":
         from hetero_il_ros.curation import kept_runs
@@ -238,7 +237,7 @@ def _export_format(args: argparse.Namespace, staging: Path, out: Path, demos, se
 
         trust = run.trust_document()
         episodes = sum(len(kept_runs(d, k)) for d, k in zip(demos, selection.keep, strict=True))
-        with tqdm(total=episodes, desc="lerobot episodes", unit="episode", file=sys.stderr) as bar:
+        with progress_bar(total=episodes, desc="lerobot episodes", unit="episode") as bar:
             export_lerobot(staging, demos, selection, args.weights, trust, {}, out.name, progress=bar.update)
         return f"LeRobotDataset('hetero_il/{out.name}', root='{out / LEROBOT_DIR}')"
     elif args.format == "minari":

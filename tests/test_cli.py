@@ -65,11 +65,17 @@ def test_an_untrusted_result_is_written_marked_and_exits_3_unless_accepted(tmp_p
 def test_a_trusted_result_exits_0_and_says_so(tmp_path, capsys):
     import json
 
+    from hetero_il_ros.core.precision import resolve_precision
+
     assert main([*SCORE_FAST, "--samples", "800", "--out", str(tmp_path / "run")]) == 0
-    out = capsys.readouterr().out.strip().splitlines()
+    captured = capsys.readouterr()
+    out = captured.out.strip().splitlines()
     assert out[-1] == "TRUSTED"
-    # auto says which model it kept and why
+    # auto says which model it kept and why, and the run in which arithmetic f was trained
     assert out[-2].startswith("model choice: the paper's model gains ") and "held-out samples" in out[-2]
+    assert out[-3].endswith(f" s ({resolve_precision('auto')} training)")
+    # off a terminal the bar is drawn at its start and end, not once per epoch (54 times before progress.py)
+    assert 1 <= captured.err.count("Stage 1:") <= 4
     trust = json.loads((tmp_path / "run" / "trust.json").read_text())
     assert trust["trusted"] is True and trust["reasons"] == []
     assert all(high - low < 0.3 for low, high in trust["intervals"].values())
