@@ -33,7 +33,14 @@ from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
-from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, MIXTURES, SUBOPTIMAL, suboptimal_policies, table6_alphas
+from hetero_il_ros.core.fleet_sim import (
+    LAPSE_LENGTH,
+    MIXTURES,
+    SUBOPTIMAL,
+    suboptimal_kinds,
+    suboptimal_policies,
+    table6_alphas,
+)
 from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.trust import assess
 
@@ -242,6 +249,7 @@ def main() -> None:
                         "variant": name,
                         "record_s": record_s,
                         "alpha_true": true_alpha.tolist(),
+                        "operator_kinds": suboptimal_kinds(kind, m, seed, calibration),
                     }
                     try:
                         res = fit_stage1(dataset, cfg, query=oracle)

@@ -169,7 +169,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from hetero_il_ros.bag_io.record import record_fleet
     from hetero_il_ros.bag_io.writer import BagExistsError
     from hetero_il_ros.core.demonstrators import DemonstratorPolicy
-    from hetero_il_ros.core.fleet_sim import fleet_alphas, suboptimal_policies
+    from hetero_il_ros.core.fleet_sim import fleet_alphas, suboptimal_kinds, suboptimal_policies
     from hetero_il_ros.core.operators import load_calibration
     from hetero_il_ros.progress import progress_bar
 
@@ -203,6 +203,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                 },
                 progress=lambda i: bar.update(1),
                 bag_format=args.bag_format,
+                kinds=suboptimal_kinds(args.suboptimal, len(alphas), args.seed, calibration),
             )
     except (FileNotFoundError, ValueError, BagExistsError) as err:
         print(f"hetero-il record: {err}", file=sys.stderr)

@@ -14,8 +14,8 @@ from hetero_il_ros.cli import main as cli
 from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
-from hetero_il_ros.core.fleet_sim import DRAW_POOL, draw, mixture_demonstrator, rollouts
-from hetero_il_ros.core.operators import LaggedPolicy
+from hetero_il_ros.core.fleet_sim import DRAW_POOL, draw, mixture_demonstrator, operator_kinds, rollouts
+from hetero_il_ros.core.operators import OPERATOR_KINDS, LaggedPolicy, load_calibration
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
 DEFAULT_FLEET = Path(__file__).resolve().parents[1] / "bags" / "default_fleet"
@@ -126,6 +126,11 @@ def test_cli_record_then_score(tmp_path, capsys):
         )
         == 0
     )
+    # the truth names each operator's failure, as the recorder dealt them
+    truth = yaml.safe_load((tmp_path / "f" / GROUND_TRUTH).read_text())["demonstrators"]
+    calibration = load_calibration(POLICIES)
+    kinds = [truth[f"demonstrator_{i}"]["suboptimal_kind"] for i in range(2)]
+    assert kinds == operator_kinds(2, 0, calibration) and set(kinds) <= set(OPERATOR_KINDS)
     assert (
         cli(
             [

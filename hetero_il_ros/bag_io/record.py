@@ -97,8 +97,10 @@ def record_fleet(
     describe: dict | None = None,
     progress: Callable[[int], None] | None = None,
     bag_format: str = "schema",
+    kinds: Sequence[str] | None = None,
 ) -> Path:
-    """Demonstrator i uses suboptimal[i % len(suboptimal)]; returns the fleet folder."""
+    """Demonstrator i uses suboptimal[i % len(suboptimal)], whose kind (fleet_sim.suboptimal_kinds), when
+    given in `kinds`, ground_truth.yaml names beside its index; returns the fleet folder."""
     import gymnasium as gym
 
     if bag_format not in BAG_FORMATS:
@@ -136,6 +138,7 @@ def record_fleet(
             "alpha": float(alpha),
             "realised_alpha": float(traj.optimal.mean()),
             "suboptimal_policy": i % len(suboptimal),
+            **({"suboptimal_kind": kinds[i % len(suboptimal)]} if kinds else {}),
             "episodes": int(traj.episodes.max()) + 1,
             "complete_episode_returns": [round(r, 2) for r in traj.returns],
         }

@@ -220,6 +220,11 @@ def suboptimal_policies(
     ]
 
 
+def suboptimal_kinds(kind: str, m: int, seed: int, calibration: Mapping | None = None) -> list[str]:
+    """What each policy of `suboptimal_policies(kind, ..., m, seed, calibration)` is, in its order."""
+    return ["checkpoint"] if kind == "shared" else operator_kinds(m, seed, calibration or {})
+
+
 def operator_kinds(m: int, seed: int, calibration: Mapping) -> list[str]:
     """The failure kind of each of `m` per-operator demonstrators, in operator order, as
     `suboptimal_policies` deals them."""
