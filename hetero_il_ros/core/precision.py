@@ -4,8 +4,8 @@ Training f is matrix products of minibatches through 256 x 256 layers, and on a 
 bfloat16 units (Intel AMX or AVX512-BF16) those run about 3x faster in bfloat16: Stage 2's 200
 updates of f per iteration took 1.1 s instead of 3.4 s (1024 rows a term, Hopper; with the
 relabelling, 1.8 s instead of 3.1 s in bench/stage2_cost.py), and Stage 1's default fit of
-`bags/default_fleet` 31.0 s instead of 47.3 s with two workers, to the same α̂ (bench/stage1_speed.py
---precisions float32 bfloat16). Only the forward and backward passes of
+`bags/default_fleet` 23.3-31.0 s instead of 37.1-47.3 s with two workers (two runs), to the same α̂
+(bench/stage1_speed.py --precisions float32 bfloat16). Only the forward and backward passes of
 the training steps change: under `training_precision` the linear layers compute in bfloat16 with
 float32 accumulation, the weights, the optimiser's state and everything after the last layer (the
 transition layer, the Gaussian likelihoods, every loss) stay float32, and scoring, the E-steps and
