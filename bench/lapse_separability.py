@@ -111,6 +111,7 @@ def objective_check(dataset, labels, true_alpha, config: Stage1Config) -> dict:
             config.hidden,
             config.seed,
             start=start,
+            precision=config.precision,
         )
         result[name] = {
             "alpha": fit.alpha.tolist(),

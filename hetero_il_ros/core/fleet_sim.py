@@ -206,23 +206,27 @@ def suboptimal_policies(
     kinds of core/operators.py dealt out in a seeded random order (so a kind is not tied to an
     expertise level), each at the strength `calibration` (operators.calibrate) found clearly worse
     than π*; kinds it found not bad enough are left out."""
+    kinds = suboptimal_kinds(kind, m, seed, calibration)
     if kind == "shared":
         return [checkpoint]
+    return [
+        make_operator(k, calibration["kinds"][k]["strength"], optimal, checkpoint, seed * 100 + i)
+        for i, k in enumerate(kinds)
+    ]
+
+
+def suboptimal_kinds(kind: str, m: int, seed: int, calibration: Mapping | None = None) -> list[str]:
+    """What each policy of `suboptimal_policies(kind, ..., m, seed, calibration)` is, in its order;
+    ValueError for an unknown kind or a per-operator fleet without its calibration."""
+    if kind == "shared":
+        return ["checkpoint"]
     if kind != "per-operator":
         raise ValueError(f"suboptimal kind must be one of {SUBOPTIMAL}, got {kind!r}")
     if calibration is None:
         raise ValueError(
             "per-operator fleets need the task's operator calibration (operators.json beside the policies)"
         )
-    return [
-        make_operator(kind, calibration["kinds"][kind]["strength"], optimal, checkpoint, seed * 100 + i)
-        for i, kind in enumerate(operator_kinds(m, seed, calibration))
-    ]
-
-
-def suboptimal_kinds(kind: str, m: int, seed: int, calibration: Mapping | None = None) -> list[str]:
-    """What each policy of `suboptimal_policies(kind, ..., m, seed, calibration)` is, in its order."""
-    return ["checkpoint"] if kind == "shared" else operator_kinds(m, seed, calibration or {})
+    return operator_kinds(m, seed, calibration)
 
 
 def operator_kinds(m: int, seed: int, calibration: Mapping) -> list[str]:

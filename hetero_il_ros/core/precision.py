@@ -34,13 +34,18 @@ def native_bfloat16() -> bool:
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
+def check_precision(precision: str, name: str = "precision") -> str:
+    """`precision` if it is one of PRECISIONS, else ValueError naming the setting `name`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"{name} must be one of {PRECISIONS}, got {precision!r}")
+    return precision
+
+
 def resolve_precision(precision: str, device: str = "cpu") -> str:
     """`precision` with `auto` decided for `device`: bfloat16 on a CPU with native bfloat16, else float32.
 
     On a GPU `auto` is float32: its float32 training is not what limits this project's runs."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if precision != "auto":
+    if check_precision(precision) != "auto":
         return precision
     return "bfloat16" if device == "cpu" and native_bfloat16() else "float32"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from hetero_il_ros.core.pooling import POOLS
-from hetero_il_ros.core.precision import PRECISIONS
+from hetero_il_ros.core.precision import check_precision
 
 E_STEPS = ("hard", "soft", "posterior", "hybrid")
 # the paper's T | core/components.py | core/consensus.py | core/mixture.py | auto: paper or consensus,
@@ -51,8 +51,7 @@ class Stage1Config:
             raise ValueError(f"e_step must be one of {E_STEPS}, got {self.e_step!r}")
         if self.pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        check_precision(self.precision)
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0 (0: one per core), got {self.workers}")
         if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:

@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from hetero_il_ros.core.pooling import POOLS
-from hetero_il_ros.core.precision import PRECISIONS
+from hetero_il_ros.core.precision import check_precision
 
 REWARD_MODELS = ("scoring", "gail", "none")
 DEMO_SETS = ("d_opt", "all", "oracle_optimal")
@@ -143,7 +143,7 @@ class Stage2Config:
             "demo_ratio and critic_layer_norm shape SAC: they need a reward model",
         )
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
-        check(self.f_precision in PRECISIONS, f"f_precision must be one of {PRECISIONS}, got {self.f_precision!r}")
+        check_precision(self.f_precision, "f_precision")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
         budgets = (self.env_steps, self.f_steps, self.f_batch, self.bc_steps, self.bc_batch, self.eval_episodes)
         check(min(budgets) >= 1, "budgets and batch sizes must be >= 1")
