@@ -39,7 +39,10 @@ DEFINITIONS = {
 PANEL_COLUMNS = 3
 
 ALIGNMENT_VERDICTS = {
-    AlignmentStatus.VERIFIED: "the expert agreed with the predicted labels: f and α̂ are used as trained",
+    AlignmentStatus.VERIFIED: (
+        "the expert agreed with the predicted labels: f and α̂ are used as trained. The answers confirm "
+        "which way round f is, not each operator's α̂: see the intervals and the trust verdict"
+    ),
     AlignmentStatus.FLIPPED: (
         "a majority of the expert's answers said the labels were upside down: f and α̂ were flipped"
     ),

@@ -73,3 +73,20 @@ def test_a_wide_interval_from_few_whole_episodes_says_to_record_more_of_them():
     wide = [r for r in verdict.reasons if "too wide to act on" in r]
     assert wide and not verdict.trusted
     assert all("it recorded 10 episodes, too few to pin its skill down: record more episodes of it" in r for r in wide)
+
+
+def test_the_advice_counts_episodes_by_their_samples():
+    """134 episodes, 4 of them long: the α that the bootstrap resamples rests on those 4, and the advice
+    says so rather than calling 134 episodes too few."""
+    from hetero_il_ros.core.trust import MAX_WIDTH, width_advice
+
+    uneven = np.repeat(np.arange(134), [900] * 4 + [20] * 130)
+    advice = width_advice(uneven, MAX_WIDTH + 0.1)
+    expected = "it recorded 134 episodes, but most of its samples lie in a few long ones (about 12 episodes' worth)"
+    assert expected in advice
+    even = np.repeat(np.arange(10), 100)
+    assert width_advice(even, MAX_WIDTH + 0.1) == (
+        " (it recorded 10 episodes, too few to pin its skill down: record more episodes of it)"
+    )
+    assert width_advice(uneven, MAX_WIDTH - 0.01) == ""  # narrow enough: nothing to advise
+    assert width_advice(None, MAX_WIDTH + 0.1) == ""  # no episodes known

@@ -88,13 +88,22 @@ def bootstrap_intervals(
     return low, high
 
 
-def _width_advice(episodes: np.ndarray | None, bootstrap_width: float) -> str:
+def width_advice(episodes: np.ndarray | None, bootstrap_width: float) -> str:
     """What to do about a wide interval: when the bootstrap over few episodes alone makes it too wide,
-    more episodes of that operator (its skill is known only as well as its episodes sample it)."""
+    more episodes of that operator (its skill is known only as well as its episodes sample it).
+
+    Episodes count by their samples: an operator of many short failed episodes and a few long good
+    ones has its α decided by the long ones, so the advice gives their effective number (Kish's,
+    (Σ n_e)² / Σ n_e²) when it is well below the count.
+    """
     if episodes is None or bootstrap_width <= MAX_WIDTH:
         return ""
-    n = len(np.unique(episodes))
-    return f" (it recorded {n} episodes, too few to pin its skill down: record more episodes of it)"
+    lengths = np.unique(episodes, return_counts=True)[1].astype(np.float64)
+    n, effective = len(lengths), float(lengths.sum() ** 2 / (lengths**2).sum())
+    recorded = f"it recorded {n} episodes"
+    if effective < 0.8 * n:
+        recorded += f", but most of its samples lie in a few long ones (about {effective:.0f} episodes' worth)"
+    return f" ({recorded}, too few to pin its skill down: record more episodes of it)"
 
 
 def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +148,7 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
     for i in np.flatnonzero((high - low) > MAX_WIDTH):
         reasons.append(
             f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on"
-            + _width_advice(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i])
+            + width_advice(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i])
         )
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
