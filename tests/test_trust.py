@@ -4,7 +4,7 @@ import numpy as np
 
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.synthetic import synthetic_fleet
-from hetero_il_ros.core.trust import MIN_SAMPLES, assess, bootstrap_intervals
+from hetero_il_ros.core.trust import MAX_WIDTH, MIN_SAMPLES, assess, bootstrap_intervals
 
 
 def test_bootstrap_intervals_cover_the_mean_at_their_nominal_rate():
@@ -71,22 +71,22 @@ def test_a_wide_interval_from_few_whole_episodes_says_to_record_more_of_them():
     res = fit_stage1(dataset, Stage1Config(model="consensus", lr=1e-3, epochs=20, n_queries=0))
     verdict = assess(res, dataset)
     wide = [r for r in verdict.reasons if "too wide to act on" in r]
-    assert wide and not verdict.trusted
-    assert all("it recorded 10 episodes, too few to pin its skill down: record more episodes of it" in r for r in wide)
+    assert len(wide) == 1 and not verdict.trusted  # one reason names every operator it concerns
+    too_wide = [i for i, w in zip(dataset.ids, verdict.high - verdict.low, strict=True) if w > MAX_WIDTH]
+    assert too_wide
+    for i, demo in enumerate(dataset.ids):  # each too-wide operator with its interval and episode count; no other
+        entry = f"{demo!r} ({verdict.low[i]:.2f}-{verdict.high[i]:.2f}; 10 episodes)"
+        assert (entry in wide[0]) == (demo in too_wide)
+    assert wide[0].endswith("recorded too few episodes to pin their skill down; record more episodes of them")
 
 
-def test_the_advice_counts_episodes_by_their_samples():
-    """134 episodes, 4 of them long: the α that the bootstrap resamples rests on those 4, and the advice
+def test_the_episode_note_counts_episodes_by_their_samples():
+    """134 episodes, 4 of them long: the α that the bootstrap resamples rests on those 4, and the note
     says so rather than calling 134 episodes too few."""
-    from hetero_il_ros.core.trust import MAX_WIDTH, width_advice
+    from hetero_il_ros.core.trust import episode_note
 
     uneven = np.repeat(np.arange(134), [900] * 4 + [20] * 130)
-    advice = width_advice(uneven, MAX_WIDTH + 0.1)
-    expected = "it recorded 134 episodes, but most of its samples lie in a few long ones (about 12 episodes' worth)"
-    assert expected in advice
-    even = np.repeat(np.arange(10), 100)
-    assert width_advice(even, MAX_WIDTH + 0.1) == (
-        " (it recorded 10 episodes, too few to pin its skill down: record more episodes of it)"
-    )
-    assert width_advice(uneven, MAX_WIDTH - 0.01) == ""  # narrow enough: nothing to advise
-    assert width_advice(None, MAX_WIDTH + 0.1) == ""  # no episodes known
+    assert episode_note(uneven, MAX_WIDTH + 0.1) == "134 episodes, about 12 episodes' worth of samples"
+    assert episode_note(np.repeat(np.arange(10), 100), MAX_WIDTH + 0.1) == "10 episodes"
+    assert episode_note(uneven, MAX_WIDTH - 0.01) == ""  # the bootstrap alone is narrow: not the episodes' doing
+    assert episode_note(None, MAX_WIDTH + 0.1) == ""  # no episodes known

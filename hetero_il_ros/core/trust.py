@@ -88,22 +88,38 @@ def bootstrap_intervals(
     return low, high
 
 
-def width_advice(episodes: np.ndarray | None, bootstrap_width: float) -> str:
-    """What to do about a wide interval: when the bootstrap over few episodes alone makes it too wide,
-    more episodes of that operator (its skill is known only as well as its episodes sample it).
+def episode_note(episodes: np.ndarray | None, bootstrap_width: float) -> str:
+    """Why an interval is wide when the bootstrap over episodes alone makes it so: how many episodes
+    the operator recorded (its skill is known only as well as its episodes sample it); else "".
 
     Episodes count by their samples: an operator of many short failed episodes and a few long good
-    ones has its α decided by the long ones, so the advice gives their effective number (Kish's,
+    ones has its α decided by the long ones, so the note gives their effective number (Kish's,
     (Σ n_e)² / Σ n_e²) when it is well below the count.
     """
     if episodes is None or bootstrap_width <= MAX_WIDTH:
         return ""
     lengths = np.unique(episodes, return_counts=True)[1].astype(np.float64)
     n, effective = len(lengths), float(lengths.sum() ** 2 / (lengths**2).sum())
-    recorded = f"it recorded {n} episodes"
     if effective < 0.8 * n:
-        recorded += f", but most of its samples lie in a few long ones (about {effective:.0f} episodes' worth)"
-    return f" ({recorded}, too few to pin its skill down: record more episodes of it)"
+        return f"{n} episodes, about {effective:.0f} episodes' worth of samples"
+    return f"{n} episodes"
+
+
+def _operators(ids: list[str], notes: list[str]) -> str:
+    """'a' (note), 'b' (note) and 'c': the operators a reason names, each with its note."""
+    named = [f"{i!r}" + (f" ({note})" if note else "") for i, note in zip(ids, notes, strict=True)]
+    return named[0] if len(named) == 1 else ", ".join(named[:-1]) + " and " + named[-1]
+
+
+def _wide_reason(ids: list[str], intervals: list[str], notes: list[str]) -> str:
+    """One reason for every interval too wide to act on, saying what to record where episodes are few."""
+    many = len(ids) > 1
+    joined = _operators(ids, [f"{iv}; {n}" if n else iv for iv, n in zip(intervals, notes, strict=True)])
+    reason = f"the interval{'s' if many else ''} of {joined} {'are' if many else 'is'} too wide to act on"
+    if any(notes):
+        counted = "the operators with an episode count" if many else "it"
+        reason += f": {counted} recorded too few episodes to pin their skill down; record more episodes of them"
+    return reason
 
 
 def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
@@ -140,15 +156,21 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
     if advice and result.pooled:
         reasons.append(advice)
     spread = fit_high - fit_low
-    for i in np.flatnonzero(spread > MAX_RESTART_SPREAD):
+    split = np.flatnonzero(spread > MAX_RESTART_SPREAD)
+    if len(split):
+        named = _operators([result.ids[i] for i in split], [f"by {spread[i]:.2f}" for i in split])
         reasons.append(
-            f"restarts that passed every check disagree on {result.ids[i]!r} by {spread[i]:.2f}: "
-            "the recordings do not settle its expertise (more restarts, more data, or more alignment queries)"
+            f"restarts that passed every check disagree on {named}: "
+            "the recordings do not settle their expertise (more restarts, more data, or more alignment queries)"
         )
-    for i in np.flatnonzero((high - low) > MAX_WIDTH):
+    wide = np.flatnonzero((high - low) > MAX_WIDTH)
+    if len(wide):
         reasons.append(
-            f"the interval of {result.ids[i]!r} is {low[i]:.2f}-{high[i]:.2f}: too wide to act on"
-            + width_advice(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i])
+            _wide_reason(
+                [result.ids[i] for i in wide],
+                [f"{low[i]:.2f}-{high[i]:.2f}" for i in wide],
+                [episode_note(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i]) for i in wide],
+            )
         )
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
