@@ -90,3 +90,24 @@ def test_the_episode_note_counts_episodes_by_their_samples():
     assert episode_note(np.repeat(np.arange(10), 100), MAX_WIDTH + 0.1) == "10 episodes"
     assert episode_note(uneven, MAX_WIDTH - 0.01) == ""  # the bootstrap alone is narrow: not the episodes' doing
     assert episode_note(None, MAX_WIDTH + 0.1) == ""  # no episodes known
+
+
+def test_behaviour_only_two_operators_share_is_not_vouched_for_as_pi_star():
+    """Two operators share π*, two never show it. To the consensus model, π* is what operators have
+    in common, and two operators who fail alike (the same early checkpoint) would record exactly this
+    fleet, so the verdict cannot vouch for which it is; with three sharing π* that reason goes."""
+    from test_components import FAST, per_operator_fleet
+
+    two, _ = per_operator_fleet([0.0, 0.0, 0.7, 0.7], samples=1000)
+    res = fit_stage1(two, Stage1Config(model="consensus", **FAST))
+    assert res.alpha[2:].min() > 0.5 > 0.02 > res.alpha[:2].max()  # it found the two sharers
+    verdict = assess(res, two)
+    sharing = [r for r in verdict.reasons if "share the behaviour called optimal" in r]
+    assert not verdict.trusted and sharing == [
+        "only 2 operators ('op_2', 'op_3') share the behaviour called optimal (α̂ >= 0.02): the consensus "
+        "model takes π* for what operators have in common, and a failure two operators share (the same early "
+        "checkpoint, say) looks the same to it; record known-good demonstrations or ask more alignment queries"
+    ]
+    three, _ = per_operator_fleet([0.0, 0.5, 0.7, 0.7], samples=1000)
+    fit = fit_stage1(three, Stage1Config(model="consensus", **FAST))
+    assert not any("share the behaviour called optimal" in r for r in assess(fit, three).reasons)

@@ -45,9 +45,7 @@ from hetero_il_ros.core import stage1_base as base
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.mixture import fit_mixture
-from hetero_il_ros.core.stage1_config import MIXTURE_FITS, Stage1Config
-
-MIN_SHARED_ALPHA = 0.02  # an operator with a smaller share of π* steps is not counted as sharing it
+from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA, MIXTURE_FITS, Stage1Config
 
 
 def mixture_plan(dataset: FleetDataset, config: Stage1Config, start: list[np.ndarray] | None = None) -> base.Plan:

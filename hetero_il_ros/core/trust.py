@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hetero_il_ros.core.alignment import AlignmentStatus
+from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA
 
 if TYPE_CHECKING:
     from hetero_il_ros.core.dataset import FleetDataset
@@ -34,6 +35,11 @@ MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an
 # a fleet with a smaller share of its samples called optimal may hold nobody's π*: fleets where no
 # operator was ever optimal came out at 0.005-0.037, the lowest levels benchmarked (0.05-0.15) at 0.1
 MIN_OPTIMAL_SHARE = 0.05
+# the consensus and mixture models take π* for the behaviour operators have in common; shared by only
+# two, it may be a failure those two have in common (the same early checkpoint): on fleets of nobody's
+# π*, 6 x 5000, the behaviour called optimal was two operators' common failure at α̂ 0.15 each
+SHARING_MODELS = ("consensus", "mixture")
+MIN_SHARERS = 3
 
 
 @dataclass(frozen=True)
@@ -171,6 +177,16 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
                 [f"{low[i]:.2f}-{high[i]:.2f}" for i in wide],
                 [episode_note(dataset.demonstrations[i].episodes, boot_high[i] - boot_low[i]) for i in wide],
             )
+        )
+    sharers = [result.ids[i] for i in np.flatnonzero(result.alpha >= MIN_SHARED_ALPHA)]
+    if result.config.model in SHARING_MODELS and 0 < len(sharers) < MIN_SHARERS:  # none: the share check says
+        many = len(sharers) > 1
+        reasons.append(
+            f"only {len(sharers)} operator{'s' if many else ''} ({', '.join(map(repr, sharers))}) "
+            f"share{'' if many else 's'} the behaviour called optimal (α̂ >= {MIN_SHARED_ALPHA:g}): "
+            f"the {result.config.model} model takes π* for what operators have in common, and a failure two "
+            "operators share (the same early checkpoint, say) looks the same to it; record known-good "
+            "demonstrations or ask more alignment queries"
         )
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
