@@ -37,7 +37,8 @@ MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an
 MIN_OPTIMAL_SHARE = 0.05
 # the consensus and mixture models take π* for the behaviour operators have in common; shared by only
 # two, it may be a failure those two have in common (the same early checkpoint): on fleets of nobody's
-# π*, 6 x 5000, the behaviour called optimal was two operators' common failure at α̂ 0.15 each
+# π*, 6 x 5000, the mixture's shared component took part of two operators' failures (a lag and a
+# random policy) at α̂ 0.15 each
 SHARING_MODELS = ("consensus", "mixture")
 MIN_SHARERS = 3
 
