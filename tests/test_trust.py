@@ -104,7 +104,7 @@ def test_behaviour_only_two_operators_share_is_not_vouched_for_as_pi_star():
     verdict = assess(res, two)
     sharing = [r for r in verdict.reasons if "share the behaviour called optimal" in r]
     assert not verdict.trusted and sharing == [
-        "only 2 operators ('op_2', 'op_3') share the behaviour called optimal (α̂ >= 0.02): the consensus "
+        "only 2 operators ('op_2' and 'op_3') share the behaviour called optimal (α̂ >= 0.02): the consensus "
         "model takes π* for what operators have in common, and a failure two operators share (the same early "
         "checkpoint, say) looks the same to it; record known-good demonstrations or ask more alignment queries"
     ]

@@ -183,7 +183,7 @@ def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
     if result.config.model in SHARING_MODELS and 0 < len(sharers) < MIN_SHARERS:  # none: the share check says
         many = len(sharers) > 1
         reasons.append(
-            f"only {len(sharers)} operator{'s' if many else ''} ({', '.join(map(repr, sharers))}) "
+            f"only {len(sharers)} operator{'s' if many else ''} ({_operators(sharers, [''] * len(sharers))}) "
             f"share{'' if many else 's'} the behaviour called optimal (α̂ >= {MIN_SHARED_ALPHA:g}): "
             f"the {result.config.model} model takes π* for what operators have in common, and a failure two "
             "operators share (the same early checkpoint, say) looks the same to it; record known-good "
