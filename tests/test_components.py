@@ -166,28 +166,42 @@ def test_auto_does_not_keep_the_papers_model_when_its_restarts_disagree():
     assert "the paper's restarts disagree by up to 0.50" in chosen.model_choice["reason"]
 
 
+def _running(pid: int) -> bool:
+    """Whether the OS still runs `pid` (a zombie has ended: it only waits to be reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
 def test_a_stop_request_during_parallel_restarts_ends_the_fit_at_once():
+    import multiprocessing
     import time
 
     dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=3000, seed=0)
+    before = {p.pid for p in multiprocessing.active_children()}
+    workers: set[int] = set()
 
     class Stop(Exception):
         pass
 
     def stop_after_first(event) -> None:
+        workers.update(p.pid for p in multiprocessing.active_children() if p.pid not in before)
         raise Stop
 
     t0 = time.monotonic()
     with pytest.raises(Stop):
         fit_stage1(dataset, Stage1Config(epochs=200, restarts=4, workers=2), progress=stop_after_first)
     assert time.monotonic() - t0 < 10  # 4 restarts x 200 epochs would take minutes
-    import multiprocessing
-
-    # no worker left behind: a killed worker may take a moment to be reaped on a loaded machine, a
-    # worker left running would still be training its 200 epochs long after this
-    for p in multiprocessing.active_children():
-        p.join(timeout=10)
-    assert [p for p in multiprocessing.active_children() if p.is_alive()] == []
+    assert len(workers) == 2
+    # no worker left running, asked of the OS (a worker left behind would still be training its 200
+    # epochs long after this); a killed one may take a moment to end on a loaded machine
+    deadline = time.monotonic() + 10
+    while any(_running(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert [pid for pid in workers if _running(pid)] == []
 
 
 def test_a_flip_of_the_papers_model_turns_alpha_into_one_minus_alpha():
