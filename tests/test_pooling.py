@@ -15,6 +15,18 @@ def test_episode_pool_is_the_sigmoid_of_the_mean_log_odds_per_episode():
     np.testing.assert_allclose(pooled, [first, first, first, 0.5, 0.5, 0.5], atol=1e-6)
 
 
+def test_summed_evidence_calls_a_long_episode_and_leaves_a_short_one_uncertain():
+    # 60 samples at 0.6 (log-odds 0.405 each): averaged the episode stays at 0.6, summed it is called π*'s;
+    # a single sample at 0.6 is the same either way
+    scores = np.array([0.6] * 60 + [0.6], np.float32)
+    episodes = np.array([0] * 60 + [1])
+    summed = pool_scores(scores, episodes, "episode", evidence="sum")
+    np.testing.assert_allclose(pool_scores(scores, episodes, "episode"), 0.6, atol=1e-6)
+    np.testing.assert_allclose(summed[:60], 1 / (1 + np.exp(-60 * np.log(1.5))), atol=1e-6)
+    assert summed[0] > 0.999999 and summed[60] == pytest.approx(0.6, abs=1e-6)
+    np.testing.assert_allclose(pool_scores(1 - scores, episodes, "episode", evidence="sum"), 1 - summed, atol=1e-6)
+
+
 def test_rows_of_one_episode_need_not_be_contiguous():
     scores = np.array([0.8, 0.1, 0.8, 0.1], np.float32)
     pooled = pool_scores(scores, np.array([0, 1, 0, 1]), "episode")
@@ -37,6 +49,8 @@ def test_saturated_scores_stay_finite_and_flip_exactly():
 def test_unknown_pool_is_refused():
     with pytest.raises(ValueError, match="pool must be one of"):
         pool_scores(np.zeros(2), None, "trajectory")
+    with pytest.raises(ValueError, match="evidence must be one of"):
+        pool_scores(np.zeros(2), None, "episode", evidence="median")
 
 
 def test_homogeneity_evidence_prefers_the_description_that_made_the_scores():

@@ -4,9 +4,13 @@ f labels each (s, a) on its own, but single pairs are often ambiguous: from the 
 states π* and an early checkpoint act almost alike, so the paper's per-sample labels mislabel the
 first steps of good episodes (that is where the general test's α errors come from). When whole
 episodes come from one policy, every sample of an episode carries evidence about all the others.
-Pooling adds the per-sample log-odds, averaged: the episode's score is sigmoid(mean logit f).
-It is wrong for operators whose skill switches inside an episode; `homogeneity_evidence` says
-from f itself which of the two descriptions of the fleet explains the recordings better.
+Pooling combines the per-sample log-odds (EVIDENCE): averaged, the episode's score is
+sigmoid(mean logit f) and an episode weighs as one sample; summed, sigmoid(Σ logit f), every
+sample's evidence counts, as for independent draws, and a long episode is called one way or the
+other. The paper's hard E-step reads only the sign, the same either way; a model whose α is the
+mean of these scores reads their size (core/stage1_consensus.py). Either is wrong for operators
+whose skill switches inside an episode; `homogeneity_evidence` says from f itself which of the two
+descriptions of the fleet explains the recordings better.
 
 `pool="markov"` covers both and what lies between: within each episode, skill is a two-state
 Markov chain (good / not) whose stationary law is the operator's expertise and whose persistence
@@ -26,6 +30,7 @@ if TYPE_CHECKING:
     from hetero_il_ros.core.dataset import FleetDataset
 
 POOLS = ("sample", "episode", "markov")
+EVIDENCE = ("mean", "sum")  # how an episode's samples' log-odds combine (module docstring)
 # markov: persistences tried (probability that a step keeps its predecessor's skill rather than
 # drawing it afresh): 0 is pool="sample", values near 1 approach pool="episode".
 PERSISTENCE = (0.0, 0.5, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 0.995, 0.999)
@@ -39,20 +44,28 @@ def logit(scores: np.ndarray) -> np.ndarray:
     return np.log(x) - np.log1p(-x)
 
 
-def pool_scores(scores: np.ndarray, episodes: np.ndarray | None, pool: str) -> np.ndarray:
-    """Each sample's score pooled as `pool` says; unchanged for 'sample' or when episodes are unknown."""
+def pool_scores(scores: np.ndarray, episodes: np.ndarray | None, pool: str, evidence: str = "mean") -> np.ndarray:
+    """Each sample's score pooled as `pool` says, its episode's log-odds combined as `evidence` says;
+    unchanged for 'sample' or when episodes are unknown."""
     if pool not in POOLS:
         raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
+    if evidence not in EVIDENCE:
+        raise ValueError(f"evidence must be one of {EVIDENCE}, got {evidence!r}")
     if pool == "sample" or episodes is None:
         return np.asarray(scores, np.float32)
     _, group = np.unique(episodes, return_inverse=True)
-    z = logit(scores)
-    mean = np.bincount(group, weights=z) / np.bincount(group)
-    return (1.0 / (1.0 + np.exp(-mean[group]))).astype(np.float32)
+    combined = np.bincount(group, weights=logit(scores))
+    if evidence == "mean":
+        combined /= np.bincount(group)
+    return (1.0 / (1.0 + np.exp(-np.clip(combined[group], -_LOG_L_CLIP, _LOG_L_CLIP)))).astype(np.float32)
 
 
 def pool_fleet(
-    scores: list[np.ndarray], dataset: FleetDataset, pool: str, calibration: float | Sequence[float] = 0.5
+    scores: list[np.ndarray],
+    dataset: FleetDataset,
+    pool: str,
+    calibration: float | Sequence[float] = 0.5,
+    evidence: str = "mean",
 ) -> list[np.ndarray]:
     """`pool_scores` for every demonstrator of the fleet, each over its own episodes.
 
@@ -62,7 +75,8 @@ def pool_fleet(
     if pool == "markov" and dataset.has_episodes:
         return markov_pool(scores, [d.episodes for d in dataset], calibration)[0]
     return [
-        pool_scores(s, d.episodes, "sample" if pool == "markov" else pool) for s, d in zip(scores, dataset, strict=True)
+        pool_scores(s, d.episodes, "sample" if pool == "markov" else pool, evidence)
+        for s, d in zip(scores, dataset, strict=True)
     ]
 
 

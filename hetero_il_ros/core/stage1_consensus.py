@@ -14,6 +14,14 @@ point, where every α̂ collapses onto one value; the weights W have no such fix
 α̂ are an estimate like any other (the trust verdict says when their intervals overlap). Applied
 anyway it refused right fits of operators 0.02 apart (Var(α̂) 3e-4 against ε = 5e-4, error 0.02),
 and `auto` then fell back to the paper's model, which was wrong there by 0.46.
+
+Pooled over an episode, the samples' evidence is summed (pooling.EVIDENCE), not averaged: α is the
+mean of the pooled posteriors, and single posteriors fall short of 1 on π*'s samples (λ_W is a
+minimum over noisy ratios: 0.69-0.72 on average), so an averaged π* episode scored 0.6-0.9 and
+every α̂ fell short in proportion to α. Summed, a long episode is called π*'s or not, and the
+short ones stay uncertain. On the same fits of per-operator fleets (general levels, pairs drawn):
+mean abs α error 0.029 -> 0.015 (Hopper seed 0), 0.055 -> 0.016 (HalfCheetah seed 3), 0.074 ->
+0.059 (Walker2d seed 2).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS, Stage1Config
 
+EVIDENCE = "sum"  # how an episode's posteriors pool (module docstring)
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
 
 
@@ -68,7 +77,7 @@ def _finish(
     t_stat = float(gain / (gains.std(ddof=1) / np.sqrt(len(gains)) + 1e-12))
 
     def pool(r: np.ndarray) -> np.ndarray:
-        return np.concatenate(pool_fleet(dataset.split(r), dataset, config.pool))
+        return np.concatenate(pool_fleet(dataset.split(r), dataset, config.pool, evidence=EVIDENCE))
 
     fit = fit_weights(
         q, z, dataset.sizes, pool, config.restarts * STARTS_PER_RESTART, np.random.default_rng(config.seed)
@@ -109,7 +118,7 @@ def _finish(
         dataset.ids,
         alpha,
         model,
-        pool_fleet(raw, dataset, config.pool),
+        pool_fleet(raw, dataset, config.pool, evidence=EVIDENCE),
         restarts,
         selected,
         AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
