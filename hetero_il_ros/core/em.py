@@ -60,7 +60,7 @@ from hetero_il_ros.core.stage1_base import (
     tagged_job,
     train_epoch,
 )
-from hetero_il_ros.core.stage1_config import Stage1Config
+from hetero_il_ros.core.stage1_config import LAPSE_EVIDENCE, Stage1Config
 from hetero_il_ros.core.stage1_consensus import consensus_plan
 from hetero_il_ros.core.stage1_mixture import mixture_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
@@ -70,7 +70,6 @@ from hetero_il_ros.core.workers import default_workers, run_jobs
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
 # classifier's: then one shared π_sub explains who recorded what as well as an unconstrained model
 ADEQUACY = 0.9
-LAPSE_EVIDENCE = 0.1  # nats/sample against whole-episode skill beyond which auto fits the mixture (_lapses)
 
 
 def e_step(scores: list[np.ndarray], alpha: np.ndarray, mode: str, alpha_prime: float = 0.5) -> np.ndarray:

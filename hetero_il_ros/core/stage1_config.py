@@ -13,6 +13,9 @@ E_STEPS = ("hard", "soft", "posterior", "hybrid")
 MODELS = ("paper", "components", "consensus", "mixture", "auto")
 CONSENSUS_FOLDS = 3  # copies of the consensus model's classifier, each scoring the fold it did not see
 MIXTURE_FITS = 2  # the mixture model's flat start, then a start from its posteriors (core/stage1_mixture.py)
+# nats/sample against whole-episode skill (pooling.homogeneity_evidence) beyond which skill is taken to
+# switch inside episodes: auto fits the mixture (em._lapses), the consensus model averages its pooled evidence
+LAPSE_EVIDENCE = 0.1
 MIN_SHARED_ALPHA = 0.02  # an operator with a smaller share of π* steps is not counted as sharing it
 
 

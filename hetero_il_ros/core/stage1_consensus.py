@@ -15,13 +15,16 @@ point, where every α̂ collapses onto one value; the weights W have no such fix
 anyway it refused right fits of operators 0.02 apart (Var(α̂) 3e-4 against ε = 5e-4, error 0.02),
 and `auto` then fell back to the paper's model, which was wrong there by 0.46.
 
-Pooled over an episode, the samples' evidence is summed (pooling.EVIDENCE), not averaged: α is the
-mean of the pooled posteriors, and single posteriors fall short of 1 on π*'s samples (λ_W is a
-minimum over noisy ratios: 0.69-0.72 on average), so an averaged π* episode scored 0.6-0.9 and
-every α̂ fell short in proportion to α. Summed, a long episode is called π*'s or not, and the
-short ones stay uncertain. On the same fits of per-operator fleets (general levels, pairs drawn):
-mean abs α error 0.029 -> 0.015 (Hopper seed 0), 0.055 -> 0.016 (HalfCheetah seed 3), 0.074 ->
-0.059 (Walker2d seed 2).
+Where the fleet's own evidence says skill is constant per episode (pooling.homogeneity_evidence,
+from the averaged fit, above -LAPSE_EVIDENCE), an episode's posteriors pool by their summed
+evidence (pooling.EVIDENCE), not averaged: α is the mean of the pooled posteriors, and single
+posteriors fall short of 1 on π*'s samples (λ_W is a minimum over noisy ratios: 0.69-0.72 on
+average), so an averaged π* episode scored 0.6-0.9 and every α̂ fell short in proportion to α.
+Summed, a long episode is called π*'s or not, and the short ones stay uncertain. Where skill
+switches inside episodes, summing calls the mixed episodes for their failures and drove a lapsing
+fleet's α̂ to 0, so they stay averaged (and auto fits the mixture there). On the same fits of
+per-operator fleets (general levels, pairs drawn): mean abs α error 0.029 -> 0.015 (Hopper seed 0),
+0.055 -> 0.016 (HalfCheetah seed 3), 0.074 -> 0.059 (Walker2d seed 2).
 """
 
 from __future__ import annotations
@@ -38,9 +41,8 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.consensus import calibrate_temperature, fit_weights, posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
-from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS, Stage1Config
+from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS, LAPSE_EVIDENCE, Stage1Config
 
-EVIDENCE = "sum"  # how an episode's posteriors pool (module docstring)
 STARTS_PER_RESTART = 4  # random starts of the W search per configured restart: the search is cheap
 
 
@@ -77,15 +79,22 @@ def _finish(
     t_stat = float(gain / (gains.std(ddof=1) / np.sqrt(len(gains)) + 1e-12))
 
     def pool(r: np.ndarray) -> np.ndarray:
-        return np.concatenate(pool_fleet(dataset.split(r), dataset, config.pool, evidence=EVIDENCE))
+        return np.concatenate(pool_fleet(dataset.split(r), dataset, config.pool))
 
     fit = fit_weights(
         q, z, dataset.sizes, pool, config.restarts * STARTS_PER_RESTART, np.random.default_rng(config.seed)
     )
+    weights = np.array(fit.starts[fit.best]["weights"])
+    raw = dataset.split(posteriors(q, z, weights).astype(np.float32))
+    alpha = fit.alpha.copy()
+    homogeneity = homogeneity_evidence(raw, [d.episodes for d in dataset], alpha) if dataset.has_episodes else None
+    scores = pool_fleet(raw, dataset, config.pool)
+    if homogeneity is not None and homogeneity > -LAPSE_EVIDENCE:
+        scores = pool_fleet(raw, dataset, config.pool, evidence="sum")
+        alpha = np.array([float(s.mean()) for s in scores])
     best_fold = int(np.argmin([f["heldout_nll"] for f in folds]))
     restarts = []
     for i, run in enumerate(fit.starts):
-        alpha = fit.alpha if i == fit.best else np.array(run["alpha"])
         checks = [base.heldout_check(gain, t_stat, config)]
         accepted, reason = base.acceptance(checks)
         restarts.append(
@@ -93,10 +102,10 @@ def _finish(
                 i,
                 config.seed,
                 np.array(run["init"]),
-                alpha,
+                alpha if i == fit.best else np.array(run["alpha"]),
                 folds[best_fold]["loss_curve"],
                 [run["init"], run["weights"]],
-                float(np.var(alpha)),
+                float(np.var(alpha if i == fit.best else run["alpha"])),
                 accepted,
                 reason,
                 train_s / len(fit.starts),
@@ -108,17 +117,14 @@ def _finish(
     if not restarts[fit.best].accepted:
         base.accepted_restarts([restarts[fit.best]])  # raises NotIdentifiableError with the reasons
     selected = fit.best
-    alpha = fit.alpha.copy()
-    weights = np.array(fit.starts[selected]["weights"])
     model = base.new_classifier(dataset, x, config)
     model.load_state_dict({**folds[best_fold]["state_dict"], **_head(model, weights, temperature)})
     model.eval()
-    raw = dataset.split(posteriors(q, z, weights).astype(np.float32))
     result = base.Stage1Result(
         dataset.ids,
         alpha,
         model,
-        pool_fleet(raw, dataset, config.pool, evidence=EVIDENCE),
+        scores,
         restarts,
         selected,
         AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
@@ -126,7 +132,7 @@ def _finish(
         {"train_s": train_s, "restart_s": [f["seconds"] for f in folds]},
         dataset.dropped,
         config.pool != "sample" and dataset.has_episodes,
-        homogeneity_evidence(raw, [d.episodes for d in dataset], alpha) if dataset.has_episodes else None,
+        homogeneity,
     )
     return result
 
