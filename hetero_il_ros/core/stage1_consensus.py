@@ -22,9 +22,11 @@ posteriors fall short of 1 on π*'s samples (λ_W is a minimum over noisy ratios
 average), so an averaged π* episode scored 0.6-0.9 and every α̂ fell short in proportion to α.
 Summed, a long episode is called π*'s or not, and the short ones stay uncertain. Where skill
 switches inside episodes, summing calls the mixed episodes for their failures and drove a lapsing
-fleet's α̂ to 0, so they stay averaged (and auto fits the mixture there). On the same fits of
-per-operator fleets (general levels, pairs drawn): mean abs α error 0.029 -> 0.015 (Hopper seed 0),
-0.055 -> 0.016 (HalfCheetah seed 3), 0.074 -> 0.059 (Walker2d seed 2).
+fleet's α̂ to 0, so they stay averaged (and auto fits the mixture there). Measured on per-operator
+fleets, pairs drawn, 5 seeds each (bench/stage1.py): mean abs α error at general levels Hopper
+0.042 -> 0.012, HalfCheetah 0.044 -> 0.024, Walker2d 0.055 -> 0.037, Swimmer 0.032 -> 0.008; at
+low levels about the same (0.011-0.023), where calling whole episodes makes close operators tie
+more often (Spearman Hopper 0.91 -> 0.82, Walker2d 0.44 -> 0.78).
 """
 
 from __future__ import annotations
