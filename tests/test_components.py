@@ -51,6 +51,20 @@ def test_consensus_recovers_expertise_when_every_operator_fails_in_its_own_way()
     assert np.abs(paper.alpha - realised).mean() > 0.2
 
 
+def test_whole_episodes_are_called_by_their_summed_evidence_where_averaged_every_alpha_falls_short(monkeypatch):
+    import hetero_il_ros.core.stage1_consensus as consensus
+
+    dataset, truth = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9])
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    summed = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
+    assert summed.homogeneity > -consensus.LAPSE_EVIDENCE  # the fleet's own evidence: whole-episode skill
+    assert np.abs(summed.alpha - realised).mean() < 0.01
+    np.testing.assert_allclose(summed.alpha, [s.mean() for s in summed.scores], atol=1e-6)
+    monkeypatch.setattr(consensus, "LAPSE_EVIDENCE", -np.inf)  # as if skill switched inside episodes: averaged
+    averaged = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
+    assert (averaged.alpha <= realised + 1e-3).all() and np.abs(averaged.alpha - realised).mean() > 0.03
+
+
 def test_close_expertise_is_an_estimate_for_the_consensus_model_not_a_collapse():
     """The dispersion criterion guards EM's collapse onto one α̂; the consensus weights have no such
     fixed point, so α̂ closer together than ε are kept, not refused."""
