@@ -90,13 +90,14 @@ def _finish(
     raw = dataset.split(posteriors(q, z, weights).astype(np.float32))
     alpha = fit.alpha.copy()
     homogeneity = homogeneity_evidence(raw, [d.episodes for d in dataset], alpha) if dataset.has_episodes else None
-    scores = pool_fleet(raw, dataset, config.pool)
-    if homogeneity is not None and homogeneity > -LAPSE_EVIDENCE:
-        scores = pool_fleet(raw, dataset, config.pool, evidence="sum")
+    summed = homogeneity is not None and homogeneity > -LAPSE_EVIDENCE
+    scores = pool_fleet(raw, dataset, config.pool, evidence="sum" if summed else "mean")
+    if summed:
         alpha = np.array([float(s.mean()) for s in scores])
     best_fold = int(np.argmin([f["heldout_nll"] for f in folds]))
     restarts = []
     for i, run in enumerate(fit.starts):
+        start_alpha = alpha if i == fit.best else np.array(run["alpha"])
         checks = [base.heldout_check(gain, t_stat, config)]
         accepted, reason = base.acceptance(checks)
         restarts.append(
@@ -104,10 +105,10 @@ def _finish(
                 i,
                 config.seed,
                 np.array(run["init"]),
-                alpha if i == fit.best else np.array(run["alpha"]),
+                start_alpha,
                 folds[best_fold]["loss_curve"],
                 [run["init"], run["weights"]],
-                float(np.var(alpha if i == fit.best else run["alpha"])),
+                float(np.var(start_alpha)),
                 accepted,
                 reason,
                 train_s / len(fit.starts),
