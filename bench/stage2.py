@@ -282,6 +282,9 @@ def plot(path: Path, rows: list[dict], title: str, meta: dict) -> None:
         mean, std = y.mean(axis=0), y.std(axis=0)
         (line,) = ax.plot(x, mean, label=f"{method} ({len(curves)} seeds)", ls="--" if method == SAC_TRUE else "-")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+        live = [[it.get("eval_return_live") for it in r["log"][:length]] for r in rows if r["method"] == method]
+        if all(v is not None for c in live for v in c):
+            ax.plot(x, np.mean(live, axis=0), color=line.get_color(), lw=0.8, ls=":", label=f"{method}, live actor")
     for name, value in meta["reference_returns"].items():
         if value is not None:
             ax.axhline(value, color="grey", lw=0.8, ls=":")
@@ -302,6 +305,9 @@ def curves(rows: list[dict]) -> dict[str, list[list[float]]]:
         logs = [r["log"] for r in rows if r["method"] == method]
         length = min(map(len, logs))
         out[method] = [[i + 1, float(np.mean([log[i]["eval_return"] for log in logs]))] for i in range(length)]
+        if all(it.get("eval_return_live") is not None for log in logs for it in log[:length]):
+            live = [[i + 1, float(np.mean([log[i]["eval_return_live"] for log in logs]))] for i in range(length)]
+            out[f"{method} (live actor)"] = live
     return out
 
 
@@ -322,14 +328,18 @@ def summarise(rows: list[dict], meta: dict) -> str:
     samples, optimal = meta["samples"], meta["reference_returns"]["*"]
     lines = [
         f"| test | method | seeds | return, mean of last {LAST} iterations (mean ± std over seeds) | ÷ π* | "
+        "live actor ÷ π* (the policy handed out is the average) | "
         "best iteration | D_opt accuracy / precision | TP / TN / FP / FN (mean) | "
         "env steps/s, whole iteration but evaluation | env steps/s, SAC phase (iterations ≥ 2) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for test, method in dict.fromkeys((r["test"] or "any", r["method"]) for r in rows):
         sel = [r for r in rows if (r["test"] or "any", r["method"]) == (test, method)]
         last = np.array([np.mean([it["eval_return"] for it in r["log"][-LAST:]]) for r in sel])
         best = np.mean([max(it["eval_return"] for it in r["log"]) for r in sel])
+        live = "-"
+        if all(it.get("eval_return_live") is not None for r in sel for it in r["log"][-LAST:]):
+            live = f"{np.mean([[it['eval_return_live'] for it in r['log'][-LAST:]] for r in sel]) / optimal:.2f}"
         labels = [x for x in (labelling(r, samples) for r in sel) if x is not None]
         quality = counts = "-"
         if labels:
@@ -341,7 +351,7 @@ def summarise(rows: list[dict], meta: dict) -> str:
         phase = [it["timing"]["sac_steps_per_s"] for r in sel for it in r["log"][1:] if "sac_s" in it["timing"]]
         lines.append(
             f"| {test} | {method} | {len(sel)} | {last.mean():.0f} ± {last.std():.0f} | {last.mean() / optimal:.2f} | "
-            f"{best:.0f} | {quality} | {counts} | {_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
+            f"{live} | {best:.0f} | {quality} | {counts} | {_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
         )
     return "\n".join(lines)
 

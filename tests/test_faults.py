@@ -135,6 +135,7 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(fleet, tmp_path):  # no
         ("replay.npz", r"replay.npz: the replay buffer cannot be read"),
         ("arrays.npz", r"f/ or arrays.npz is damaged"),
         ("f/model.safetensors", r"f/ or arrays.npz is damaged"),
+        ("actor_average.safetensors", r"actor_average.safetensors cannot be read"),
     ):
         original = (ckpt / name).read_bytes()
         (ckpt / name).write_bytes(original[: len(original) // 2])  # truncated

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
-from hetero_il_ros.core.demonstrators import DemonstratorPolicy
+from hetero_il_ros.core.demonstrators import DemonstratorPolicy, evaluate
 from hetero_il_ros.core.em import Stage1Config, train_scoring_model
 from hetero_il_ros.core.errors import FleetError
 from hetero_il_ros.core.fleet_sim import mixture_demonstrator
@@ -18,6 +18,7 @@ from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Tr
 from hetero_il_ros.core.stage2.actor import StandardisedStates, scaled_actions
 from hetero_il_ros.core.stage2.demo_replay import successor_rows
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
+from hetero_il_ros.core.stage2.trainer import EVAL_SEED
 
 POLICIES = Path(__file__).resolve().parents[1] / "bags" / "policies" / "Hopper-v5"
 ALPHAS = np.array([0.2, 0.8])
@@ -136,6 +137,8 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, n
         assert torch.equal(a, b)
     for a, b in zip(resumed.sac.policy.state_dict().values(), straight.sac.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+    for key, value in straight.policy().weights.items():  # the averaged actor handed out, too
+        np.testing.assert_array_equal(resumed.policy().weights[key], value)
     assert (tmp_path / "b" / "latest").read_text() == "iter_0002"
     assert sorted(p.name for p in (tmp_path / "b" / "policies").iterdir()) == [
         "iter_0001.json",
@@ -147,7 +150,7 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, n
 
 @pytest.mark.parametrize("standardise", [True, False])
 def test_the_snapshot_plays_what_the_actor_plays(fleet, standardise):
-    t = trainer(fleet, tiny("bc_d_opt", standardise_states=standardise))
+    t = trainer(fleet, tiny("bc_d_opt", standardise_states=standardise, actor_average=0.0))  # the live actor
     t.step()
     extractor = t.sac.actor.features_extractor
     assert isinstance(extractor, StandardisedStates) == standardise
@@ -160,6 +163,42 @@ def test_the_snapshot_plays_what_the_actor_plays(fleet, standardise):
         played = t.sac.actor(torch.as_tensor(obs, dtype=torch.float32), deterministic=True).numpy()
     snapshot = np.array([t.policy().act(o) for o in obs])
     np.testing.assert_allclose(snapshot, t.sac.policy.unscale_action(played), atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["bc_d_opt", "scoring_rlpd_bc"])
+def test_the_policy_handed_out_is_the_average_of_the_actors_updates(fleet, name):
+    rate = 0.05
+    t = trainer(fleet, tiny(name, actor_average=rate))
+    live = list(t.sac.actor.parameters())
+    expected = [p.detach().clone() for p in live]
+
+    def average(*_):
+        with torch.no_grad():
+            for e, p in zip(expected, live, strict=True):
+                e.mul_(1 - rate).add_(p.detach(), alpha=rate)
+
+    t.sac.actor.optimizer.register_step_post_hook(average)
+    record = t.step()
+    before = [p.detach().clone() for p in live]
+    handed_out = t.policy()
+    assert all(torch.equal(a, p) for a, p in zip(before, live, strict=True))  # the live actor is left as it was
+    averaged = dict(zip((n for n, _ in t.sac.actor.named_parameters()), expected, strict=True))
+    for n in ("latent_pi.2.weight", "latent_pi.2.bias", "mu.weight", "mu.bias"):  # the first layer comes folded
+        np.testing.assert_allclose(handed_out.weights[n], averaged[n].numpy(), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(handed_out.weights["mu.weight"], t._policy().weights["mu.weight"])
+    seed = EVAL_SEED + t.config.seed
+    assert record.eval_return == pytest.approx(evaluate(handed_out, "Hopper-v5", 1, seed=seed).mean())
+    assert record.eval_return_live == pytest.approx(evaluate(t._policy(), "Hopper-v5", 1, seed=seed).mean())
+
+
+def test_without_the_average_the_live_actor_is_handed_out(fleet):
+    t = trainer(fleet, tiny("bc_d_opt", actor_average=0.0))
+    record = t.step()
+    assert t.average is None and record.eval_return_live is None
+    for key, value in t._policy().weights.items():
+        np.testing.assert_array_equal(t.policy().weights[key], value)
+    with pytest.raises(ValueError, match=r"actor_average must lie in \[0, 1\)"):
+        tiny(actor_average=1.0)
 
 
 def test_resume_refuses_a_different_fleet(fleet, tmp_path):

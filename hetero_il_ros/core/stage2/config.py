@@ -83,6 +83,10 @@ class Stage2Config:
                   to 1.8 s on Hopper and moved f by 2e-4 against float32's 0.28 (tests/test_precision.py).
     critic_layer_norm  SAC's critics with LayerNorm after each hidden layer (critics.py), which keeps
                   Q bounded on the actions demonstration replay shows the critic but the agent never takes.
+    actor_average  the policy evaluated, checkpointed and handed out is an exponential moving average
+                  of the actor's parameters at this rate per actor update (averaging.py), for every
+                  method alike; 0: the live actor. Learning is unchanged, and each iteration's record
+                  also has the live actor's return (eval_return_live).
     """
 
     reward_model: str = "scoring"
@@ -115,6 +119,7 @@ class Stage2Config:
     demo_ratio: float = 0.0  # RL methods: share of each SAC minibatch drawn from the positives' transitions
     critic_layer_norm: bool = False  # RL methods: LayerNorm critics (critics.py)
     standardise_states: bool = True
+    actor_average: float = 1e-3
     eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
     sac: SACConfig = field(default_factory=SACConfig)
     seed: int = 0
@@ -142,6 +147,7 @@ class Stage2Config:
             (self.demo_ratio == 0 and not self.critic_layer_norm) or self.learns_from_reward,
             "demo_ratio and critic_layer_norm shape SAC: they need a reward model",
         )
+        check(0.0 <= self.actor_average < 1.0, f"actor_average must lie in [0, 1), got {self.actor_average}")
         check(self.pool in POOLS, f"pool must be one of {POOLS}, got {self.pool!r}")
         check_precision(self.f_precision, "f_precision")
         check(self.top_k is None or 0.0 < self.top_k <= 1.0, f"top_k must lie in (0, 1], got {self.top_k}")
@@ -169,6 +175,7 @@ class Stage2Config:
     def from_dict(cls, d: dict) -> Stage2Config:
         """Inverse of `to_dict` (JSON turns tuples into lists)."""
         d = dict(d)
+        d.setdefault("actor_average", 0.0)  # a run configured before the average existed trained without it
         sac = d.pop("sac")
         sac = SACConfig(**{**sac, "net_arch": tuple(sac["net_arch"])})
         return cls(**{**d, "f_hidden": tuple(d["f_hidden"]), "sac": sac})

@@ -37,6 +37,7 @@ from hetero_il_ros.core.errors import FleetError
 from hetero_il_ros.core.pooling import pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2.actor import actor_log_prob, behaviour_cloning, scaled_actions, standardisation_kwargs
+from hetero_il_ros.core.stage2.averaging import ActorAverage
 from hetero_il_ros.core.stage2.checkpoint import (
     capture_rng,
     checkpoint_name,
@@ -69,7 +70,7 @@ class IterationRecord:
 
     iteration: int
     env_steps: int  # cumulative env steps, the warm-up included
-    eval_return: float  # mean true return of the deterministic actor
+    eval_return: float  # mean true return of the deterministic actor handed out (the average, when configured)
     eval_return_std: float
     surrogate_reward: float | None  # mean learned reward per step over this iteration's transitions
     loss_f: float | None  # Eq. 8 and its three terms, means over this iteration's updates of f
@@ -89,6 +90,7 @@ class IterationRecord:
     timing: dict[str, float] = field(default_factory=dict)  # seconds per phase, SAC env steps/s
     bc_init_loss: float | None = None  # bc_init_steps: mean MSE of the clone SAC starts from (iteration 1)
     demo_transitions: int | None = None  # demo_ratio: the positives' transitions SAC's minibatches draw from
+    eval_return_live: float | None = None  # actor_average: mean true return of the live actor
 
 
 Progress = Callable[[IterationRecord], None]
@@ -177,6 +179,8 @@ class Stage2Trainer:
         self = cls.__new__(cls)
         self._setup(state["env_id"], dataset, config, f, state["alpha"], checkpoint_dir)
         torch_rng = load_sac(self.sac, ckpt, self._extra_optimizers(), replay=config.learns_from_reward)
+        if self.average is not None:
+            self.average.load(ckpt)
         self.positives, self.weights = positives, weights
         self.iteration = state["iteration"]
         self.relabel_state = RelabelState(**state["relabel"])
@@ -222,6 +226,7 @@ class Stage2Trainer:
             states, actions = self._split(self.x)
             demos = self.sac.replay_buffer
             demos.set_demonstrations(states, scaled_actions(self.sac, actions), successor_rows(dataset))
+        self.average = ActorAverage(self.sac.actor, config.actor_average) if config.actor_average else None
         self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
         if config.bc_weight:
             self.sac.cloning = Cloning(config.bc_weight, self._cloning_targets, config.bc_batch, self.rng)
@@ -261,6 +266,9 @@ class Stage2Trainer:
             timing["bc_s"] = time.monotonic() - t0
         t0 = time.monotonic()
         returns = evaluate(self.policy(), self.env_id, cfg.eval_episodes, seed=EVAL_SEED + cfg.seed)
+        if self.average is not None:
+            live = evaluate(self._policy(), self.env_id, cfg.eval_episodes, seed=EVAL_SEED + cfg.seed)
+            measured["eval_return_live"] = float(live.mean())
         timing["eval_s"] = time.monotonic() - t0
         timing["wall_s"] = time.monotonic() - started
         unset = {f.name: None for f in dataclasses.fields(IterationRecord)}
@@ -369,7 +377,14 @@ class Stage2Trainer:
         return x[:, : self.dataset.state_dim], x[:, self.dataset.state_dim :]
 
     def policy(self) -> DemonstratorPolicy:
-        """The current deterministic actor as a small numpy policy (what evaluation plays)."""
+        """The deterministic actor handed out, as a small numpy policy (what evaluation plays): the
+        averaged actor when `actor_average` is set, else the live one."""
+        if self.average is None:
+            return self._policy()
+        with self.average.applied():
+            return self._policy()
+
+    def _policy(self) -> DemonstratorPolicy:
         meta = {"env_id": self.env_id, "stage2_iteration": self.iteration, "config": self.config.to_dict()}
         return policy_from_sb3(self.sac, meta)
 
@@ -384,6 +399,8 @@ class Stage2Trainer:
     def _write(self, directory: Path) -> None:
         rng, torch_rng = capture_rng(self.rng)
         save_sac(self.sac, directory, torch_rng, self._extra_optimizers(), replay=self.config.learns_from_reward)
+        if self.average is not None:
+            self.average.save(directory)
         if self.f is not None:
             self.f.save(directory / "f", {"stage2_iteration": self.iteration})
         arrays = {"positives": self.positives} | ({} if self.weights is None else {"weights": self.weights})
