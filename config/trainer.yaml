@@ -18,8 +18,6 @@
     f_precision: "auto"
     # evaluation episodes per iteration (>= 1)
     eval_episodes: 5
-    # rate per actor update of the moving average of the actor that is evaluated and handed out (0: the live actor) (0 to 0.5)
-    actor_average: 0.001
     # random seed (env, SAC, f updates) (>= 0)
     seed: 0
     # random warm-up env steps before iteration 1 (>= 0)

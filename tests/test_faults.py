@@ -127,7 +127,7 @@ def test_a_checkpoint_of_pickles_only_is_refused_with_the_reason(fleet, tmp_path
 
 
 def test_a_damaged_checkpoint_is_refused_naming_the_file(fleet, tmp_path):  # noqa: F811
-    trainer(fleet, tiny("scoring"), checkpoint_dir=tmp_path).step()
+    trainer(fleet, tiny("scoring", actor_average=1e-3), checkpoint_dir=tmp_path).step()
     ckpt = tmp_path / "iter_0001"
     for name, match in (
         ("sac.safetensors", r"sac.safetensors or sac.json is damaged"),

@@ -46,13 +46,6 @@ class TrainerSettings:
     f_steps: int = setting(_S2.f_steps, "Adam updates of the reward model f per iteration", low=1)
     f_precision: str = training_precision_setting(_S2.f_precision, "the reward model f")
     eval_episodes: int = setting(_S2.eval_episodes, "evaluation episodes per iteration", low=1)
-    actor_average: float = setting(
-        _S2.actor_average,
-        "rate per actor update of the moving average of the actor that is evaluated and handed out "
-        "(0: the live actor)",
-        low=0,
-        high=0.5,
-    )
     seed: int = setting(_S2.seed, "random seed (env, SAC, f updates)", low=0)
     learning_starts: int = setting(_S2.sac.learning_starts, "random warm-up env steps before iteration 1", low=0)
     torch_threads: int = torch_threads()
@@ -64,7 +57,6 @@ class TrainerSettings:
             "f_steps": self.f_steps,
             "f_precision": self.f_precision,
             "eval_episodes": self.eval_episodes,
-            "actor_average": self.actor_average,
         }
         sac = dataclasses.replace(base.sac, learning_starts=self.learning_starts)
         return dataclasses.replace(base, **changes, seed=self.seed, sac=sac)

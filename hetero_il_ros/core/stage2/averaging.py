@@ -1,16 +1,21 @@
 """The actor Stage 2 hands out: an exponential moving average of the live actor's parameters.
 
 Why: the live actor's return swings from one iteration to the next far more than its learning
-moves it. On Hopper the same run's deterministic actor went 3239 -> 1873 -> 2728 between
+moves it. On Hopper one run's deterministic actor went 3243 -> 2871 -> 2492 -> 3236 over four
 neighbouring iterations, and behaviour cloning on a fixed D_opt, whose objective does not change,
-swung between 520 and 3220. Single Adam steps move a policy across a boundary between staying up
+swung between 522 and 3219. Single Adam steps move a policy across a boundary between staying up
 and falling, and the last iteration's actor is whatever the last step left. Averaging the
 parameters over the recent updates (Polyak averaging, as the target critics already are) keeps
 what the updates agree on; learning itself is untouched, the average only reads the parameters.
 
 The average is updated after every step of the actor's optimiser, so SAC's actor updates and
-behaviour cloning's alike, at `rate` per step (horizon about 1 / rate steps: 1000 steps are
-0.4 of an iteration of SAC at train_freq 2 and one iteration of behaviour cloning).
+behaviour cloning's alike, at `rate` per step (horizon about 1 / rate steps: at 1e-3, one
+iteration of behaviour cloning's 1000 updates, 0.4 of an iteration of SAC at train_freq 2).
+Measured on Hopper's low levels, 4 seeds, mean of the last 5 of 20 iterations: behaviour cloning
+on D_opt 0.84 of π*'s return averaged against 0.70 live (better on every seed); SAC on the
+learned reward 0.93 against 0.94 (better on one seed, worse on two), where the live actor that
+has learned to stay up stays up, and the average lags it. So the cloning methods hand out the
+average and SAC hands out its live actor (config.METHODS).
 """
 
 from __future__ import annotations

@@ -84,9 +84,12 @@ class Stage2Config:
     critic_layer_norm  SAC's critics with LayerNorm after each hidden layer (critics.py), which keeps
                   Q bounded on the actions demonstration replay shows the critic but the agent never takes.
     actor_average  the policy evaluated, checkpointed and handed out is an exponential moving average
-                  of the actor's parameters at this rate per actor update (averaging.py), for every
-                  method alike; 0: the live actor. Learning is unchanged, and each iteration's record
-                  also has the live actor's return (eval_return_live).
+                  of the actor's parameters at this rate per actor update (averaging.py); 0: the live
+                  actor. Learning is unchanged, and each iteration's record also has the live actor's
+                  return (eval_return_live). On for behaviour cloning, whose updates only jitter
+                  around a fixed objective (Hopper low, 4 seeds: 0.84 of π* against 0.70 live); off
+                  for SAC, whose actor keeps following its critic (0.93 against 0.94 live on the
+                  same fleets).
     """
 
     reward_model: str = "scoring"
@@ -119,7 +122,7 @@ class Stage2Config:
     demo_ratio: float = 0.0  # RL methods: share of each SAC minibatch drawn from the positives' transitions
     critic_layer_norm: bool = False  # RL methods: LayerNorm critics (critics.py)
     standardise_states: bool = True
-    actor_average: float = 1e-3
+    actor_average: float = 0.0
     eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
     sac: SACConfig = field(default_factory=SACConfig)
     seed: int = 0
@@ -175,7 +178,6 @@ class Stage2Config:
     def from_dict(cls, d: dict) -> Stage2Config:
         """Inverse of `to_dict` (JSON turns tuples into lists)."""
         d = dict(d)
-        d.setdefault("actor_average", 0.0)  # a run configured before the average existed trained without it
         sac = d.pop("sac")
         sac = SACConfig(**{**sac, "net_arch": tuple(sac["net_arch"])})
         return cls(**{**d, "f_hidden": tuple(d["f_hidden"]), "sac": sac})
@@ -191,8 +193,9 @@ METHODS: dict[str, Stage2Config] = {
     "gail": Stage2Config(reward_model="gail", demos="all"),
     "gail_os_oracle": Stage2Config(reward_model="gail", demos="oracle_optimal"),  # Sec. 4.2 "GAIL o.s."
     "wgail": Stage2Config(reward_model="gail", demos="all", demo_weights="wgail"),
-    "bc": Stage2Config(reward_model="none", demos="all"),
-    "bc_d_opt": Stage2Config(reward_model="none"),  # BC on Stage 1's D_opt (never relabelled: f is not refined)
+    "bc": Stage2Config(reward_model="none", demos="all", actor_average=1e-3),
+    # BC on Stage 1's D_opt (never relabelled: f is not refined)
+    "bc_d_opt": Stage2Config(reward_model="none", actor_average=1e-3),
     "scoring_bc_init": Stage2Config(bc_init_steps=5000),  # the actor first cloned on D_opt, then plain SAC
     "scoring_bc": Stage2Config(bc_init_steps=5000, bc_weight=0.4),  # ours + D_opt cloned throughout (TD3+BC)
     # ours with D_opt's transitions in half of every minibatch and LayerNorm critics (RLPD's recipe)
