@@ -120,9 +120,10 @@ def test_d_opt_freezes_by_the_early_stop_rule_and_ablations_behave(fleet):
     np.testing.assert_array_equal(before, np.flatnonzero(pooled > 0.5))  # Stage 1's f, pooled over episodes
 
 
-@pytest.mark.parametrize("name", ["scoring", "bc_d_opt", "scoring_rlpd", "scoring_bc"])
+@pytest.mark.parametrize("name", ["scoring", "bc_d_opt", "bc_d_opt+actor_average", "scoring_rlpd", "scoring_bc"])
 def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(fleet, tmp_path, name):
-    config = tiny(name)
+    method, _, averaged = name.partition("+")
+    config = tiny(method, **({"actor_average": 1e-2} if averaged else {}))
     straight = trainer(fleet, config, checkpoint_dir=tmp_path / "a")
     straight.run(2)
     first = trainer(fleet, config, checkpoint_dir=tmp_path / "b")

@@ -11,11 +11,13 @@ what the updates agree on; learning itself is untouched, the average only reads 
 The average is updated after every step of the actor's optimiser, so SAC's actor updates and
 behaviour cloning's alike, at `rate` per step (horizon about 1 / rate steps: at 1e-3, one
 iteration of behaviour cloning's 1000 updates, 0.4 of an iteration of SAC at train_freq 2).
-Measured on Hopper's low levels, 4 seeds, mean of the last 5 of 20 iterations: behaviour cloning
-on D_opt 0.84 of π*'s return averaged against 0.70 live (better on every seed); SAC on the
-learned reward 0.93 against 0.94 (better on one seed, worse on two), where the live actor that
-has learned to stay up stays up, and the average lags it. So the cloning methods hand out the
-average and SAC hands out its live actor (config.METHODS).
+Measured at rate 1e-3, mean of the last 5 of 20 iterations, both read-outs of the same runs:
+  - behaviour cloning on D_opt, Hopper low levels, 5 seeds: 0.82 of π*'s return averaged against
+    0.66 live, better on every seed; Walker2d general levels, 1 seed: 0.42 against 0.74;
+  - SAC on the learned reward (scoring_rlpd_bc), the same Hopper fleets: 0.92 against 0.94, better
+    on one seed, within 0.01 on one and worse on three; Walker2d: 0.62 against 0.82. An actor that has learned to stay
+    up stays up, and the average lags it.
+So it is off by default (config.Stage2Config.actor_average) and a setting to try per task.
 """
 
 from __future__ import annotations

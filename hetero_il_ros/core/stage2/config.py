@@ -86,10 +86,8 @@ class Stage2Config:
     actor_average  the policy evaluated, checkpointed and handed out is an exponential moving average
                   of the actor's parameters at this rate per actor update (averaging.py); 0: the live
                   actor. Learning is unchanged, and each iteration's record also has the live actor's
-                  return (eval_return_live). On for behaviour cloning, whose updates only jitter
-                  around a fixed objective (Hopper low, 4 seeds: 0.84 of π* against 0.70 live); off
-                  for SAC, whose actor keeps following its critic (0.93 against 0.94 live on the
-                  same fleets).
+                  return (eval_return_live). Off by default: it helped behaviour cloning on Hopper
+                  and hurt it on Walker2d, and did not help SAC (averaging.py has the figures).
     """
 
     reward_model: str = "scoring"
@@ -193,9 +191,8 @@ METHODS: dict[str, Stage2Config] = {
     "gail": Stage2Config(reward_model="gail", demos="all"),
     "gail_os_oracle": Stage2Config(reward_model="gail", demos="oracle_optimal"),  # Sec. 4.2 "GAIL o.s."
     "wgail": Stage2Config(reward_model="gail", demos="all", demo_weights="wgail"),
-    "bc": Stage2Config(reward_model="none", demos="all", actor_average=1e-3),
-    # BC on Stage 1's D_opt (never relabelled: f is not refined)
-    "bc_d_opt": Stage2Config(reward_model="none", actor_average=1e-3),
+    "bc": Stage2Config(reward_model="none", demos="all"),
+    "bc_d_opt": Stage2Config(reward_model="none"),  # BC on Stage 1's D_opt (never relabelled: f is not refined)
     "scoring_bc_init": Stage2Config(bc_init_steps=5000),  # the actor first cloned on D_opt, then plain SAC
     "scoring_bc": Stage2Config(bc_init_steps=5000, bc_weight=0.4),  # ours + D_opt cloned throughout (TD3+BC)
     # ours with D_opt's transitions in half of every minibatch and LayerNorm critics (RLPD's recipe)
