@@ -13,7 +13,8 @@ behaviour cloning's alike, at `rate` per step (horizon about 1 / rate steps: at 
 iteration of behaviour cloning's 1000 updates, 0.4 of an iteration of SAC at train_freq 2).
 Measured at rate 1e-3, mean of the last 5 of 20 iterations, both read-outs of the same runs:
   - behaviour cloning on D_opt, Hopper low levels, 5 seeds: 0.82 of π*'s return averaged against
-    0.66 live, better on every seed; Walker2d general levels, 1 seed: 0.42 against 0.74;
+    0.66 live, better on every seed; Hopper general levels, 2 seeds: 0.64 against 0.82; Walker2d
+    general levels, 1 seed: 0.42 against 0.74;
   - SAC on the learned reward (scoring_rlpd_bc), the same Hopper fleets: 0.92 against 0.94, better
     on one seed, within 0.01 on one and worse on three; Walker2d: 0.62 against 0.82. An actor that has learned to stay
     up stays up, and the average lags it.

@@ -86,8 +86,9 @@ class Stage2Config:
     actor_average  the policy evaluated, checkpointed and handed out is an exponential moving average
                   of the actor's parameters at this rate per actor update (averaging.py); 0: the live
                   actor. Learning is unchanged, and each iteration's record also has the live actor's
-                  return (eval_return_live). Off by default: it helped behaviour cloning on Hopper
-                  and hurt it on Walker2d, and did not help SAC (averaging.py has the figures).
+                  return (eval_return_live). Off by default: it helped behaviour cloning on Hopper's
+                  low levels, hurt it on Hopper general and Walker2d, and did not help SAC
+                  (averaging.py has the figures).
     """
 
     reward_model: str = "scoring"
