@@ -267,6 +267,15 @@ def write(out: Path, meta: dict, rows: list[dict]) -> None:
     atomic_write_text(out / "stage2.json", json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 
+def live_returns(logs: list[list[dict]], window: slice) -> np.ndarray | None:
+    """The live actor's returns over `window` of every log (runs x iterations), or None unless every
+    one of those iterations evaluated it (only runs with `actor_average` on do)."""
+    values = [[it.get("eval_return_live") for it in log[window]] for log in logs]
+    if any(v is None for run in values for v in run):
+        return None
+    return np.array(values, dtype=np.float64)
+
+
 def plot(path: Path, rows: list[dict], title: str, meta: dict) -> None:
     import matplotlib
 
@@ -282,9 +291,9 @@ def plot(path: Path, rows: list[dict], title: str, meta: dict) -> None:
         mean, std = y.mean(axis=0), y.std(axis=0)
         (line,) = ax.plot(x, mean, label=f"{method} ({len(curves)} seeds)", ls="--" if method == SAC_TRUE else "-")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
-        live = [[it.get("eval_return_live") for it in r["log"][:length]] for r in rows if r["method"] == method]
-        if all(v is not None for c in live for v in c):
-            ax.plot(x, np.mean(live, axis=0), color=line.get_color(), lw=0.8, ls=":", label=f"{method}, live actor")
+        live = live_returns([r["log"] for r in rows if r["method"] == method], slice(length))
+        if live is not None:
+            ax.plot(x, live.mean(axis=0), color=line.get_color(), lw=0.8, ls=":", label=f"{method}, live actor")
     for name, value in meta["reference_returns"].items():
         if value is not None:
             ax.axhline(value, color="grey", lw=0.8, ls=":")
@@ -305,9 +314,9 @@ def curves(rows: list[dict]) -> dict[str, list[list[float]]]:
         logs = [r["log"] for r in rows if r["method"] == method]
         length = min(map(len, logs))
         out[method] = [[i + 1, float(np.mean([log[i]["eval_return"] for log in logs]))] for i in range(length)]
-        if all(it.get("eval_return_live") is not None for log in logs for it in log[:length]):
-            live = [[i + 1, float(np.mean([log[i]["eval_return_live"] for log in logs]))] for i in range(length)]
-            out[f"{method} (live actor)"] = live
+        live = live_returns(logs, slice(length))
+        if live is not None:
+            out[f"{method} (live actor)"] = [[i + 1, float(v)] for i, v in enumerate(live.mean(axis=0))]
     return out
 
 
@@ -337,9 +346,8 @@ def summarise(rows: list[dict], meta: dict) -> str:
         sel = [r for r in rows if (r["test"] or "any", r["method"]) == (test, method)]
         last = np.array([np.mean([it["eval_return"] for it in r["log"][-LAST:]]) for r in sel])
         best = np.mean([max(it["eval_return"] for it in r["log"]) for r in sel])
-        live = "-"
-        if all(it.get("eval_return_live") is not None for r in sel for it in r["log"][-LAST:]):
-            live = f"{np.mean([[it['eval_return_live'] for it in r['log'][-LAST:]] for r in sel]) / optimal:.2f}"
+        live_last = live_returns([r["log"] for r in sel], slice(-LAST, None))
+        live = "-" if live_last is None else f"{live_last.mean() / optimal:.2f}"
         labels = [x for x in (labelling(r, samples) for r in sel) if x is not None]
         quality = counts = "-"
         if labels:

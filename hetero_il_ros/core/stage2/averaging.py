@@ -42,7 +42,7 @@ class ActorAverage:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"the actor average's rate must lie in (0, 1), got {rate}")
         self.rate = rate
-        self._live = [p for p in actor.parameters()]
+        self._live = list(actor.parameters())
         self._names = [n for n, _ in actor.named_parameters()]
         self._average = [p.detach().clone() for p in self._live]
         actor.optimizer.register_step_post_hook(lambda *_: self.update())
