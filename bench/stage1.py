@@ -263,12 +263,15 @@ def main() -> None:
                     err = np.abs(res.alpha - true_alpha)
                     aligned = res.alignment.answered
                     trust = assess(res, dataset)
+                    plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
                     row.update(
                         alpha_hat=res.alpha.tolist(),
                         mean_abs_error=float(err.mean()),
                         spearman=spearman(res.alpha, true_alpha),
                         trust=trust.summary(),
                         covered=((trust.low <= true_alpha) & (true_alpha <= trust.high)).tolist(),
+                        covered_plain=((plain.low <= true_alpha) & (true_alpha <= plain.high)).tolist(),
+                        trusted_plain=plain.trusted,
                         alignment=res.alignment.status,
                         model=res.config.model,
                         model_choice=res.model_choice,
@@ -311,12 +314,19 @@ def merge(paths: list[Path], out: Path) -> None:
     print(summarise(rows))
 
 
+COVERAGE = ("covered", "covered_plain")  # per operator: the interval holds the truth (expanded, plain percentiles)
+
+
+def _share(hits: list[bool]) -> str:
+    return f"{np.mean(hits):.2f} ({sum(hits)}/{len(hits)})" if hits else "-"
+
+
 def summarise(rows: list[dict]) -> str:
     lines = [
         "| task | test | π_sub | m | variant | seeds | mean abs α error (mean ± std over seeds) | paper | "
-        "Spearman (mean) | accuracy / precision | paper | 90 % interval coverage | untrusted | "
-        "TP / TN / FP / FN (mean) | Stage 1 s (total) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Spearman (mean) | accuracy / precision | paper | 90 % interval coverage | plain percentiles | untrusted | "
+        "plain percentiles | TP / TN / FP / FN (mean) | Stage 1 s (total) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def key(r: dict) -> tuple:
@@ -332,21 +342,22 @@ def summarise(rows: list[dict]) -> str:
         if not ok:
             lines.append(
                 f"{head} {len(sel)} | refused ({len(sel)}/{len(sel)}) | {paper_error} | | | {paper_acc_prec} | "
-                f"| {len(sel)}/{len(sel)} (refused) | | |"
+                f"| | {len(sel)}/{len(sel)} (refused) | | | |"
             )
             continue
         e = np.array([r["mean_abs_error"] for r in ok])
         counts = " / ".join(f"{np.mean([r[c] for r in ok]):.0f}" for c in ("TP", "TN", "FP", "FN"))
-        covered = [c for r in ok for c in r.get("covered", [])]
-        coverage = f"{np.mean(covered):.2f} ({sum(covered)}/{len(covered)})" if covered else "-"
+        coverage, coverage_plain = (_share([c for r in ok for c in r.get(name, [])]) for name in COVERAGE)
         flagged = sum(1 for r in sel if "refused" in r or not r.get("trust", {}).get("trusted", True))
+        plain = [r for r in ok if "trusted_plain" in r]
+        flagged_plain = f"{sum(not r['trusted_plain'] for r in plain)}/{len(plain)}" if plain else "-"
         spear = [r["spearman"] for r in ok if "spearman" in r]
         lines.append(
             f"{head} {len(sel)} | {e.mean():.4f} ± {e.std():.4f}"
             f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | {paper_error} | "
             f"{np.mean(spear) if spear else float('nan'):.2f} | "
             f"{np.mean([r['accuracy'] for r in ok]):.4f} / {np.mean([r['precision'] for r in ok]):.4f} | "
-            f"{paper_acc_prec} | {coverage} | {flagged}/{len(sel)} | {counts} | "
+            f"{paper_acc_prec} | {coverage} | {coverage_plain} | {flagged}/{len(sel)} | {flagged_plain} | {counts} | "
             f"{np.mean([r['total_s'] for r in ok]):.1f} |"
         )
     qa = [r for r in rows if "query_ablation" in r]

@@ -87,11 +87,15 @@ def main() -> None:
             try:
                 res = fit_stage1(dataset, Stage1Config(seed=seed, n_queries=0))
                 verdict = assess(res, dataset)
+                plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
                 row.update(
                     alpha_hat=res.alpha.tolist(),
                     error=float(np.abs(res.alpha - truth).mean()),
                     trust=verdict.summary(),
                     flagged=not verdict.trusted,
+                    flagged_plain=not plain.trusted,
+                    covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
+                    covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
                     model=res.config.model,
                 )
             except NotIdentifiableError as err:
@@ -104,12 +108,22 @@ def main() -> None:
             )
             atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
     atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))
-    print("| fleet | seeds | refused | untrusted | flagged |\n|---|---|---|---|---|")
+    print(
+        "| fleet | seeds | refused | untrusted | flagged | flagged, plain percentiles | interval coverage | "
+        "plain percentiles |\n|---|---|---|---|---|---|---|---|"
+    )
     for kind in args.kinds:
         sel = [r for r in rows if r["kind"] == kind]
         refused = sum("refused" in r for r in sel)
         flagged = sum(r["flagged"] for r in sel)
-        print(f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} |")
+        flagged_plain = sum(r.get("flagged_plain", True) for r in sel)
+        coverage = [
+            np.mean([c for r in sel for c in r.get(name, [])] or [np.nan]) for name in ("covered", "covered_plain")
+        ]
+        print(
+            f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
+            f"{flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
+        )
 
 
 if __name__ == "__main__":

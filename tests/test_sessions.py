@@ -122,7 +122,7 @@ def hopper_model(tmp_path_factory):
     model_dir = tmp_path_factory.mktemp("scorer") / "model"
     meta = {"demonstrators": dataset.ids, "alpha": [0.3, 0.7], "alpha_prime": 0.5, "run_id": "r", "revision": 1}
     model.save(model_dir, meta)
-    return dataset, Expertise("r-r1", "verified", str(model_dir), tuple(dataset.ids), (200, 200))
+    return dataset, Expertise("r-r1", "verified", str(model_dir), tuple(dataset.ids), (200, 200), True, ())
 
 
 TINY = TrainerSettings(env_steps=100, learning_starts=50, f_steps=5, eval_episodes=1, iterations=1)
@@ -147,6 +147,48 @@ def test_training_starts_reports_each_iteration_and_resumes_from_its_checkpoint(
     resumed.start(dataset)
     run_until(lambda: not resumed.running())
     assert [(r.phase, r.iteration) for r in reports[1:]] == [(TrainerPhase.DONE, 2)]  # on from 1, not from 0
+
+
+def test_a_policy_trained_from_an_untrusted_fit_says_so_in_every_output(tmp_path, hopper_model, caplog):
+    dataset, expertise = hopper_model
+    reason = "the interval of 'demo_0' is 0.10-0.60: too wide to act on"
+    untrusted = dataclasses.replace(expertise, trusted=False, trust_reasons=(reason,))
+    reports = []
+    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
+    with caplog.at_level(logging.WARNING, logger=LOG.name):
+        session.offer(untrusted)
+        session.start(dataset)
+        run_until(lambda: not session.running())
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 2 and all(f"r-r1 it learns from is UNTRUSTED ({reason})" in w for w in warned)
+    assert warned[1].startswith("Stage 2 starts, but")
+    assert reports[-1].phase == TrainerPhase.DONE and f"is UNTRUSTED ({reason})" in reports[-1].message
+    started = json.loads((tmp_path / "started_from.json").read_text())
+    policy = json.loads((tmp_path / POLICY).with_suffix(".json").read_text())
+    assert (
+        started
+        == policy["stage1"]
+        == {
+            "run_id": "r-r1",
+            "alignment": "verified",
+            "model_dir": expertise.model_dir,
+            "trusted": False,
+            "trust_reasons": [reason],
+        }
+    )
+
+
+def test_a_policy_trained_from_a_trusted_fit_carries_no_warning(tmp_path, hopper_model, caplog):
+    dataset, expertise = hopper_model
+    reports = []
+    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
+    with caplog.at_level(logging.WARNING, logger=LOG.name):
+        session.offer(expertise)
+        session.start(dataset)
+        run_until(lambda: not session.running())
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert "UNTRUSTED" not in reports[-1].message
+    assert json.loads((tmp_path / POLICY).with_suffix(".json").read_text())["stage1"]["trusted"] is True
 
 
 def test_a_fleet_of_other_sizes_than_the_model_s_fails_the_training(tmp_path, hopper_model):

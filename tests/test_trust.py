@@ -1,10 +1,20 @@
 """Intervals and the trust verdict of a Stage 1 result (core/trust.py)."""
 
+import math
+
 import numpy as np
+import pytest
 
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.synthetic import synthetic_fleet
-from hetero_il_ros.core.trust import MAX_WIDTH, MIN_SAMPLES, assess, bootstrap_intervals
+from hetero_il_ros.core.trust import (
+    MAX_WIDTH,
+    MIN_SAMPLES,
+    assess,
+    bootstrap_intervals,
+    expanded_level,
+    t_central,
+)
 
 
 def test_bootstrap_intervals_cover_the_mean_at_their_nominal_rate():
@@ -16,6 +26,30 @@ def test_bootstrap_intervals_cover_the_mean_at_their_nominal_rate():
         low, high = bootstrap_intervals([skill], [episodes], seed=int(rng.integers(1 << 30)))
         hits += low[0] <= 0.3 <= high[0]
     assert 0.82 <= hits / trials <= 0.97  # nominal 0.9
+
+
+def test_with_few_episodes_the_expanded_percentiles_hold_the_nominal_rate_the_plain_ones_miss():
+    """5 episodes (a HalfCheetah operator of 5000 samples), each good on its own share of steps."""
+    rng = np.random.default_rng(1)
+    hits = {True: 0, False: 0}
+    trials = 400
+    episodes = np.repeat(np.arange(5), 200)
+    for _ in range(trials):
+        skill = np.repeat(np.clip(rng.normal(0.7, 0.15, 5), 0, 1), 200)
+        seed = int(rng.integers(1 << 30))
+        for expanded in hits:
+            low, high = bootstrap_intervals([skill], [episodes], seed=seed, expanded=expanded)
+            hits[expanded] += low[0] <= 0.7 <= high[0]
+    assert hits[True] / trials >= 0.84 and hits[False] / trials <= 0.82  # nominal 0.9
+
+
+def test_the_expanded_level_is_student_s_t_widened_and_nominal_for_many_groups():
+    assert t_central(2.1318, 4) == pytest.approx(0.9, abs=1e-4)  # t_{0.95} with 4 and 9 degrees of freedom
+    assert t_central(1.8331, 9) == pytest.approx(0.9, abs=1e-4)
+    assert expanded_level(5) == pytest.approx(math.erf(math.sqrt(5 / 4) * 2.13185 / math.sqrt(2)), abs=1e-4)
+    assert expanded_level(1) == 0.9 and expanded_level(100_000) == pytest.approx(0.9, abs=1e-4)
+    levels = [expanded_level(n) for n in (2, 3, 5, 10, 40, 999, 1001)]
+    assert levels == sorted(levels, reverse=True) and levels[-1] > 0.9
 
 
 def test_episodes_widen_the_interval_over_samples_alone():

@@ -1,6 +1,10 @@
 """A Stage 2 training session without ROS: take the scorer's model, then resume the run in
 `checkpoint_dir` or start one, iteration after iteration, reporting each.
 
+A policy is only as good as the Stage 1 result it learned from: when that result failed a trust
+check, the session says so when it takes the model, when training starts and when it is done, and
+the run's `started_from.json` and the final policy's metadata (`stage1`) carry the verdict.
+
 The trainer node feeds it the expertise and the fleet and publishes what it reports; a test drives
 it directly. One model per run: a newer expertise replaces the model until training starts, and is
 only reported after that. Every iteration is checkpointed by the core before it is reported.
@@ -71,6 +75,29 @@ class Expertise:
     model_dir: str
     ids: tuple[str, ...]
     num_samples: tuple[int, ...]
+    trusted: bool
+    trust_reasons: tuple[str, ...]  # empty when trusted
+
+    def source(self) -> dict:
+        """What `started_from.json` and the final policy's metadata record of it."""
+        return {
+            "run_id": self.run_id,
+            "alignment": self.alignment,
+            "model_dir": self.model_dir,
+            "trusted": self.trusted,
+            "trust_reasons": list(self.trust_reasons),
+        }
+
+
+def untrusted_note(source: dict) -> str:
+    """'' for a trusted Stage 1 result (or a run that predates the verdict), else what to tell the user."""
+    if source.get("trusted", True):
+        return ""
+    return (
+        f"the Stage 1 result {source['run_id']} it learns from is UNTRUSTED "
+        f"({'; '.join(source.get('trust_reasons', []))}): D_opt and the reward are drawn from scores the fit "
+        "cannot support, so check the policy against known-good episodes before using it"
+    )
 
 
 @dataclass(frozen=True)
@@ -119,6 +146,8 @@ class TrainingSession:
         replaced = f", replacing {self.expertise.run_id}" if self.expertise is not None else ""
         self.expertise, self.model, self.meta = e, model, meta
         self.log.info(f"model of expertise {e.run_id} (alignment {e.alignment}){replaced}")
+        if note := untrusted_note(e.source()):
+            self.log.warning(note)
 
     def wanted(self) -> Sequence[str] | None:
         """The demonstrators to wait for, in the model's order; None until there is a model and while training."""
@@ -145,8 +174,7 @@ class TrainingSession:
                     f"the checkpoint's env ({trainer.env_id}) and configuration differ from the parameters: "
                     "continuing with the checkpoint's"
                 )
-            source = self.checkpoint_dir / SOURCE  # absent in a run the core wrote without this session
-            started_from = json.loads(source.read_text())["run_id"] if source.is_file() else self.expertise.run_id
+            started_from = self.source()["run_id"]
             if started_from != self.expertise.run_id:
                 self.log.warning(
                     f"the run was started from expertise {started_from}, the scorer now publishes "
@@ -154,9 +182,9 @@ class TrainingSession:
                 )
             return trainer
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        e = self.expertise
-        source = {"run_id": e.run_id, "alignment": e.alignment, "model_dir": e.model_dir}
-        atomic_write_text(self.checkpoint_dir / SOURCE, json.dumps(source, indent=2))
+        atomic_write_text(self.checkpoint_dir / SOURCE, json.dumps(self.expertise.source(), indent=2))
+        if note := untrusted_note(self.expertise.source()):
+            self.log.warning(f"Stage 2 starts, but {note}")
         config = dataclasses.replace(self.config, alpha_prime=self.meta["alpha_prime"])
         env_id = self.settings.env_id
         self.log.info(f"Stage 2 ({env_id}) starts on {dataset.num_samples} samples of {len(dataset)} demonstrators")
@@ -173,15 +201,25 @@ class TrainingSession:
                 if trainer.iteration < total:
                     self.report(Report(TrainerPhase.TRAINING, self.describe(record), record, record.iteration))
             if trainer.iteration >= total:
-                path = self.checkpoint_dir / POLICY
-                trainer.policy().save(path)
+                path, source = self.checkpoint_dir / POLICY, self.source()
+                policy = trainer.policy()
+                policy.metadata["stage1"] = source
+                policy.save(path)
                 self.phase = TrainerPhase.DONE
                 last = trainer.log[-1]
                 message = f"{DONE_PREFIX}{self.describe(last)}; final policy {path}"
+                if note := untrusted_note(source):
+                    message += f"; {note}"
                 self.report(Report(TrainerPhase.DONE, message, last, last.iteration))
         except Exception as err:  # the thread's boundary: a failure is reported, never lost with the thread
             self.log.error(f"Stage 2 failed:\n{traceback.format_exc()}")
             self._fail(f"{type(err).__name__}: {err}", trainer.iteration if trainer is not None else 0)
+
+    def source(self) -> dict:
+        """The Stage 1 result this run learns from: as `started_from.json` recorded it, else (a run the
+        core wrote without this session) the expertise taken now."""
+        path = self.checkpoint_dir / SOURCE
+        return json.loads(path.read_text()) if path.is_file() else self.expertise.source()
 
     def describe(self, r: IterationRecord) -> str:
         d_opt = f"D_opt {r.d_opt_size}"

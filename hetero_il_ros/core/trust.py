@@ -2,7 +2,11 @@
 
 Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound of each:
   - sampling: a bootstrap over whole episodes (single samples when there are none) of each
-    operator's own labelled scores — episodes, because samples within one are far from independent;
+    operator's own labelled scores — episodes, because samples within one are far from independent.
+    Its percentiles are taken at the expanded level of Hesterberg (2015), which corrects the plain
+    percentile interval's shortfall when there are few groups to resample: an operator of 5
+    episodes (a HalfCheetah operator of 5000 samples) has a plain 90 % interval that held its
+    mean in 0.79 of simulated fleets, the expanded one in 0.87 (tests/test_trust.py);
   - the fit: the range of the α̂ that every accepted restart reached, each read in the selected
     restart's orientation — restarts that agree on a wrong answer do not widen it, but restarts
     that disagree show that the data do not settle the answer;
@@ -15,7 +19,9 @@ act on. Untrusted results are still written and published, marked so everywhere.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -29,6 +35,7 @@ if TYPE_CHECKING:
 
 LEVEL = 0.9  # nominal coverage of the intervals
 BOOTSTRAPS = 400
+NORMAL_GROUPS = 1000  # expanded_level: more groups than this take the normal quantile for t's
 MAX_WIDTH = 0.3  # an interval wider than this says the data do not pin α down
 MAX_RESTART_SPREAD = 0.15  # accepted restarts further apart than this on one operator disagree
 MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an α̂
@@ -79,18 +86,61 @@ def per_sample_expertise(result: Stage1Result) -> list[np.ndarray]:
     return [np.asarray(s, np.float64) for s in result.scores]
 
 
+def t_central(t: float, df: int) -> float:
+    """P(|T| <= t) for Student's t with `df` (a positive integer) degrees of freedom, in closed form
+    (Abramowitz and Stegun 26.7.3 and 26.7.4): the project needs no statistics library for it."""
+    theta = math.atan(t / math.sqrt(df))
+    cos2 = math.cos(theta) ** 2
+    if df % 2:
+        term, series = math.cos(theta), 0.0
+        for k in range((df - 1) // 2):
+            series += term
+            term *= (2 * k + 2) / (2 * k + 3) * cos2
+        return 2 / math.pi * (theta + math.sin(theta) * series)
+    term, series = 1.0, 0.0
+    for k in range(df // 2):
+        series += term
+        term *= (2 * k + 1) / (2 * k + 2) * cos2
+    return math.sin(theta) * series
+
+
+def expanded_level(groups: int, level: float = LEVEL) -> float:
+    """The percentile level at which a bootstrap over `groups` groups covers at about `level`:
+    the normal level of sqrt(n / (n - 1)) · t_{n-1}, t_{n-1} Student's quantile at `level`
+    (Hesterberg 2015, the expanded percentile interval). Close to `level` for many groups; a single
+    group has nothing to expand. Beyond `NORMAL_GROUPS` groups t_{n-1} is the normal quantile to
+    within 0.1 %, and the closed form's series would take n / 2 terms."""
+    if groups < 2:
+        return level
+    if groups > NORMAL_GROUPS:
+        quantile = NormalDist().inv_cdf((1 + level) / 2)
+    else:
+        low, quantile = 0.0, 1.0
+        while t_central(quantile, groups - 1) < level:
+            quantile *= 2.0
+        for _ in range(60):  # bisection: t_central rises with t
+            mid = (low + quantile) / 2
+            low, quantile = (mid, quantile) if t_central(mid, groups - 1) < level else (low, mid)
+    return math.erf(math.sqrt(groups / (groups - 1)) * quantile / math.sqrt(2))
+
+
 def bootstrap_intervals(
-    values: list[np.ndarray], groups: list[np.ndarray | None], level: float = LEVEL, seed: int = 0
+    values: list[np.ndarray],
+    groups: list[np.ndarray | None],
+    level: float = LEVEL,
+    seed: int = 0,
+    expanded: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Percentile intervals of each operator's mean of `values`, resampling its groups (episodes) whole."""
+    """Percentile intervals of each operator's mean of `values`, resampling its groups (episodes)
+    whole; at the expanded level for its number of groups (`expanded_level`), else at `level`."""
     rng = np.random.default_rng(seed)
     low, high = np.empty(len(values)), np.empty(len(values))
-    tail = (1 - level) / 2
     for i, (v, g) in enumerate(zip(values, groups, strict=True)):
         _, group = np.unique(np.arange(len(v)) if g is None else g, return_inverse=True)
         sums, counts = np.bincount(group, weights=v), np.bincount(group).astype(np.float64)
         draws = rng.integers(0, len(sums), size=(BOOTSTRAPS, len(sums)))
         means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+        tail = (1 - (expanded_level(len(sums), level) if expanded else level)) / 2
         low[i], high[i] = np.quantile(means, [tail, 1 - tail])
     return low, high
 
@@ -148,10 +198,12 @@ def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
     return stacked.min(axis=0), stacked.max(axis=0)
 
 
-def assess(result: Stage1Result, dataset: FleetDataset) -> Trust:
-    """The intervals and the verdict (module docstring) for `result` on the fleet it was fitted to."""
+def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -> Trust:
+    """The intervals and the verdict (module docstring) for `result` on the fleet it was fitted to;
+    `expanded=False` takes the bootstrap's plain percentiles (bench/stage1.py compares the two)."""
     values = per_sample_expertise(result)
-    boot_low, boot_high = bootstrap_intervals(values, [d.episodes for d in dataset], seed=result.config.seed)
+    groups = [d.episodes for d in dataset]
+    boot_low, boot_high = bootstrap_intervals(values, groups, seed=result.config.seed, expanded=expanded)
     fit_low, fit_high = restart_range(result)
     label_low, label_high = labelling_range(result)
     low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]), 0.0, 1.0)

@@ -49,7 +49,8 @@ class TrainerNode(Node):
     def _on_expertise(self, msg: FleetExpertise) -> None:
         ids = tuple(d.demonstrator_id for d in msg.demonstrators)
         sizes = tuple(d.num_samples for d in msg.demonstrators)
-        self.session.offer(Expertise(msg.run_id, msg.alignment, msg.model_dir, ids, sizes))
+        reasons = tuple(msg.trust_reasons)
+        self.session.offer(Expertise(msg.run_id, msg.alignment, msg.model_dir, ids, sizes, msg.trusted, reasons))
 
     def _tick(self) -> None:
         if self.session.phase == TrainerPhase.FAILED and time.monotonic() - self._failed_at > FAILED_EXIT_S:
