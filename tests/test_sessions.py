@@ -14,7 +14,7 @@ import pytest
 from hetero_il_ros.app.contracts import ScorerPhase, TrainerPhase
 from hetero_il_ros.app.scoring import ANSWERED_BY, ScoringSession
 from hetero_il_ros.app.settings import ScorerSettings
-from hetero_il_ros.app.training import POLICY, Expertise, TrainerSettings, TrainingSession
+from hetero_il_ros.app.training import POLICY, Expertise, Report, TrainerSettings, TrainingSession
 from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.samples import Samples
@@ -149,17 +149,22 @@ def test_training_starts_reports_each_iteration_and_resumes_from_its_checkpoint(
     assert [(r.phase, r.iteration) for r in reports[1:]] == [(TrainerPhase.DONE, 2)]  # on from 1, not from 0
 
 
+def train_once(tmp_path, expertise: Expertise, dataset: FleetDataset, caplog) -> tuple[list[Report], list[str]]:
+    """One tiny training run to its end: its reports and the warnings it logged."""
+    reports = []
+    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
+    with caplog.at_level(logging.WARNING, logger=LOG.name):
+        session.offer(expertise)
+        session.start(dataset)
+        run_until(lambda: not session.running())
+    return reports, [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+
+
 def test_a_policy_trained_from_an_untrusted_fit_says_so_in_every_output(tmp_path, hopper_model, caplog):
     dataset, expertise = hopper_model
     reason = "the interval of 'demo_0' is 0.10-0.60: too wide to act on"
     untrusted = dataclasses.replace(expertise, trusted=False, trust_reasons=(reason,))
-    reports = []
-    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
-    with caplog.at_level(logging.WARNING, logger=LOG.name):
-        session.offer(untrusted)
-        session.start(dataset)
-        run_until(lambda: not session.running())
-    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    reports, warned = train_once(tmp_path, untrusted, dataset, caplog)
     assert len(warned) == 2 and all(f"r-r1 it learns from is UNTRUSTED ({reason})" in w for w in warned)
     assert warned[1].startswith("Stage 2 starts, but")
     assert reports[-1].phase == TrainerPhase.DONE and f"is UNTRUSTED ({reason})" in reports[-1].message
@@ -180,14 +185,8 @@ def test_a_policy_trained_from_an_untrusted_fit_says_so_in_every_output(tmp_path
 
 def test_a_policy_trained_from_a_trusted_fit_carries_no_warning(tmp_path, hopper_model, caplog):
     dataset, expertise = hopper_model
-    reports = []
-    session = TrainingSession(dataclasses.replace(TINY, checkpoint_dir=str(tmp_path)), LOG, reports.append)
-    with caplog.at_level(logging.WARNING, logger=LOG.name):
-        session.offer(expertise)
-        session.start(dataset)
-        run_until(lambda: not session.running())
-    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
-    assert "UNTRUSTED" not in reports[-1].message
+    reports, warned = train_once(tmp_path, expertise, dataset, caplog)
+    assert not warned and reports[-1].phase == TrainerPhase.DONE and "UNTRUSTED" not in reports[-1].message
     assert json.loads((tmp_path / POLICY).with_suffix(".json").read_text())["stage1"]["trusted"] is True
 
 
