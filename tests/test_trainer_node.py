@@ -72,14 +72,15 @@ class FakeUpstream:
         self.expertise = client.node.create_publisher(FleetExpertise, "/scorer/expertise", LATCHED)
         self.chunks = client.node.create_publisher(DemonstrationChunk, "/fleet/demonstrations", REPLAYED_STREAM)
 
-    def publish_expertise(self, run_id: str) -> None:
+    def publish_expertise(self, run_id: str, trust_reasons: tuple[str, ...] = ()) -> None:
         self.expertise.publish(
             FleetExpertise(
                 run_id=run_id,
                 alignment="verified",
                 model_dir=str(self.model_dir),
                 model="paper",
-                trusted=True,
+                trusted=not trust_reasons,
+                trust_reasons=list(trust_reasons),
                 interval_level=0.9,
                 demonstrators=[
                     DemonstratorExpertise(
@@ -121,6 +122,9 @@ def wait_for_log(client: Client, proc: NodeProcess, text: str) -> None:
     client.spin_until(lambda: text in proc.output(), what=f"{text!r} in {proc.log.name}")
 
 
+UNTRUSTED_REASON = "the interval of 'demonstrator_0' is 0.05-0.50: too wide to act on"
+
+
 def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fleet, tmp_path, client):
     dataset, model_dir = hopper_fleet
     upstream, progress = FakeUpstream(client, dataset, model_dir), Progress(client)
@@ -129,8 +133,9 @@ def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fl
     try:
         upstream.publish_expertise("a-r1")
         wait_for_log(client, first, "model of expertise a-r1")
-        upstream.publish_expertise("b-r2")  # a flip before training started: replaces the model
+        upstream.publish_expertise("b-r2", (UNTRUSTED_REASON,))  # before training started: replaces the model
         wait_for_log(client, first, "model of expertise b-r2 (alignment verified), replacing a-r1")
+        wait_for_log(client, first, f"the Stage 1 result b-r2 it learns from is UNTRUSTED ({UNTRUSTED_REASON})")
         upstream.publish_fleet()
         client.spin_until(lambda: progress.iterations(), what="the first iteration's progress")
         one = progress.msgs[0]
@@ -138,7 +143,8 @@ def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fl
         assert math.isfinite(one.eval_return) and 0 <= one.surrogate_reward <= 13.82  # log f - log 1e-6
         assert one.dopt_size == 300  # ⌊mean(α̂)·|D|⌋
         assert one.message.startswith("iteration 1/3: return")
-        assert json.loads((tmp_path / "ckpt" / SOURCE).read_text())["run_id"] == "b-r2"
+        source = json.loads((tmp_path / "ckpt" / SOURCE).read_text())
+        assert (source["run_id"], source["trusted"], source["trust_reasons"]) == ("b-r2", False, [UNTRUSTED_REASON])
         upstream.publish_expertise("c-r3")  # after training started: only reported
         wait_for_log(client, first, "expertise c-r3 (alignment verified) arrived after training started from b-r2")
     finally:
@@ -151,11 +157,12 @@ def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fl
         client.spin_until(lambda: progress.iterations(), what="progress after the restart")
         assert progress.iterations() == [done + 1]  # continues from the checkpoint, not from 1
         assert progress.msgs[0].message.startswith(f"{DONE}iteration {done + 1}/{done + 1}")
+        assert f"b-r2 it learns from is UNTRUSTED ({UNTRUSTED_REASON})" in progress.msgs[0].message
         log = second.output()
         assert f"resuming {tmp_path / 'ckpt'} after iteration {done}" in log
         assert "started from expertise b-r2, the scorer now publishes c-r3" in log
         policy = DemonstratorPolicy.load(tmp_path / "ckpt" / POLICY)
-        assert policy.metadata["stage2_iteration"] == done + 1
+        assert policy.metadata["stage2_iteration"] == done + 1 and policy.metadata["stage1"] == source
     finally:
         assert second.stop() == 0  # SIGTERM: clean exit
 
