@@ -17,6 +17,7 @@ from hetero_il_ros.app.fleet_read import read_fleet_for
 from hetero_il_ros.app.settings import (
     ScorerSettings,
     ViewerSettings,
+    add_accept_untrusted,
     add_arguments,
     add_stage1_arguments,
     from_args,
@@ -233,7 +234,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except FileNotFoundError as err:
         print(f"hetero-il demo: {err}", file=sys.stderr)
         return EXIT_USAGE
+    # the shipped fleet's operators recorded 8-21 episodes each, too few to pin their skill down: its
+    # result is untrusted (README, Trust), which the demo shows rather than fails on
     demo = ["pipeline", "--fleet", str(fleet), "--lr", "1e-3", "--restarts", "3", "--trainer-iterations", "1"]
+    demo.append("--accept-untrusted")
     return cmd_pipeline(build_parser().parse_args(demo))
 
 
@@ -283,12 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="folder for the model, scores and expertise (written atomically)")
     add_arguments(p, ScorerSettings, ("torch_threads",))
-    p.add_argument(
-        "--accept-untrusted",
-        action="store_true",
-        help=f"exit {EXIT_OK}, not {EXIT_UNTRUSTED}, when the result fails a trust check "
-        "(it is written and marked untrusted either way)",
-    )
+    add_accept_untrusted(p)
     add_fleet_arguments(p)
     add_stage1_arguments(p)
     add_arguments(p.add_argument_group("live view"), ViewerSettings)

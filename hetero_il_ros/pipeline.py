@@ -11,7 +11,8 @@ goes to stderr; the expertise table (against the truth when the fleet has labels
 trainer's last report to stdout. Every node is stopped with SIGTERM at the end. ROS and torch are
 imported only when the command runs: every `hetero-il` command builds this module's parser.
 Exit codes: 0 done, 1 a node failed, exited early, or the run timed out (the reason is printed),
-2 bad arguments or fleet, 130 interrupted.
+2 bad arguments or fleet, 3 done but the Stage 1 result is untrusted (as `score`; --accept-untrusted
+makes it 0), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from hetero_il_ros.app.contracts import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    EXIT_UNTRUSTED,
     EXIT_USAGE,
     INGEST_SUMMARY,
     SCORER_EXPERTISE,
@@ -44,6 +46,7 @@ from hetero_il_ros.app.contracts import (
 from hetero_il_ros.app.settings import (
     ScorerSettings,
     Stage1Settings,
+    add_accept_untrusted,
     add_arguments,
     add_stage1_arguments,
     as_parameters,
@@ -441,7 +444,10 @@ def _run_pipeline(
         print("hetero-il pipeline: a node did not stop cleanly (see above)", file=sys.stderr)
         return EXIT_FAILED
     say(f"done: scorer output {out / 'scorer'}, policy {out / 'trainer' / 'policy.safetensors'}, logs {out / 'logs'}")
-    return EXIT_OK
+    if pipeline.expertise.trusted or args.accept_untrusted:
+        return EXIT_OK
+    say(f"the Stage 1 result is UNTRUSTED (reasons above): exit {EXIT_UNTRUSTED}; --accept-untrusted makes it 0")
+    return EXIT_UNTRUSTED
 
 
 def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
@@ -471,6 +477,7 @@ def add_pipeline_command(sub: argparse._SubParsersAction) -> None:
         "--timeout", type=float, default=3600.0, help="longest the whole run may take, s (default %(default)s)"
     )
     add_arguments(p, ScorerSettings, ("verdict_timeout_s", "torch_threads"), {"verdict_timeout_s": 600.0})
+    add_accept_untrusted(p)
     add_fleet_arguments(p)
     add_stage1_arguments(p)
     g = p.add_argument_group("Stage 2 (the trainer node; by default a short run, env_id from the fleet's manifest)")

@@ -25,6 +25,7 @@ from bag_fixtures import (
     write_bag,
 )
 
+from hetero_il_ros.app.contracts import EXIT_OK, EXIT_UNTRUSTED
 from hetero_il_ros.bag_io.fleet import read_fleet
 from hetero_il_ros.bag_io.fleet_options import FleetOptions
 from hetero_il_ros.bag_io.generic import read_bag
@@ -484,7 +485,9 @@ def test_readme_generic_example_runs_the_node_suite(readme_run):
     tmp, _, _, _, pipeline = readme_run
     command = [sys.executable, "-m", "hetero_il_ros.cli", *pipeline[1:], *FAST, *STAGE2, "--timeout", "240"]
     run = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr
+    trusted = re.search(r"^TRUSTED$", run.stdout, re.MULTILINE) is not None
+    assert run.returncode == (EXIT_OK if trusted else EXIT_UNTRUSTED), run.stderr  # as `score` would exit
+    assert trusted or "the Stage 1 result is UNTRUSTED (reasons above): exit 3; --accept-untrusted" in run.stderr
     assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 4500 samples" in run.stderr
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
     native = json.loads((tmp / "native_run" / "expertise.json").read_text())

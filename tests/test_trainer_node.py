@@ -28,6 +28,7 @@ isolate_ros()
 from hetero_il_msgs.msg import DemonstrationChunk, DemonstratorExpertise, FleetExpertise, TrainerProgress  # noqa: E402
 
 from hetero_il_ros.app.contracts import DONE_PREFIX as DONE  # noqa: E402
+from hetero_il_ros.app.contracts import EXIT_OK, EXIT_UNTRUSTED  # noqa: E402
 from hetero_il_ros.app.contracts import FAILED_PREFIX as FAILED  # noqa: E402
 from hetero_il_ros.app.training import POLICY, SOURCE  # noqa: E402
 from hetero_il_ros.cli import main as hetero_il  # noqa: E402
@@ -189,7 +190,9 @@ STAGE2 = ["--trainer-iterations", "1", "--env-steps", "150", "--learning-starts"
 
 def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fleet, tmp_path):
     run = pipeline("--fleet", str(recorded_fleet), "--out", str(tmp_path / "run"), *STAGE1, *STAGE2)
-    assert run.returncode == 0, run.stderr
+    verdict = re.search(r"^(TRUSTED|UNTRUSTED: .+)$", run.stdout, re.MULTILINE)  # the topic's verdict, printed
+    assert verdict is not None, run.stdout
+    assert run.returncode == (EXIT_OK if verdict[1] == "TRUSTED" else EXIT_UNTRUSTED), run.stderr
     for node in ("ingest", "trainer", "oracle", "scorer"):
         assert f"started {node} (pid" in run.stderr
     assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 4500 samples" in run.stderr
@@ -197,7 +200,6 @@ def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fl
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
     assert [r[0] for r in rows] == ["demonstrator_0", "demonstrator_1", "demonstrator_2"]
     assert all(abs(float(alpha) - float(true)) < 0.15 for _, _, alpha, true, *_ in rows)  # against the labels
-    assert re.search(r"^(TRUSTED|UNTRUSTED: .+)$", run.stdout, re.MULTILINE)  # the topic's verdict, printed
     assert "trainer: iteration 1, 250 env steps, true return" in run.stdout
     curves = load_learning_curves(tmp_path / "run" / "trainer" / "learning_curves.json")  # as report reads them
     assert {k: [i for i, _ in v] for k, v in curves.items()} == {

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hetero_il_ros.app.contracts import EXIT_OK, EXIT_UNTRUSTED
 from hetero_il_ros.core.alignment import MAX_QUERY_SAMPLES
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.pooling import POOLS
@@ -253,6 +254,16 @@ class OracleSettings:
 def add_stage1_arguments(parser: argparse.ArgumentParser) -> None:
     """Every Stage 1 setting as an option of `parser` (hetero-il score and pipeline)."""
     add_arguments(parser.add_argument_group("Stage 1 (defaults: the paper's Table 13, except --pool)"), Stage1Settings)
+
+
+def add_accept_untrusted(parser: argparse.ArgumentParser) -> None:
+    """--accept-untrusted, of every command whose exit code says whether the Stage 1 result is trusted."""
+    parser.add_argument(
+        "--accept-untrusted",
+        action="store_true",
+        help=f"exit {EXIT_OK}, not {EXIT_UNTRUSTED}, when the Stage 1 result fails a trust check "
+        "(it is written and marked untrusted either way)",
+    )
 
 
 def parameters_yaml(node: str, classes: tuple[type, ...]) -> str:
