@@ -1,5 +1,6 @@
 """Intervals and the trust verdict of a Stage 1 result (core/trust.py)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.core.trust import (
+    ALL_OR_NOTHING,
     MAX_WIDTH,
     MIN_SAMPLES,
     assess,
@@ -68,6 +70,20 @@ def test_a_clear_fleet_is_trusted_and_its_intervals_hold_the_truth():
     assert verdict.trusted, verdict.reasons
     assert np.all(verdict.low <= realised) and np.all(realised <= verdict.high)
     assert np.all(verdict.high - verdict.low < 0.1)
+
+
+def test_a_fit_that_calls_every_operator_all_or_nothing_is_untrusted():
+    """α̂ 0 or 1 for every operator, as the paper's model gave a lapsing Swimmer fleet whose truth was
+    0.10-0.89: the same clear fleet's fit is trusted with its own α̂ and untrusted with those."""
+    dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
+    res = fit_stage1(dataset, Stage1Config(lr=1e-3, epochs=20, restarts=3, n_queries=0, pool="sample"))
+    assert assess(res, dataset).trusted
+    for alpha in ([0.0, 1.0, 1.0], [0.004, 0.0, 0.995]):
+        verdict = assess(dataclasses.replace(res, alpha=np.array(alpha)), dataset)
+        assert not verdict.trusted
+        assert [r for r in verdict.reasons if r.startswith(f"every operator's α̂ is 0 or 1 (within {ALL_OR_NOTHING})")]
+    nearly = assess(dataclasses.replace(res, alpha=np.array([0.0, 0.95, 1.0])), dataset)
+    assert not [r for r in nearly.reasons if r.startswith("every operator's α̂ is 0 or 1")]
 
 
 def test_a_tiny_operator_makes_the_result_untrusted_and_says_who():

@@ -48,6 +48,12 @@ MIN_OPTIMAL_SHARE = 0.05
 # random policy) at α̂ 0.15 each
 SHARING_MODELS = ("consensus", "mixture")
 MIN_SHARERS = 3
+# every α̂ this close to 0 or 1: the labels split the fleet by operator, not inside any operator's
+# recordings. Of 1163 fits stored under bench/results, 19 were so; every one was wrong by 0.26-0.63
+# or a fleet of nobody's π* (flagged by the share check), and one, a lapsing Swimmer fleet whose
+# paper's-model fit had α̂ 0, 0, 1, 1, 1, 1 against 0.10-0.89, was trusted once its expert's random
+# queries happened to agree with it
+ALL_OR_NOTHING = 0.01
 
 
 @dataclass(frozen=True)
@@ -240,6 +246,14 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
             f"the {result.config.model} model takes π* for what operators have in common, and a failure two "
             "operators share (the same early checkpoint, say) looks the same to it; record known-good "
             "demonstrations or ask more alignment queries"
+        )
+    if np.all(np.minimum(result.alpha, 1.0 - result.alpha) <= ALL_OR_NOTHING):
+        reasons.append(
+            f"every operator's α̂ is 0 or 1 (within {ALL_OR_NOTHING:g}): the labels split the fleet by operator, "
+            "not by behaviour inside each operator's recordings, which is also what a fit that learned who "
+            "recorded each sample gives; imperfect operators are rarely all-or-nothing: check a few episodes of "
+            "each, or score with --model consensus (operators who fail each their own way) or --model mixture "
+            "(skill that lapses inside episodes)"
         )
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
