@@ -1,8 +1,8 @@
 """`hetero-il`: the offline jobs from the command line (no ROS needed).
 
 Exit codes: 0 success, 1 the job ran but its input cannot be scored (e.g. a homogeneous fleet),
-2 bad arguments or unreadable input, 3 (score) the result was written but is untrusted: a trust
-check failed (the table's last line says which; trust.json keeps it) — --accept-untrusted turns
+2 bad arguments or unreadable input, 3 (score, pipeline) the result was written but is untrusted:
+a trust check failed (the table's last line says which; trust.json keeps it) — --accept-untrusted turns
 this into 0 for scripts that read the verdict themselves.
 """
 
