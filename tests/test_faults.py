@@ -661,7 +661,10 @@ def test_a_node_failure_reaches_the_user_within_5_s(tmp_path):
     assert run.proc.wait(60) == 1
     assert "RuntimeError: PyTorch is not linked with support for mps devices" in line
     log = (tmp_path / "out" / "logs" / "scorer.log").read_text()
-    failed = float(re.search(r"\[ERROR\] \[(\d+\.\d+)\] \[scorer\]: Stage 1 failed: RuntimeError", log)[1])
+    # from the traceback the worker logs as it catches the error: the scorer's failed phase (which the
+    # pipeline reports) is set after it, and its one-line "Stage 1 failed: <reason>" log after that
+    # phase, so the report could be stamped a fraction of a millisecond before that second line
+    failed = float(re.search(r"\[ERROR\] \[(\d+\.\d+)\] \[scorer\]: Stage 1 failed:\nTraceback", log)[1])
     delay = reported - failed
     print(f"failure to report: {delay:.3f} s")
     assert 0 <= delay < 5.0
