@@ -140,13 +140,17 @@ def test_training_starts_reports_each_iteration_and_resumes_from_its_checkpoint(
     session.start(dataset)
     run_until(lambda: not session.running())
     assert [(r.phase, r.iteration) for r in reports] == [(TrainerPhase.DONE, 1)] and (tmp_path / POLICY).is_file()
+    started = json.loads((tmp_path / "started_from.json").read_text())
+    (tmp_path / "started_from.json").unlink()  # the checkpoint alone must carry what the run learns from
     resumed = TrainingSession(
         dataclasses.replace(TINY, checkpoint_dir=str(tmp_path), iterations=2), LOG, reports.append
     )
-    resumed.offer(expertise)
+    resumed.offer(dataclasses.replace(expertise, trusted=False, trust_reasons=("not this run's verdict",)))
     resumed.start(dataset)
     run_until(lambda: not resumed.running())
     assert [(r.phase, r.iteration) for r in reports[1:]] == [(TrainerPhase.DONE, 2)]  # on from 1, not from 0
+    for written in (tmp_path / POLICY, tmp_path / "policies" / "iter_0002.safetensors"):
+        assert json.loads(written.with_suffix(".json").read_text())["stage1"] == started
 
 
 def train_once(tmp_path, expertise: Expertise, dataset: FleetDataset, caplog) -> tuple[list[Report], list[str]]:
@@ -170,9 +174,11 @@ def test_a_policy_trained_from_an_untrusted_fit_says_so_in_every_output(tmp_path
     assert reports[-1].phase == TrainerPhase.DONE and f"is UNTRUSTED ({reason})" in reports[-1].message
     started = json.loads((tmp_path / "started_from.json").read_text())
     policy = json.loads((tmp_path / POLICY).with_suffix(".json").read_text())
+    snapshot = json.loads((tmp_path / "policies" / "iter_0001.json").read_text())  # each iteration's actor
     assert (
         started
         == policy["stage1"]
+        == snapshot["stage1"]
         == {
             "run_id": "r-r1",
             "alignment": "verified",

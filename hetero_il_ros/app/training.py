@@ -3,7 +3,8 @@
 
 A policy is only as good as the Stage 1 result it learned from: when that result failed a trust
 check, the session says so when it takes the model, when training starts and when it is done, and
-the run's `started_from.json` and the final policy's metadata (`stage1`) carry the verdict.
+the run's `started_from.json` and the metadata (`stage1`) of every policy it writes, the final one
+and each iteration's, carry the verdict.
 
 The trainer node feeds it the expertise and the fleet and publishes what it reports; a test drives
 it directly. One model per run: a newer expertise replaces the model until training starts, and is
@@ -79,7 +80,7 @@ class Expertise:
     trust_reasons: tuple[str, ...]  # empty when trusted
 
     def source(self) -> dict:
-        """What `started_from.json` and the final policy's metadata record of it."""
+        """What `started_from.json` and the metadata of every policy the run writes record of it."""
         return {
             "run_id": self.run_id,
             "alignment": self.alignment,
@@ -174,7 +175,9 @@ class TrainingSession:
                     f"the checkpoint's env ({trainer.env_id}) and configuration differ from the parameters: "
                     "continuing with the checkpoint's"
                 )
-            started_from = self.source()["run_id"]
+            if trainer.stage1 is None:  # a run the core checkpointed without a session
+                trainer.stage1 = self.source()
+            started_from = trainer.stage1["run_id"]
             if started_from != self.expertise.run_id:
                 self.log.warning(
                     f"the run was started from expertise {started_from}, the scorer now publishes "
@@ -189,7 +192,15 @@ class TrainingSession:
         env_id = self.settings.env_id
         self.log.info(f"Stage 2 ({env_id}) starts on {dataset.num_samples} samples of {len(dataset)} demonstrators")
         alpha = np.asarray(self.meta["alpha"])
-        return Stage2Trainer(env_id, dataset, config, model=self.model, alpha=alpha, checkpoint_dir=self.checkpoint_dir)
+        return Stage2Trainer(
+            env_id,
+            dataset,
+            config,
+            model=self.model,
+            alpha=alpha,
+            checkpoint_dir=self.checkpoint_dir,
+            stage1=self.expertise.source(),
+        )
 
     def run(self, dataset: FleetDataset) -> None:
         """Iterate to `iterations` (or a stop), reporting each; the final policy goes to checkpoint_dir/POLICY."""
@@ -201,10 +212,8 @@ class TrainingSession:
                 if trainer.iteration < total:
                     self.report(Report(TrainerPhase.TRAINING, self.describe(record), record, record.iteration))
             if trainer.iteration >= total:
-                path, source = self.checkpoint_dir / POLICY, self.source()
-                policy = trainer.policy()
-                policy.metadata["stage1"] = source
-                policy.save(path)
+                path, source = self.checkpoint_dir / POLICY, trainer.stage1
+                trainer.policy().save(path)
                 self.phase = TrainerPhase.DONE
                 last = trainer.log[-1]
                 message = f"{DONE_PREFIX}{self.describe(last)}; final policy {path}"

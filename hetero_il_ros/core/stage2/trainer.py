@@ -114,6 +114,8 @@ class Stage2Trainer:
     `model`/`alpha`: the Stage 1 scoring model and α̂ (required for reward_model="scoring"; the
     model is copied, never changed in place). `truth` is accepted only by oracle configurations.
     With `checkpoint_dir`, every iteration is checkpointed there and `resume` continues it.
+    `stage1`: what the Stage 1 result was (its run id and trust verdict), stamped as `stage1` into
+    the metadata of every policy handed out or checkpointed, so that no policy file loses it.
     """
 
     def __init__(
@@ -126,6 +128,7 @@ class Stage2Trainer:
         alpha: np.ndarray | None = None,
         truth: GroundTruth | None = None,
         checkpoint_dir: str | Path | None = None,
+        stage1: dict | None = None,
     ):
         uses_stage1 = config.reward_model == "scoring" or config.selects_d_opt
         if uses_stage1 and (model is None or alpha is None):
@@ -141,6 +144,7 @@ class Stage2Trainer:
         else:
             f = copy.deepcopy(model).cpu().eval() if uses_stage1 else None
         self._setup(env_id, dataset, config, f, alpha, checkpoint_dir)
+        self.stage1 = stage1
         if config.uses_ground_truth:
             self.positives = np.flatnonzero(np.concatenate(truth.aligned(dataset)))
         elif config.selects_d_opt:
@@ -182,6 +186,7 @@ class Stage2Trainer:
         if self.average is not None:
             self.average.load(ckpt)
         self.positives, self.weights = positives, weights
+        self.stage1 = state.get("stage1")
         self.iteration = state["iteration"]
         self.relabel_state = RelabelState(**state["relabel"])
         self.log = [IterationRecord(**r) for r in state["log"]]
@@ -386,6 +391,8 @@ class Stage2Trainer:
 
     def _policy(self) -> DemonstratorPolicy:
         meta = {"env_id": self.env_id, "stage2_iteration": self.iteration, "config": self.config.to_dict()}
+        if self.stage1 is not None:
+            meta["stage1"] = self.stage1
         return policy_from_sb3(self.sac, meta)
 
     def save_checkpoint(self) -> Path:
@@ -414,6 +421,7 @@ class Stage2Trainer:
             "relabel": asdict(self.relabel_state),
             "log": [asdict(r) for r in self.log],
             "rng": rng,
+            "stage1": self.stage1,
         }
         (directory / "state.json").write_text(json.dumps(state))
 
