@@ -3,13 +3,13 @@
     <out>/model/model.safetensors, model.json   the scoring model and everything needed to trust it
     <out>/scores.npz                            scores/<demonstrator id>: f on each accepted sample;
                                                 episodes/<demonstrator id>: that sample's episode
-    <out>/expertise.json                        {demonstrator id: alpha_hat}
+    <out>/expertise.json                        {trusted, alpha: {demonstrator id: alpha_hat}}
     <out>/trust.json                            can α̂ be acted on: {trusted, reasons, level, model,
                                                 intervals: {demonstrator id: [low, high]}}
     <out>/fleet.json                            the fleet read: bags, settings, skipped bags and why
 Each file is written atomically; rewriting (after an alignment flip) replaces them whole.
-expertise.json stays the plain mapping scripts already read; the verdict and the intervals sit
-beside it in trust.json, so a reader of either never has to guess which schema it holds.
+expertise.json carries the verdict beside α̂, so a script that reads only the estimates cannot miss
+that they are untrusted; why, and each operator's interval, are in trust.json.
 """
 
 from __future__ import annotations
@@ -65,7 +65,8 @@ def save_run(
     if dataset is not None and dataset.has_episodes:
         arrays |= {f"episodes/{d.demonstrator_id}": d.episodes for d in dataset}
     atomic_savez(out / "scores.npz", arrays)
-    atomic_write_text(out / EXPERTISE_JSON, json.dumps(result.expertise(), indent=2))
+    expertise = {"trusted": trust.trusted, "alpha": result.expertise()}
+    atomic_write_text(out / EXPERTISE_JSON, json.dumps(expertise, indent=2))
     atomic_write_text(out / TRUST_JSON, json.dumps(trust_document(result, trust), indent=2))
     if fleet is not None:
         atomic_write_text(out / FLEET_JSON, json.dumps(fleet, indent=2))

@@ -52,10 +52,12 @@ def test_an_untrusted_result_is_written_marked_and_exits_3_unless_accepted(tmp_p
     assert table[0].split()[-2:] == ["90%", "interval"]
     assert table[-1].startswith("UNTRUSTED: ") and f"'demo_0' has only {MIN_SAMPLES - 50} samples" in table[-1]
     trust = json.loads((tmp_path / "run" / "trust.json").read_text())
-    expertise = json.loads((tmp_path / "run" / "expertise.json").read_text())
+    written = json.loads((tmp_path / "run" / "expertise.json").read_text())
+    assert written["trusted"] is False  # the verdict beside α̂, as in trust.json
+    expertise = written["alpha"]
     assert trust["trusted"] is False and trust["level"] == 0.9 and trust["model"] in ("paper", "consensus")
     assert f"'demo_5' has only {MIN_SAMPLES - 50} samples (fewer than {MIN_SAMPLES})" in trust["reasons"]
-    assert trust["intervals"].keys() == expertise.keys()  # expertise.json keeps its {id: alpha} form
+    assert trust["intervals"].keys() == expertise.keys()
     for demo_id, (low, high) in trust["intervals"].items():
         assert 0.0 <= low <= expertise[demo_id] <= high <= 1.0
     assert main([*few, "--accept-untrusted"]) == 0

@@ -208,7 +208,7 @@ def test_export_keeps_exactly_the_selected_samples(scored_run, tmp_path):
         n_total,
     )
     assert manifest["model_dir"] == str((run / "model").resolve()) and manifest["command"] and manifest["created"]
-    alphas = json.loads((run / "expertise.json").read_text())
+    alphas = json.loads((run / "expertise.json").read_text())["alpha"]
     ids = list(arrays["demonstrator_ids"])
     for i, demo_id in enumerate(ids):
         entry = manifest["demonstrators"][demo_id]

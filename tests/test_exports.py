@@ -75,7 +75,7 @@ def test_lerobot_export_reloads_frame_for_frame_with_lerobots_dataset(small_run,
     got = json.loads(reload.stdout)
     cols = {k: np.array(v) for k, v in got["columns"].items()}
     sidecar = json.loads((out / LEROBOT_DIR / SIDECAR).read_text())
-    expertise = json.loads((run / "expertise.json").read_text())
+    expertise = json.loads((run / "expertise.json").read_text())["alpha"]
     trust = json.loads((run / "trust.json").read_text())
     assert got["fps"] == 125  # the bags' stamps are 8 ms apart
     assert (
@@ -114,7 +114,7 @@ def test_lerobot_export_without_its_environment_says_how_to_make_it(small_run, t
 
 def test_weights_in_curated_npz_follow_the_chosen_rule(small_run, tmp_path):
     fleet, run = small_run
-    expertise = json.loads((run / "expertise.json").read_text())
+    expertise = json.loads((run / "expertise.json").read_text())["alpha"]
     for rule in ("score", "alpha"):
         out = tmp_path / rule
         argv = ["export", "--fleet", str(fleet), "--run", str(run), "--out", str(out), "--top-k", "1"]
@@ -152,13 +152,14 @@ def test_minari_export_loads_with_minari_and_plays_against_the_env(hopper_run, t
         }
         ids = list(npz["demonstrator_ids"])
     sources = {demo: read_demo_bag(fleet / demo) for demo in ids}
+    alphas = json.loads((run / "expertise.json").read_text())["alpha"]
     steps = 0
     for episode in dataset.iterate_episodes():
         n = len(episode.actions)
         assert episode.observations.shape == (n + 1, 11) and not episode.terminations.any()
         assert episode.truncations[-1] and not episode.truncations[:-1].any() and np.isnan(episode.rewards).all()
         alpha = float(episode.infos["operator_alpha"][0])
-        demo = next(d for d in ids if json.loads((run / "expertise.json").read_text())[d] == pytest.approx(alpha))
+        demo = next(d for d in ids if alphas[d] == pytest.approx(alpha))
         src = sources[demo]
         rows = [
             int(np.flatnonzero((src.episodes == episode.infos["source_episode"][0]) & (src.steps == s))[0])

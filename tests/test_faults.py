@@ -707,6 +707,6 @@ def test_unusable_demonstrators_are_skipped_by_score_with_their_reason(tmp_path,
     assert code == 0, err
     assert "all_nan" in err and "0 usable of 200 samples" in err
     assert f"state/action dims {dataset.state_dim + 3}/{dataset.action_dim}" in err
-    scored = json.loads((tmp_path / "run" / "expertise.json").read_text())
+    scored = json.loads((tmp_path / "run" / "expertise.json").read_text())["alpha"]
     assert set(scored) == set(dataset.ids)  # the usable ones, scored; the others named, not scored
     assert {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()} == before

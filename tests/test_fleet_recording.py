@@ -152,7 +152,8 @@ def test_cli_record_then_score(tmp_path, capsys):
     )
     out = capsys.readouterr().out
     assert "demonstrator_0" in out and "alpha_true" in out
-    assert json.loads((tmp_path / "run" / "expertise.json").read_text()).keys() == {"demonstrator_0", "demonstrator_1"}
+    expertise = json.loads((tmp_path / "run" / "expertise.json").read_text())
+    assert expertise["alpha"].keys() == {"demonstrator_0", "demonstrator_1"}
     assert cli(["score", "--fleet", str(tmp_path / "missing")]) == 2
     assert "does not exist" in capsys.readouterr().err
 

@@ -467,8 +467,8 @@ def readme_run(tmp_path_factory):
 
 def test_readme_generic_example_matches_the_native_format(readme_run):
     tmp, _, export, report, _ = readme_run
-    generic = json.loads((tmp / "robots_run" / "expertise.json").read_text())
-    native = json.loads((tmp / "native_run" / "expertise.json").read_text())
+    generic = json.loads((tmp / "robots_run" / "expertise.json").read_text())["alpha"]
+    native = json.loads((tmp / "native_run" / "expertise.json").read_text())["alpha"]
     assert generic == native and len(generic) == 3
     with np.load(tmp / "robots_run" / "scores.npz") as g, np.load(tmp / "native_run" / "scores.npz") as n:
         for demo in generic:
@@ -490,7 +490,7 @@ def test_readme_generic_example_runs_the_node_suite(readme_run):
     assert trusted or "the Stage 1 result is UNTRUSTED (reasons above): exit 3; --accept-untrusted" in run.stderr
     assert "alignment by oracle" in run.stderr and "ingest: 3 demonstrators, 4500 samples" in run.stderr
     rows = [line.split() for line in run.stdout.splitlines() if line.startswith("demonstrator_")]
-    native = json.loads((tmp / "native_run" / "expertise.json").read_text())
+    native = json.loads((tmp / "native_run" / "expertise.json").read_text())["alpha"]
     assert all(abs(float(alpha) - native[demo]) < 0.15 for demo, _, alpha, *_ in rows) and len(rows) == 3
     assert re.search(r"trainer: iteration 1, \d+ env steps", run.stdout)
     assert json.loads((tmp / "robots_pipeline" / "scorer" / "fleet.json").read_text())["skipped"] == []

@@ -107,7 +107,7 @@ def test_score_with_the_mixture_model_from_bags_writes_its_expertise_intervals_a
     run = tmp_path / "run"
     meta = json.loads((run / "model" / "model.json").read_text())
     assert meta["model"] == "mixture" and len(meta["restarts"]) == 2
-    alpha = json.loads((run / "expertise.json").read_text())
+    alpha = json.loads((run / "expertise.json").read_text())["alpha"]
     realised = {i: float(truth[i].mean()) for i in dataset.ids}
     assert np.mean([abs(alpha[i] - realised[i]) for i in dataset.ids]) < 0.05
     intervals = json.loads((run / "trust.json").read_text())["intervals"]

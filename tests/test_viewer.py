@@ -221,7 +221,7 @@ def test_score_writes_the_recording_of_a_bag_fleet_beside_the_run(tmp_path, caps
     assert main([*SCORE, "--fleet", str(fleet), "--out", str(out), "--viewer", "rerun"]) == 0
     assert f"wrote {out / DEFAULT_RECORDING} (open it with: rerun {out / DEFAULT_RECORDING})" in capsys.readouterr().err
     _, rows = read_recording(out / DEFAULT_RECORDING)
-    expertise = json.loads((out / "expertise.json").read_text())
+    expertise = json.loads((out / "expertise.json").read_text())["alpha"]
     intervals = json.loads((out / "trust.json").read_text())["intervals"]
     saved = np.load(out / "scores.npz")
     model = json.loads((out / "model" / "model.json").read_text())["model"]
