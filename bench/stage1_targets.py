@@ -7,7 +7,8 @@ Reads the rows of the given results (one variant, `auto` unless --variant says o
 prints, per construction and task, the mean over seeds of the mean abs α error, Spearman over
 operators and Stage 1 precision, each beside its target with the margin by which it is met or
 missed. A row counted twice (same task, construction, test, seed) is taken from the file given
-last, so a re-run replaces the run before it. A refused fit counts as a miss of every target.
+last, so a re-run replaces the run before it. A refused fit counts as a miss of every target; the
+means are over the fits that were made.
 """
 
 from __future__ import annotations
@@ -57,10 +58,12 @@ def load_rows(paths: list[Path], variant: str) -> dict[tuple, dict]:
     return rows
 
 
-def _margin(value: float, bound: float, at_most: bool, digits: int) -> str:
-    """'met' or 'missed by x' for `value` against `bound`."""
+def _margin(value: float, bound: float, at_most: bool, digits: int, refused: int) -> str:
+    """'met' or 'missed by x' for `value` against `bound`; missed whenever a fit was refused, since a
+    refusal gives the user no estimate, with the margin of the fits that were made beside it."""
     gap = value - bound if at_most else bound - value
-    return "met" if gap <= 1e-12 else f"missed by {gap:.{digits}f}"
+    margin = "met" if gap <= 1e-12 else f"missed by {gap:.{digits}f}"
+    return f"missed: {refused} refused (fitted: {margin})" if refused else margin
 
 
 def table(rows: dict[tuple, dict]) -> str:
@@ -92,9 +95,10 @@ def table(rows: dict[tuple, dict]) -> str:
         digits = 4 if target.error < 0.01 else 3
         lines.append(
             f"| {NAMES[(sub, mixture)]} | {test} | {env} | {len(sel)}{note} | {error:.{digits}f} | "
-            f"≤ {target.error:g}: {_margin(error, target.error, True, digits)} | {spearman:.2f} | "
-            f"≥ {target.spearman:g}: {_margin(spearman, target.spearman, False, 2)} | {precision:.3f} | "
-            f"≥ {target.precision:g}: {_margin(precision, target.precision, False, 3)} | {flagged}/{len(sel)} | "
+            f"≤ {target.error:g}: {_margin(error, target.error, True, digits, refused)} | {spearman:.2f} | "
+            f"≥ {target.spearman:g}: {_margin(spearman, target.spearman, False, 2, refused)} | {precision:.3f} | "
+            f"≥ {target.precision:g}: {_margin(precision, target.precision, False, 3, refused)} | "
+            f"{flagged}/{len(sel)} | "
             f"{sources} |"
         )
     return "\n".join(lines)
