@@ -1,6 +1,9 @@
 """What random "called optimal" queries would flag, worked out from stored bench/stage1.py results.
 
-    .venv/bin/python bench/precision_queries_offline.py bench/results
+    .venv/bin/python bench/precision_queries_offline.py \
+        bench/results/issue12/stage1_{HalfCheetah,Hopper,Swimmer,Walker2d}-v5_drawn.json \
+        bench/results/issue12/summed/drawn_*.json bench/results/issue12/lapses/*_consensus_start*.json \
+        bench/results/issue12/expanded/lapses_*.json bench/results/issue12/shared/shared_*.json
 
 The alignment queries ask about each label's most confident samples, which settles f's orientation
 but not whether the samples called optimal are mostly optimal: a fit can call a third of π_sub's
@@ -10,19 +13,22 @@ flags a fit when fewer than half of the k are confirmed flags it with probabilit
 P(Binomial(k, precision) < k/2), and every stored result records its precision, so the rule's
 expected effect on every stored fit follows without fitting anything. An expert wrong with
 probability e confirms a sample with probability precision·(1−e) + (1−precision)·e (--expert-error).
-Only `auto` fits are read; a fleet stored twice counts once (the file read last).
+The results are read as bench/stage1_targets.py reads them (its files, its `auto` rows, the file
+given last winning), so the two tables count the same fits; a refused fit has no labels to ask
+about and is left out.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from math import comb
 from pathlib import Path
 
+from stage1_targets import load_rows
+
 
 def flag_probability(precision: float, k: int) -> float:
-    """P(fewer than half of k random 'called optimal' samples are confirmed) for a perfect expert."""
+    """P(fewer than half of k random 'called optimal' samples are confirmed), each with P `precision`."""
     return sum(comb(k, j) * precision**j * (1 - precision) ** (k - j) for j in range(k + 1) if 2 * j < k)
 
 
@@ -31,31 +37,17 @@ def confirmed(fit: dict, expert_error: float) -> float:
     return fit["precision"] * (1 - expert_error) + (1 - fit["precision"]) * expert_error
 
 
-def auto_fits(root: Path) -> dict[tuple, dict]:
-    """Every stored `auto` fit under `root` with its precision and error, keyed by its fleet."""
-    fits: dict[tuple, dict] = {}
-    for path in sorted(root.rglob("*.json")):
-        try:
-            rows = json.loads(path.read_text()).get("rows")
-        except (json.JSONDecodeError, AttributeError, UnicodeDecodeError):
-            continue
-        for r in rows if isinstance(rows, list) else []:
-            if isinstance(r, dict) and r.get("variant") == "auto" and "precision" in r and "mean_abs_error" in r:
-                fits[(r["env"], r["test"], r.get("suboptimal"), r.get("mixture"), r["seed"])] = r
-    return fits
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("root", type=Path, help="a folder of bench/stage1.py results (searched recursively)")
+    parser.add_argument("results", type=Path, nargs="+", help="bench/stage1.py result files, oldest first")
     parser.add_argument("--k", type=int, nargs="+", default=[3, 5, 7], help="random queries per fit")
     parser.add_argument("--expert-error", type=float, default=0.0, help="P(the expert answers wrongly)")
     args = parser.parse_args()
-    fits = auto_fits(args.root)
+    fits = {key: r for key, r in load_rows(args.results, "auto").items() if "refused" not in r}
     right = [r for r in fits.values() if r["mean_abs_error"] < 0.05]
     wrong = [r for r in fits.values() if r["mean_abs_error"] >= 0.15]
     groups = (right, wrong, [r for r in wrong if r.get("trust", {}).get("trusted")])
-    print("| k | fits within 0.05 of the truth: expected flagged | fits off by ≥ 0.15 | of them trusted today |")
+    print("| k | fits within 0.05 of the truth: expected flagged | fits off by ≥ 0.15 | of them trusted when stored |")
     print("|---|---|---|---|")
     for k in args.k:
         cells = [sum(flag_probability(confirmed(r, args.expert_error), k) for r in group) for group in groups]
