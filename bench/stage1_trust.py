@@ -14,6 +14,8 @@ Kinds of fleet (6 demonstrators; pairs drawn unless said):
   identifiable-separate  the same levels with whole episodes from one policy (the shipped example
                       fleet's construction): every episode is π*'s or not.
 A fit counts as flagged when it is refused (not identifiable) or marked untrusted (core/trust.py).
+Without --expert nobody answers the alignment queries; with it, the ground truth does (the orientation
+vote and the label checks), wrong on each sample with probability --expert-error.
 The target: >= 9 in 10 of homogeneous, homogeneous-shared and no-expert flagged, <= 1 in 10 of the
 identifiable kinds.
 """
@@ -34,6 +36,7 @@ from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
+from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
@@ -66,6 +69,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--samples", type=int, default=2000)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--expert", action="store_true", help="answer the alignment queries from the ground truth")
+    parser.add_argument("--expert-error", type=float, default=0.0, help="with --expert: P(an answer is wrong)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
@@ -82,10 +87,13 @@ def main() -> None:
                     env_id, optimal, subs, spec.alphas(6), args.samples, Path(tmp) / "f", seed=seed, mode=spec.mixture
                 )
                 dataset, recordings, _ = load_fleet(fleet)
-                truth = load_ground_truth(fleet, recordings).realised_alphas(dataset)
+                labels = load_ground_truth(fleet, recordings)
+                truth = labels.realised_alphas(dataset)
             row = {"kind": kind, "seed": seed, "alpha_true": truth.tolist()}
+            expert = expert_for(dataset, labels, args.expert_error, seed) if args.expert else None
             try:
-                res = fit_stage1(dataset, Stage1Config(seed=seed, n_queries=0))
+                config = Stage1Config(seed=seed, n_queries=Stage1Config.n_queries if expert else 0)
+                res = fit_stage1(dataset, config, query=expert)
                 verdict = assess(res, dataset)
                 plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
                 row.update(
@@ -97,6 +105,8 @@ def main() -> None:
                     covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
                     covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
                     model=res.config.model,
+                    alignment=res.alignment.status,
+                    label_precision=res.alignment.label_precision,
                 )
             except NotIdentifiableError as err:
                 row.update(refused=str(err), flagged=True)
@@ -124,6 +134,12 @@ def main() -> None:
             f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
             f"{flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
         )
+
+
+def expert_for(dataset, labels, error: float, seed: int) -> Callable:
+    """The ground truth answering alignment queries, each answer wrong with probability `error`."""
+    oracle, rng = GroundTruthOracle(dataset, labels), np.random.default_rng([seed, 7])
+    return lambda queries: [a != (rng.random() < error) for a in oracle(queries)]
 
 
 if __name__ == "__main__":

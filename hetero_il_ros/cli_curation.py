@@ -359,7 +359,15 @@ def _alignment_queries(dataset, meta: dict):
         d = dataset.demonstrations[dataset.index_of(q["demonstrator_id"])]
         row = int(q["index"])
         queries.append(
-            AlignmentQuery(q["demonstrator_id"], row, d.states[row], d.actions[row], q["score"], q["predicted_optimal"])
+            AlignmentQuery(
+                q["demonstrator_id"],
+                row,
+                d.states[row],
+                d.actions[row],
+                q["score"],
+                q["predicted_optimal"],
+                q.get("represents", 0.0),  # runs saved before label checks have none
+            )
         )
     answers = meta.get("alignment_answers") or None
     return tuple(queries), answers, meta.get("alignment_answered_by", "the expert")

@@ -19,7 +19,13 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hetero_il_ros.core.alignment import INCONSISTENT_ADVICE, AlignmentQuery, AlignmentStatus
+from hetero_il_ros.core.alignment import (
+    INCONSISTENT_ADVICE,
+    MIN_LABEL_PRECISION,
+    AlignmentOutcome,
+    AlignmentQuery,
+    AlignmentStatus,
+)
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.trust import LEVEL, Trust
 from hetero_il_ros.tables import verdict_word
@@ -514,7 +520,7 @@ def _alignment_html(data: ReportData) -> str:
     if not data.queries:
         return out + "<p>No alignment queries were asked.</p>"
     rows = [
-        "<tr><th>demonstrator</th><th>sample</th><th>score</th><th>predicted label</th>"
+        "<tr><th>demonstrator</th><th>sample</th><th>asked</th><th>score</th><th>predicted label</th>"
         f"<th>answer ({html.escape(data.answers_source)})</th></tr>"
     ]
     for i, q in enumerate(data.queries):
@@ -523,10 +529,20 @@ def _alignment_html(data: ReportData) -> str:
         else:
             answer = "<span class='ok'>right</span>" if data.answers[i] else "<span class='bad'>wrong</span>"
         label = "optimal" if q.predicted_optimal else "suboptimal"
+        asked = "label check (drawn at random)" if q.label_check else "orientation (confident)"
         rows.append(
-            f"<tr><td>{html.escape(q.demonstrator_id)}</td><td>{q.index}</td><td>{q.score:.3f}</td>"
-            f"<td class='text'>{label}</td><td class='text'>{answer}</td></tr>"
+            f"<tr><td>{html.escape(q.demonstrator_id)}</td><td>{q.index}</td><td class='text'>{asked}</td>"
+            f"<td>{q.score:.3f}</td><td class='text'>{label}</td><td class='text'>{answer}</td></tr>"
         )
+    if data.answers is not None:
+        checked = AlignmentOutcome(AlignmentStatus(data.alignment_status), data.queries, tuple(data.answers))
+        if checked.label_precision is not None:
+            share, n = checked.label_precision
+            out += (
+                f"<p>Label checks: of {n} samples drawn at random from those called optimal, about {share:.0%} "
+                f"are truly optimal by the expert's answers (fewer than {MIN_LABEL_PRECISION:.0%} marks the "
+                "result untrusted).</p>"
+            )
     return out + "<p>Scores and labels as shown to the expert, before any flip.</p><table>" + "".join(rows) + "</table>"
 
 

@@ -311,7 +311,7 @@ class ScoringSession:
             if self._verdict is not None and not override:
                 return Answer(
                     False,
-                    f"this model already has its verdict ({self._verdict}); to replace it, submit again with "
+                    f"this model already has its verdict, {self._verdict}; to replace it, submit again with "
                     "override: true",
                 )
             replaced, fitted = self._verdict, self.result.config.model
@@ -320,13 +320,13 @@ class ScoringSession:
             del self._queries[query_id]
             self._close(query_id, "is already answered")
             self._publish_results()
-            self._verdict = f"{outcome.status}, {sum(answers)}/{len(answers)} labels right"
+            self._verdict = outcome.describe()
         self.phase = ScorerPhase.DONE
-        self.message = f"expert verdict: {outcome.status} ({sum(answers)}/{len(answers)} labels right)"
+        self.message = f"expert verdict: {outcome.describe()}"
         if kept.config.model != fitted:
             self.message += f"; the {kept.config.model} fit is kept: {kept.model_choice['reason']}"
         if replaced is not None:
-            self.log.warning(f"verdict override: {self.message} replaces the earlier verdict ({replaced})")
+            self.log.warning(f"verdict override: {self.message} replaces the earlier verdict, {replaced}")
         else:
             self.log.info(self.message)
         if outcome.advice:

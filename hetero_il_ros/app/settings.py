@@ -185,6 +185,13 @@ class Stage1Settings:
     lr: float = setting(_S1.lr, "Adam learning rate of f", low=0.0)
     batch_size: int = setting(_S1.batch_size, "minibatch size", low=1)
     n_queries: int = setting(_S1.n_queries, "alignment queries asked of the expert", low=0, flag="--queries")
+    label_checks: int = setting(
+        _S1.label_checks,
+        "with each alignment query, samples drawn at random from each label for the expert to check (the labels' "
+        "precision: too few confirmed optimal marks the result untrusted)",
+        low=0,
+        high=MAX_QUERY_SAMPLES,
+    )
     seed: int = setting(_S1.seed, "random seed", low=0)
     device: str = setting(_S1.device, "torch device: cpu, or cuda where present")
     precision: str = training_precision_setting(_S1.precision, "f")

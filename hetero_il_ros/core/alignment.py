@@ -26,11 +26,25 @@ class AlignmentQuery:
     action: np.ndarray
     score: float
     predicted_optimal: bool
+    # drawn at random from the samples its label was given: how many of them it stands for (that
+    # label's count over the draws from it), to estimate how many samples called optimal truly are.
+    # 0: chosen for its confidence, a vote on the orientation
+    represents: float = 0.0
+
+    @property
+    def label_check(self) -> bool:
+        return self.represents > 0
 
 
 # Most samples one alignment query may ask about: someone answers each one, and a handful decide
 # (a strict majority of confident samples); the rest only costs the expert time.
 MAX_QUERY_SAMPLES = 200
+
+# The estimate of how many samples called optimal truly are, below which α̂ is not trusted: with 5
+# checks, fewer than 3 confirmed. Worked out on every stored fit the target table counts
+# (bench/precision_queries_offline.py), a perfect expert would flag 3.94 of the 5 fits that were
+# trusted while wrong, and 0.39 of the 77 right within 0.05.
+MIN_LABEL_PRECISION = 0.5
 
 # Returns, per query, whether the predicted label is correct; None when nobody answered.
 QueryCallback = Callable[[Sequence[AlignmentQuery]], Sequence[bool] | None]
@@ -74,22 +88,63 @@ class AlignmentOutcome:
         return self.status in ANSWERED
 
     @property
+    def votes(self) -> tuple[int, int]:
+        """Of the answers on the orientation's samples (not the label checks), how many said "right", of how many."""
+        votes = [right for q, right in zip(self.queries, self.label_correct, strict=True) if not q.label_check]
+        return sum(votes), len(votes)
+
+    @property
+    def label_precision(self) -> tuple[float, int] | None:
+        """The expert's estimate of the fraction of samples called optimal that truly are, from the
+        label checks the outcome's fit calls optimal, and how many those are; None without any.
+
+        Each check stands for the samples of the label it was drawn from, so the estimate holds for
+        the fit as flipped, and for another fit whose labels the answers were reread for."""
+        if not self.label_correct:
+            return None
+        flipped = self.flipped
+        called = [
+            (q.represents, q.predicted_optimal == right)
+            for q, right in zip(self.queries, self.label_correct, strict=True)
+            if q.label_check and q.predicted_optimal != flipped
+        ]
+        if not called:
+            return None
+        weight = sum(w for w, _ in called)
+        return sum(w for w, truly in called if truly) / weight, len(called)
+
+    def describe(self) -> str:
+        """The verdict with the answers behind it, as the scorer logs and returns it."""
+        text = f"{self.status} ({sum(self.label_correct)}/{len(self.label_correct)} labels right"
+        if self.label_precision is not None:
+            share, n = self.label_precision
+            text += f"; label checks: about {share:.0%} of {n} samples called optimal truly are"
+        return text + ")"
+
+    @property
     def advice(self) -> str | None:
         """What the user must be told about this verdict, if anything."""
         return INCONSISTENT_ADVICE if self.status == AlignmentStatus.INCONSISTENT else None
 
 
 def select_queries(
-    dataset: FleetDataset, scores: Sequence[np.ndarray], n: int, rng: np.random.Generator
+    dataset: FleetDataset, scores: Sequence[np.ndarray], n: int, rng: np.random.Generator, checks: int = 0
 ) -> list[AlignmentQuery]:
-    """n confident samples from across the fleet, about half predicted optimal and half not.
+    """n confident samples from across the fleet, about half predicted optimal and half not, then
+    `checks` label checks: samples drawn at random from each label's.
 
     Confident ones (the most extreme quarter of each demonstrator's scores on each side of 0.5)
     are where an inversion is unambiguous to an expert; asking about both labels keeps a biased
-    answerer from passing for an aligned one.
+    answerer from passing for an aligned one. But a fit can be right side up and still call many
+    failures optimal: on the paper's construction at Swimmer's low levels, 4 of 5 fits called 36-63 %
+    of π_sub's samples optimal while their confident samples were right. Only samples drawn at random
+    from those called optimal measure that; drawing from both labels keeps the measure whichever way
+    the orientation vote goes.
     """
     if not 1 <= n <= MAX_QUERY_SAMPLES:
         raise ValueError(f"{n} alignment queries asked for: a query asks about 1 to {MAX_QUERY_SAMPLES} samples")
+    if not 0 <= checks <= MAX_QUERY_SAMPLES:
+        raise ValueError(f"{checks} label checks asked for: a query checks 0 to {MAX_QUERY_SAMPLES} of each label")
     pools: dict[bool, list[tuple[int, int]]] = {True: [], False: []}
     for d, s in enumerate(scores):
         for optimal in (True, False):
@@ -103,6 +158,15 @@ def select_queries(
     for optimal in (True, False):
         take = min(want[optimal], len(pools[optimal]))
         chosen += [pools[optimal][i] for i in rng.choice(len(pools[optimal]), size=take, replace=False)]
+    represents = [0.0] * len(chosen)
+    if checks:
+        asked = set(chosen)
+        for optimal in (True, False):
+            pool = [(d, int(r)) for d, s in enumerate(scores) for r in np.flatnonzero((s > 0.5) == optimal)]
+            free = [i for i, dr in enumerate(pool) if dr not in asked]
+            take = min(checks, len(free))
+            chosen += [pool[free[i]] for i in rng.choice(len(free), size=take, replace=False)]
+            represents += [len(pool) / take] * take
     demos = dataset.demonstrations
     return [
         AlignmentQuery(
@@ -112,8 +176,9 @@ def select_queries(
             action=demos[d].actions[r].copy(),
             score=float(scores[d][r]),
             predicted_optimal=bool(scores[d][r] > 0.5),
+            represents=w,
         )
-        for d, r in chosen
+        for (d, r), w in zip(chosen, represents, strict=True)
     ]
 
 
@@ -125,18 +190,19 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     nor inverted, and neither orientation can be trusted: on HalfCheetah's low test such answers
     came from fits off by one whole episode, where flipping helped some and hurt others equally.
     They give "inconsistent", which the user sees, and f is left as it is. A tie or silence leaves
-    f as it is too."""
+    f as it is too. Label checks do not vote: they were drawn at random, not where an inversion
+    shows, and measure the labels' precision instead (AlignmentOutcome.label_precision)."""
     if answers is None:
         return AlignmentOutcome(AlignmentStatus.NO_ANSWER, tuple(queries))
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
-    pairs = list(zip(queries, answers, strict=True))
+    pairs = [(q, a) for q, a in zip(queries, answers, strict=True) if not q.label_check]
     leans = {_lean([a for q, a in pairs if q.predicted_optimal == side]) for side in (True, False)}
     if {1, -1} <= leans:  # one label mostly right, the other mostly wrong
         status = AlignmentStatus.INCONSISTENT
     else:
-        status = AlignmentStatus.FLIPPED if _lean(answers) < 0 else AlignmentStatus.VERIFIED
+        status = AlignmentStatus.FLIPPED if _lean([a for _, a in pairs]) < 0 else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
 
 

@@ -107,7 +107,8 @@ class Stage1Result:
     def alignment_queries(self, dataset: FleetDataset, n: int | None = None) -> list[AlignmentQuery]:
         """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
         n = self.config.n_queries if n is None else n
-        return select_queries(dataset, self.scores, n, np.random.default_rng(self.config.seed))
+        rng = np.random.default_rng(self.config.seed)
+        return select_queries(dataset, self.scores, n, rng, self.config.label_checks)
 
     def apply_alignment(self, outcome: AlignmentOutcome) -> None:
         """Record the expert's verdict; on a majority inversion what was called optimal trades places with
@@ -133,9 +134,8 @@ class Stage1Result:
         other = self.replaced
         if other is not None and outcome.answered and outcome.status != AlignmentStatus.VERIFIED:
             reread_outcome = reread(outcome, other.ids, other.scores)
-            right, other_right = sum(outcome.label_correct), sum(reread_outcome.label_correct)
+            (right, n), (other_right, _) = outcome.votes, reread_outcome.votes
             if other_right > right:
-                n = len(outcome.label_correct)
                 other.model_choice = {
                     **(self.model_choice or {}),
                     "chosen": other.config.model,
@@ -192,6 +192,7 @@ class Stage1Result:
                     "index": int(q.index),
                     "score": float(q.score),
                     "predicted_optimal": bool(q.predicted_optimal),
+                    "represents": float(q.represents),
                 }
                 for q in self.alignment.queries
             ],

@@ -41,6 +41,9 @@ class Stage1Config:
     holdout: float = 0.1  # fraction of each demonstrator held out to test that f predicts anything
     min_heldout_t: float = 2.0  # a restart must beat the priors on held-out data by this many std errors
     n_queries: int = 5  # alignment queries asked of the expert
+    # with each alignment query, samples drawn at random from each label for the expert to check: the
+    # labels' precision, which the orientation vote's confident samples do not show (core/alignment.py)
+    label_checks: int = 5
     seed: int = 0
     device: str = "cpu"
     precision: str = "auto"  # training steps' arithmetic: auto | float32 | bfloat16 (core/precision.py)
@@ -56,6 +59,8 @@ class Stage1Config:
         if self.pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
         check_precision(self.precision)
+        if self.label_checks < 0:
+            raise ValueError(f"label_checks must be >= 0 (0: none), got {self.label_checks}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0 (0: one per core), got {self.workers}")
         if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:
@@ -75,7 +80,7 @@ class Stage1Config:
     def fingerprint_fields(self) -> dict:
         """What determines a restart's outcome (not how many restarts, where, or the queries)."""
         d = asdict(self)
-        for k in ("restarts", "device", "n_queries", "workers"):
+        for k in ("restarts", "device", "n_queries", "label_checks", "workers"):
             d.pop(k)
         return d
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hetero_il_ros.core.alignment import AlignmentStatus
+from hetero_il_ros.core.alignment import MIN_LABEL_PRECISION, AlignmentStatus
 from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA
 
 if TYPE_CHECKING:
@@ -217,6 +217,14 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
     reasons = []
     if result.alignment.status == AlignmentStatus.INCONSISTENT:
         reasons.append("the expert's answers contradict the labels: which samples are optimal is in doubt")
+    checked = result.alignment.label_precision
+    if checked is not None and checked[0] < MIN_LABEL_PRECISION:
+        reasons.append(
+            f"of {checked[1]} samples drawn at random from those called optimal, the expert judged about "
+            f"{checked[0]:.0%} truly optimal (fewer than {MIN_LABEL_PRECISION:.0%}): f calls many failures optimal, "
+            "so α̂ overstates the operators who fail that way; check the answers, ask more label checks "
+            "(--label-checks), or score with --model mixture or --model consensus"
+        )
     advice = result.pooling_advice()
     if advice and result.pooled:
         reasons.append(advice)
