@@ -273,6 +273,7 @@ def main() -> None:
                         covered_plain=((plain.low <= true_alpha) & (true_alpha <= plain.high)).tolist(),
                         trusted_plain=plain.trusted,
                         alignment=res.alignment.status,
+                        label_precision=res.alignment.label_precision,
                         model=res.config.model,
                         model_choice=res.model_choice,
                         **confusion(res.scores, labels),
