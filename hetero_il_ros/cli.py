@@ -132,7 +132,7 @@ def _score(args: argparse.Namespace) -> int:
     accepted = sum(r.accepted for r in result.restarts)
     print(
         f"model {result.config.model}: restarts accepted {accepted}/{len(result.restarts)}, "
-        f"selected {result.selected}, alignment: {result.alignment.status}, time {result.timing['total_s']:.1f} s "
+        f"selected {result.selected}, alignment: {result.alignment.describe()}, time {result.timing['total_s']:.1f} s "
         f"({resolve_precision(result.config.precision, result.config.device)} training)"
     )
     if result.model_choice:  # auto: why this model and not another

@@ -39,14 +39,16 @@ def test_a_no_to_every_sample_flips_the_scorer_and_end_of_input_sends_nothing(tm
     try:
         expertise = Watch(client, FleetExpertise, "/scorer/expertise", LATCHED)
         prompts, shown = [], []
-        # "?" explains and shows the full vectors, anything else is asked again; then "n" to all four samples
-        ask = scripted(["?", "maybe", "n", "n", "n", "n"], prompts)
+        # "?" explains and shows the full vectors, anything else is asked again; then "n" to all 14 samples:
+        # the 4 asked for and the scorer's 5 label checks of each label
+        ask = scripted(["?", "maybe"] + ["n"] * 14, prompts)
         assert main(["--n", "4", "--timeout", "120"], ask=ask, show=shown.append) == 0
         text = "\n".join(shown)
-        assert len(prompts) == 6 and all("is this label right? [y/n/?]" in p for p in prompts)
-        assert text.count("] demo_") == 4 and "predicted" in text and "    state  [" in text and "    action [" in text
+        assert len(prompts) == 16 and all("is this label right? [y/n/?]" in p for p in prompts)
+        assert text.count("] demo_") == 14 and "predicted" in text and "    state  [" in text and "    action [" in text
         assert "upside down" in text and "please answer y, n or ?" in text
-        assert "scorer: expert verdict: flipped (0/4 labels right) -> labels flipped" in text
+        checks = "label checks: about 100% of 5 samples called optimal truly are"
+        assert f"scorer: expert verdict: flipped (0/14 labels right; {checks}) -> labels flipped" in text
         client.spin_until(lambda: expertise.last is not None, what="the flipped expertise")
         assert expertise.last.alignment == "flipped"
         # a person who stops answering (Ctrl-D) sends nothing: the scorer keeps its flipped labels

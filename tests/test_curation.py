@@ -314,6 +314,11 @@ def test_report_renders_every_figure_and_learning_curves_only_when_given(scored_
     ]
     text = (tmp_path / "plain.html").read_text()
     assert "α true" in text and "answer (ground truth)" in text  # a simulated fleet: the truth is beside
+    asked = json.loads((run / "model" / "model.json").read_text())["alignment_queries"]
+    checks = sum(q["represents"] > 0 for q in asked)
+    assert checks == 10 and text.count("label check (drawn at random)") == checks  # 5 of each label
+    assert text.count("orientation (confident)") == len(asked) - checks
+    assert "Label checks: of 5 samples drawn at random from those called optimal, about " in text
     trust = json.loads((run / "trust.json").read_text())
     verdict = text.split("<div class='verdict ", 1)[1].split("</div>", 1)[0]
     assert verdict.startswith("bad' id='verdict'><p class='bad'><b>UNTRUSTED</b>") and not trust["trusted"]  # tiny fit

@@ -502,31 +502,32 @@ def test_hostile_chunks_and_unusable_demonstrators_are_rejected_and_the_rest_sco
     too_many = query(201)
     assert not too_many.ok and too_many.message == "n = 201: a query asks for 1 to 200 samples"
     dropped, expired, kept_1, kept_2 = query(), query(), query(), query()  # max_open_queries 3: `dropped` goes
-    first = verdict(kept_2.query_id, [True] * 5)
-    assert first.accepted and first.message == "expert verdict: verified (5/5 labels right)"
-    again = verdict(kept_2.query_id, [False] * 5)
+    n = len(kept_2.samples)
+    assert n == 5 + 2 * 5  # the orientation's 5 and 5 label checks of each label
+    first = verdict(kept_2.query_id, [True] * n)
+    checks = "label checks: about 100% of 5 samples called optimal truly are"
+    assert first.accepted and first.message == f"expert verdict: verified (15/15 labels right; {checks})"
+    again = verdict(kept_2.query_id, [False] * n)
     assert not again.accepted and again.message.startswith(f"query_id {kept_2.query_id!r} is already answered")
-    late = verdict(kept_1.query_id, [False] * 5)  # asked before the verdict: its labels are stale
+    late = verdict(kept_1.query_id, [False] * n)  # asked before the verdict: its labels are stale
     assert not late.accepted and "predates the last flip" in late.message
     second = query()
-    refused = verdict(second.query_id, [False] * 3 + [True] * 2)
+    refused = verdict(second.query_id, [False] * 3 + [True] * (n - 3))
     assert not refused.accepted
     assert refused.message == (
-        "this model already has its verdict (verified, 5/5 labels right); "
+        f"this model already has its verdict, verified (15/15 labels right; {checks}); "
         "to replace it, submit again with override: true"
     )
     assert expertise.last.alignment == "verified"  # the refused verdict changed nothing
-    lost = verdict(dropped.query_id, [True] * 5)
+    lost = verdict(dropped.query_id, [True] * n)
     assert not lost.accepted and "dropped unanswered when more than 3 queries were open" in lost.message
     time.sleep(4.0)
-    gone = verdict(expired.query_id, [True] * 5)
+    gone = verdict(expired.query_id, [True] * n)
     assert not gone.accepted and "expired unanswered after 4 s (query_ttl_s)" in gone.message
     third = query()
-    replaced = verdict(third.query_id, [False] * 5, override=True)
+    replaced = verdict(third.query_id, [False] * n, override=True)
     assert replaced.accepted and replaced.flipped
-    _log_has(
-        client, scorer, "verdict override: expert verdict: flipped (0/5 labels right) replaces the earlier verdict"
-    )
+    _log_has(client, scorer, f"verdict override: expert verdict: flipped (0/15 labels right; {checks}) replaces the")
     client.spin_until(lambda: expertise.last.alignment == "flipped", what="the overridden expertise")
     assert [d.demonstrator_id for d in expertise.last.demonstrators] == dataset.ids  # only the scorable ones
     recorded = json.loads((Path(expertise.last.model_dir) / "model.json").read_text())["skipped_demonstrators"]

@@ -192,17 +192,18 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
     assert latencies and sorted(latencies)[len(latencies) // 2] < 0.1, latencies  # answers while EM trains
     client.spin_until(lambda: status.last.phase == "awaiting_verdict", what="awaiting_verdict")
     query = probe()
-    assert query.ok and len(query.samples) == 5
+    n = len(query.samples)
+    assert query.ok and n == 5 + 2 * 5  # the orientation's 5 and 5 label checks of each label
     wrong_len = client.call(
         SubmitAlignmentVerdict,
         "/scorer/alignment_verdict",
-        SubmitAlignmentVerdict.Request(query_id=query.query_id, label_correct=[False] * 4),
+        SubmitAlignmentVerdict.Request(query_id=query.query_id, label_correct=[False] * (n - 1)),
     )
-    assert not wrong_len.accepted and "4 answers for 5 samples" in wrong_len.message
+    assert not wrong_len.accepted and "14 answers for 15 samples" in wrong_len.message
     unknown = client.call(
         SubmitAlignmentVerdict,
         "/scorer/alignment_verdict",
-        SubmitAlignmentVerdict.Request(query_id="nope", label_correct=[False] * 5),
+        SubmitAlignmentVerdict.Request(query_id="nope", label_correct=[False] * n),
     )
     assert not unknown.accepted and "unknown query_id 'nope'" in unknown.message
     expertise = Watch(client, FleetExpertise, "/scorer/expertise", LATCHED)
@@ -212,7 +213,7 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
     verdict = client.call(
         SubmitAlignmentVerdict,
         "/scorer/alignment_verdict",
-        SubmitAlignmentVerdict.Request(query_id=query.query_id, label_correct=[False] * 5),
+        SubmitAlignmentVerdict.Request(query_id=query.query_id, label_correct=[False] * n),
     )
     assert verdict.accepted and verdict.flipped
     client.spin_until(lambda: expertise.last is not None, what="the flipped expertise")
@@ -223,7 +224,7 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
     stale = client.call(
         SubmitAlignmentVerdict,
         "/scorer/alignment_verdict",
-        SubmitAlignmentVerdict.Request(query_id=query.query_id, label_correct=[True] * 5),
+        SubmitAlignmentVerdict.Request(query_id=query.query_id, label_correct=[True] * n),
     )
     assert not stale.accepted
     assert scorer.stop(signal.SIGTERM) == 0  # clean shutdown

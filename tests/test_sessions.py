@@ -69,7 +69,7 @@ def test_scoring_collects_fits_awaits_the_verdict_publishes_and_saves_the_exchan
     run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT)
     assert not published  # held for the verdict
     asked = session.query(0)
-    assert asked.ok and len(asked.queries) == fast_config.n_queries
+    assert asked.ok and len(asked.queries) == fast_config.n_queries + 2 * fast_config.label_checks
     assert not session.verdict("nope", [], False).ok
     answers = GroundTruthOracle(session.dataset, truth)(asked.queries)
     assert not session.verdict(asked.query_id, answers[:-1], False).ok  # one answer short: refused, nothing changed
@@ -80,8 +80,11 @@ def test_scoring_collects_fits_awaits_the_verdict_publishes_and_saves_the_exchan
     again = session.verdict(asked.query_id, answers, True)
     assert not again.ok and "is already answered" in again.message
     meta = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
-    stored = [(q["demonstrator_id"], q["index"], q["predicted_optimal"]) for q in meta["alignment_queries"]]
-    assert stored == [(q.demonstrator_id, q.index, q.predicted_optimal) for q in asked.queries]
+    stored = [
+        tuple(q[k] for k in ("demonstrator_id", "index", "predicted_optimal", "represents"))
+        for q in meta["alignment_queries"]
+    ]
+    assert stored == [(q.demonstrator_id, q.index, q.predicted_optimal, q.represents) for q in asked.queries]
     assert meta["alignment_answers"] == list(answers) and meta["alignment_answered_by"] == ANSWERED_BY
     part = session.scores("demo_1", 10, 20)
     np.testing.assert_array_equal(part.scores, published[0].result.scores[1][10:20])

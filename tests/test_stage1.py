@@ -92,6 +92,58 @@ def test_answers_that_contradict_both_orientations_leave_f_as_it_is():
     assert decide(ask(True, True, True), [False, False, False]).status == "flipped"  # one side asked: majority
 
 
+def test_label_checks_do_not_vote_and_estimate_the_precision_of_the_label_called_optimal():
+    """Checks drawn at random measure how many samples called optimal truly are, on whichever side
+    the orientation vote leaves optimal, each standing for the samples of its label."""
+    from hetero_il_ros.core.alignment import AlignmentQuery, reread
+
+    def q(i: int, optimal: bool, represents: float = 0.0) -> AlignmentQuery:
+        return AlignmentQuery("d", i, np.zeros(1), np.zeros(1), 0.9 if optimal else 0.1, optimal, represents)
+
+    orientation = [q(0, True), q(1, True), q(2, False), q(3, False)]
+    checks = [q(4 + i, True, 100.0) for i in range(5)] + [q(9 + i, False, 300.0) for i in range(5)]
+    # the confident samples are right; 4 of the 5 checks called optimal are failures
+    right = decide(orientation + checks, [True] * 4 + [True, False, False, False, False] + [True] * 5)
+    assert right.status == "verified" and right.votes == (4, 4)
+    assert right.label_precision == (pytest.approx(0.2), 5)
+    assert "label checks: about 20% of 5 samples called optimal truly are" in right.describe()
+    # wrong checks do not outvote the orientation's samples
+    assert decide(orientation + checks, [True] * 4 + [False] * 10).status == "verified"
+    # flipped: the samples called suboptimal become the optimal ones, and 3 of their 5 checks were
+    # said wrong as labelled, i.e. truly optimal
+    flipped = decide(orientation + checks, [False] * 4 + [True] * 5 + [False, False, False, True, True])
+    assert flipped.flipped and flipped.label_precision == (pytest.approx(0.6), 5)
+    # reread for a fit calling checks 4 (truly optimal), 5 and 9 (failures) optimal and no other:
+    # each weighted by the label it was drawn from
+    other = [np.full(14, 0.1)]
+    other[0][[0, 1, 4, 5, 9]] = 0.9
+    again = reread(right, ["d"], other)
+    share, n = again.label_precision
+    assert n == 3 and share == pytest.approx(100 / (100 + 100 + 300))
+    assert decide(orientation, [True] * 4).label_precision is None  # no checks, no estimate
+    assert decide(orientation + checks, None).label_precision is None  # nobody answered
+
+
+def test_select_queries_adds_label_checks_drawn_at_random_from_each_label_after_the_same_orientation_ones():
+    from hetero_il_ros.core.alignment import select_queries
+
+    ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
+    scores = [np.linspace(0, 1, n) for n in ds.sizes]
+    plain = select_queries(ds, scores, 6, np.random.default_rng(0))
+    checked = select_queries(ds, scores, 6, np.random.default_rng(0), checks=5)
+    assert [(x.demonstrator_id, x.index) for x in checked[:6]] == [(x.demonstrator_id, x.index) for x in plain]
+    assert not any(x.label_check for x in checked[:6])
+    extra = checked[6:]
+    assert len(extra) == 10 and all(x.label_check for x in extra)
+    called = sum(int((s > 0.5).sum()) for s in scores)
+    assert [x.predicted_optimal for x in extra] == [True] * 5 + [False] * 5
+    assert {x.represents for x in extra[:5]} == {called / 5}
+    assert {x.represents for x in extra[5:]} == {(sum(ds.sizes) - called) / 5}
+    assert len({(x.demonstrator_id, x.index) for x in checked}) == 16  # no sample asked twice
+    with pytest.raises(ValueError, match="0 to 200"):
+        select_queries(ds, scores, 6, np.random.default_rng(0), checks=201)
+
+
 def test_homogeneous_fleet_is_refused_with_the_variances(fast_config):
     # the paper's dispersion test alone accepts these restarts (spread left over from the random
     # init); the held-out test refuses them

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from hetero_il_ros.core.alignment import GroundTruthOracle
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.core.trust import (
@@ -84,6 +85,37 @@ def test_a_fit_that_calls_every_operator_all_or_nothing_is_untrusted():
         assert [r for r in verdict.reasons if r.startswith(f"every operator's α̂ is 0 or 1 (within {ALL_OR_NOTHING})")]
     nearly = assess(dataclasses.replace(res, alpha=np.array([0.0, 0.95, 1.0])), dataset)
     assert not [r for r in nearly.reasons if r.startswith("every operator's α̂ is 0 or 1")]
+
+
+def test_an_expert_who_rejects_most_samples_drawn_from_those_called_optimal_makes_the_fit_untrusted():
+    """The clear fleet's fit, right side up by its confident samples: trusted when the expert
+    confirms the label checks (the ground truth), untrusted when 3 of the 5 called optimal are
+    failures to the expert, as on the Swimmer fleets whose f called 36-63 % of π_sub optimal."""
+    dataset, truth, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
+    config = Stage1Config(lr=1e-3, epochs=20, restarts=3, pool="sample")
+    oracle = GroundTruthOracle(dataset, truth)
+    honest = fit_stage1(dataset, config, query=oracle)
+    assert honest.alignment.label_precision[1] == 5 and honest.alignment.label_precision[0] >= 0.8
+    assert assess(honest, dataset).trusted
+
+    def rejecting(queries):
+        answers, rejected = list(oracle(queries)), 0
+        for i, q in enumerate(queries):
+            if q.label_check and q.predicted_optimal and rejected < 3:
+                answers[i], rejected = False, rejected + 1
+        return answers
+
+    doubted = fit_stage1(dataset, config, query=rejecting)
+    assert doubted.alignment.status == "verified" and doubted.alignment.label_precision == (pytest.approx(0.4), 5)
+    np.testing.assert_array_equal(doubted.alpha, honest.alpha)  # the answers change the verdict, not the fit
+    verdict = assess(doubted, dataset)
+    assert not verdict.trusted
+    assert verdict.reasons == (
+        "of 5 samples drawn at random from those called optimal, the expert judged about 40% truly optimal "
+        "(fewer than 50%): f calls many failures optimal, so α̂ overstates the operators who fail that way; "
+        "check the answers, ask more label checks (--label-checks), or score with --model mixture or "
+        "--model consensus",
+    )
 
 
 def test_a_tiny_operator_makes_the_result_untrusted_and_says_who():

@@ -114,7 +114,9 @@ class AlignmentOutcome:
         return sum(w for w, truly in called if truly) / weight, len(called)
 
     def describe(self) -> str:
-        """The verdict with the answers behind it, as the scorer logs and returns it."""
+        """The verdict with the answers behind it, as the scorer and `hetero-il score` report it."""
+        if not self.label_correct:
+            return str(self.status)
         text = f"{self.status} ({sum(self.label_correct)}/{len(self.label_correct)} labels right"
         if self.label_precision is not None:
             share, n = self.label_precision
