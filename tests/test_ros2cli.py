@@ -190,7 +190,7 @@ def test_ros2_run_scores_a_fleet_and_answers_through_the_command_line(tmp_path, 
     query = "service call /scorer/alignment_query hetero_il_msgs/srv/GetAlignmentQuery '{n: 5}'"
     response = until("an alignment query", lambda: "ok=True" in (out := ros2(query)) and out, timeout=180)
     query_id, answers = alignment_answers(response, labels)
-    assert len(answers) == 5
+    assert len(answers) == 5 + 2 * 5  # and the scorer's 5 label checks of each label
     verdict = ros2(
         "service call /scorer/alignment_verdict hetero_il_msgs/srv/SubmitAlignmentVerdict "
         f"'{{query_id: {query_id}, label_correct: [{', '.join(str(a).lower() for a in answers)}]}}'"
@@ -198,7 +198,7 @@ def test_ros2_run_scores_a_fleet_and_answers_through_the_command_line(tmp_path, 
     assert "accepted=True" in verdict, verdict
     again = ros2(
         "service call /scorer/alignment_verdict hetero_il_msgs/srv/SubmitAlignmentVerdict "
-        f"'{{query_id: {query_id}, label_correct: [{', '.join(['true'] * 5)}]}}'"
+        f"'{{query_id: {query_id}, label_correct: [{', '.join(['true'] * len(answers))}]}}'"
     )
     assert "accepted=False" in again and "already" in again, again
 
