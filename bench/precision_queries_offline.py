@@ -1,4 +1,5 @@
-"""What random "called optimal" queries would flag, worked out from stored bench/stage1.py results.
+"""What the label checks (core/alignment.py) would flag, worked out from stored bench/stage1.py results:
+their expected effect on fits stored before they existed, and for any number k of checks.
 
     .venv/bin/python bench/precision_queries_offline.py \
         bench/results/issue12/stage1_{HalfCheetah,Hopper,Swimmer,Walker2d}-v5_drawn.json \
@@ -7,8 +8,8 @@
 
 The alignment queries ask about each label's most confident samples, which settles f's orientation
 but not whether the samples called optimal are mostly optimal: a fit can call a third of π_sub's
-samples optimal and still have its confident ones right. Asking about k samples drawn at random
-from all those called optimal measures the labels' precision. With a perfect expert, a rule that
+samples optimal and still have its confident ones right. The label checks, k samples drawn at
+random from all those called optimal, measure the labels' precision. With a perfect expert, a rule that
 flags a fit when fewer than half of the k are confirmed flags it with probability
 P(Binomial(k, precision) < k/2), and every stored result records its precision, so the rule's
 expected effect on every stored fit follows without fitting anything. An expert wrong with
@@ -26,10 +27,15 @@ from pathlib import Path
 
 from stage1_targets import load_rows
 
+from hetero_il_ros.core.alignment import MIN_LABEL_PRECISION
+
 
 def flag_probability(precision: float, k: int) -> float:
-    """P(fewer than half of k random 'called optimal' samples are confirmed), each with P `precision`."""
-    return sum(comb(k, j) * precision**j * (1 - precision) ** (k - j) for j in range(k + 1) if 2 * j < k)
+    """P(the label checks flag a fit: under MIN_LABEL_PRECISION of k random 'called optimal' samples
+    confirmed, each with P `precision`)."""
+    return sum(
+        comb(k, j) * precision**j * (1 - precision) ** (k - j) for j in range(k + 1) if j / k < MIN_LABEL_PRECISION
+    )
 
 
 def confirmed(fit: dict, expert_error: float) -> float:
