@@ -192,19 +192,24 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     nor inverted, and neither orientation can be trusted: on HalfCheetah's low test such answers
     came from fits off by one whole episode, where flipping helped some and hurt others equally.
     They give "inconsistent", which the user sees, and f is left as it is. A tie or silence leaves
-    f as it is too. Label checks do not vote: they were drawn at random, not where an inversion
-    shows, and measure the labels' precision instead (AlignmentOutcome.label_precision)."""
+    f as it is too. Whether a label is mostly right is read from all its answers, the label checks'
+    with the confident ones': the checks are a fair sample of the label, and more answers keep a
+    careless expert from looking inconsistent (with 3 and 2 confident answers, one wrong answer in
+    five made 3 of 8 correct Hopper fits inconsistent). The flip itself is voted by the confident
+    samples alone, where an inversion shows; the checks also measure the labels' precision
+    (AlignmentOutcome.label_precision)."""
     if answers is None:
         return AlignmentOutcome(AlignmentStatus.NO_ANSWER, tuple(queries))
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
-    pairs = [(q, a) for q, a in zip(queries, answers, strict=True) if not q.label_check]
+    pairs = list(zip(queries, answers, strict=True))
     leans = {_lean([a for q, a in pairs if q.predicted_optimal == side]) for side in (True, False)}
     if {1, -1} <= leans:  # one label mostly right, the other mostly wrong
         status = AlignmentStatus.INCONSISTENT
     else:
-        status = AlignmentStatus.FLIPPED if _lean([a for _, a in pairs]) < 0 else AlignmentStatus.VERIFIED
+        flip = _lean([a for q, a in pairs if not q.label_check]) < 0
+        status = AlignmentStatus.FLIPPED if flip else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
 
 
