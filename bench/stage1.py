@@ -192,6 +192,9 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--query-trials", type=int, default=200)
     parser.add_argument(
+        "--expert-error", type=float, default=0.0, help="P(an answer of the fit's expert is wrong): a careless expert"
+    )
+    parser.add_argument(
         "--stochastic",
         action=argparse.BooleanOptionalAction,
         default=False,
@@ -236,7 +239,8 @@ def main() -> None:
                     truth = load_ground_truth(Path(tmp) / "fleet", recs)
                 labels = truth.aligned(dataset)
                 true_alpha = truth.realised_alphas(dataset)
-                oracle = GroundTruthOracle(dataset, truth)
+                oracle = GroundTruthOracle(dataset, truth)  # the query ablation adds its own errors
+                expert = GroundTruthOracle(dataset, truth, args.expert_error, seed) if args.expert_error else oracle
                 for name in args.variants:
                     cfg = dataclasses.replace(VARIANTS[name], seed=seed)
                     row = {
@@ -252,7 +256,7 @@ def main() -> None:
                         "operator_kinds": suboptimal_kinds(kind, m, seed, calibration),
                     }
                     try:
-                        res = fit_stage1(dataset, cfg, query=oracle)
+                        res = fit_stage1(dataset, cfg, query=expert)
                     except NotIdentifiableError as err:
                         row.update(refused=str(err))
                         rows.append(row)

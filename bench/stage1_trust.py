@@ -90,7 +90,7 @@ def main() -> None:
                 labels = load_ground_truth(fleet, recordings)
                 truth = labels.realised_alphas(dataset)
             row = {"kind": kind, "seed": seed, "alpha_true": truth.tolist()}
-            expert = expert_for(dataset, labels, args.expert_error, seed) if args.expert else None
+            expert = GroundTruthOracle(dataset, labels, args.expert_error, seed) if args.expert else None
             try:
                 config = Stage1Config(seed=seed, n_queries=Stage1Config.n_queries if expert else 0)
                 res = fit_stage1(dataset, config, query=expert)
@@ -134,12 +134,6 @@ def main() -> None:
             f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
             f"{flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
         )
-
-
-def expert_for(dataset, labels, error: float, seed: int) -> Callable:
-    """The ground truth answering alignment queries, each answer wrong with probability `error`."""
-    oracle, rng = GroundTruthOracle(dataset, labels), np.random.default_rng([seed, 7])
-    return lambda queries: [a != (rng.random() < error) for a in oracle(queries)]
 
 
 if __name__ == "__main__":

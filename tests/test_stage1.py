@@ -153,6 +153,21 @@ def test_select_queries_adds_label_checks_drawn_at_random_from_each_label_after_
         select_queries(ds, scores, 6, np.random.default_rng(0), checks=201)
 
 
+def test_a_careless_oracle_gets_the_asked_share_of_answers_wrong_and_a_seed_repeats_them():
+    from hetero_il_ros.core.alignment import select_queries
+
+    ds, truth, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
+    scores = [np.linspace(0, 1, n) for n in ds.sizes]
+    queries = select_queries(ds, scores, 200, np.random.default_rng(0), checks=200)
+    right = GroundTruthOracle(ds, truth)(queries)
+    careless = GroundTruthOracle(ds, truth, error=0.2, seed=3)(queries)
+    wrong = np.mean([a != b for a, b in zip(right, careless, strict=True)])
+    assert 0.15 < wrong < 0.25 and careless == GroundTruthOracle(ds, truth, error=0.2, seed=3)(queries)
+    assert GroundTruthOracle(ds, truth, error=1.0)(queries) == [not a for a in right]
+    with pytest.raises(ValueError, match="probability"):
+        GroundTruthOracle(ds, truth, error=1.5)
+
+
 def test_homogeneous_fleet_is_refused_with_the_variances(fast_config):
     # the paper's dispersion test alone accepts these restarts (spread left over from the random
     # init); the held-out test refuses them

@@ -235,10 +235,17 @@ def _lean(answers: Sequence[bool]) -> int:
 
 
 class GroundTruthOracle:
-    """Answers alignment queries from a simulated fleet's labels, as a careful expert would."""
+    """Answers alignment queries from a simulated fleet's labels, as a careful expert would, or, with
+    `error`, as a careless one: each answer wrong with that probability (seeded by `seed`)."""
 
-    def __init__(self, dataset: FleetDataset, truth: GroundTruth):
+    def __init__(self, dataset: FleetDataset, truth: GroundTruth, error: float = 0.0, seed: int = 0):
+        if not 0.0 <= error <= 1.0:
+            raise ValueError(f"error is a probability, got {error}")
         self._labels = dict(zip(dataset.ids, truth.aligned(dataset), strict=False))
+        self._error, self._rng = error, np.random.default_rng([seed, 7])
 
     def __call__(self, queries: Sequence[AlignmentQuery]) -> list[bool]:
-        return [bool(self._labels[q.demonstrator_id][q.index]) == q.predicted_optimal for q in queries]
+        right = [bool(self._labels[q.demonstrator_id][q.index]) == q.predicted_optimal for q in queries]
+        if not self._error:
+            return right
+        return [a != (self._rng.random() < self._error) for a in right]
