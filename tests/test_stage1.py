@@ -102,21 +102,26 @@ def test_label_checks_do_not_vote_and_estimate_the_precision_of_the_label_called
 
     orientation = [q(0, True), q(1, True), q(2, False), q(3, False)]
     checks = [q(4 + i, True, 100.0) for i in range(5)] + [q(9 + i, False, 300.0) for i in range(5)]
-    # the confident samples are right, but 4 of the 5 checks called optimal are failures: that label
-    # is mostly wrong (3 of 7 answers right), the other right, and f is neither right nor inverted
+    # the confident samples are right, but 4 of the 5 checks called optimal are failures: the
+    # checks contradict each other's label, the confident answers do not, so f stands (verified)
+    # and the estimate says how many of its "optimal" samples truly are
     right = decide(orientation + checks, [True] * 4 + [True, False, False, False, False] + [True] * 5)
-    assert right.status == "inconsistent" and right.votes == (4, 4)
+    assert right.status == "verified" and right.votes == (4, 4)
     assert right.label_precision == (pytest.approx(0.2), 5)
     assert "label checks: about 20% of 5 samples called optimal truly are" in right.describe()
     # with 3 of the 5 confirmed, the label is mostly right
     fair = decide(orientation + checks, [True] * 4 + [True, True, True, False, False] + [True] * 5)
     assert fair.status == "verified" and fair.label_precision == (pytest.approx(0.6), 5)
-    # checks wrong on both labels do not outvote the confident samples on the flip
-    assert decide(orientation + checks, [True] * 4 + [False] * 10).status == "verified"
-    # one careless answer among the confident ones: the checks keep each label's majority
-    careless = [True, False, True, False] + [True] * 10  # one of each label's confident samples wrong
-    assert decide(orientation + checks, careless).status == "verified"
-    assert decide(orientation, careless[:4]).status == "verified"  # ties: as before
+    # checks wrong on both labels: f is upside down on the samples they stand for, and they outvote
+    # the 4 confident answers
+    assert decide(orientation + checks, [True] * 4 + [False] * 10).status == "flipped"
+    # a careless answer makes the confident ones contradict each other's label; the checks do not
+    slip = [q(20, True), q(21, True), q(22, True), q(23, False), q(24, False)]  # 3 and 2, as select_queries asks
+    assert decide(slip, [True, False, False, True, True]).status == "inconsistent"  # no checks: as before
+    assert decide(slip + checks, [True, False, False, True, True] + [True] * 10).status == "verified"
+    # the confident answers and the checks both contradict the labels: inconsistent, f kept
+    both = decide(slip + checks, [False, False, False, True, True] + [False] * 5 + [True] * 5)
+    assert both.status == "inconsistent" and not both.flipped
     # inverted: the samples called suboptimal become the optimal ones, and 3 of their 5 checks were
     # said wrong as labelled, i.e. truly optimal
     inverted = [False] * 4 + [False, False, False, False, True] + [False, False, False, True, True]

@@ -192,24 +192,27 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     nor inverted, and neither orientation can be trusted: on HalfCheetah's low test such answers
     came from fits off by one whole episode, where flipping helped some and hurt others equally.
     They give "inconsistent", which the user sees, and f is left as it is. A tie or silence leaves
-    f as it is too. Whether a label is mostly right is read from all its answers, the label checks'
-    with the confident ones': the checks are a fair sample of the label, and more answers keep a
-    careless expert from looking inconsistent (with 3 and 2 confident answers, one wrong answer in
-    five made 3 of 8 correct Hopper fits inconsistent). The flip itself is voted by the confident
-    samples alone, where an inversion shows; the checks also measure the labels' precision
-    (AlignmentOutcome.label_precision)."""
+    f as it is too.
+
+    With label checks, a label's lean is read twice, from its confident answers and from all of
+    them, and only a contradiction in both is "inconsistent": with 3 and 2 confident answers, an
+    expert wrong one time in five made 4 of 10 right Hopper fits inconsistent, and the checks, a
+    fair sample of each label, outvote such slips. A contradiction in the checks alone is a fit
+    that calls many failures optimal, or, inverted, many optimal samples failures: the flip (a
+    majority of all answers) still rights what the confident samples show to be upside down, and
+    the checks' estimate of the labels' precision (AlignmentOutcome.label_precision) says the rest.
+    """
     if answers is None:
         return AlignmentOutcome(AlignmentStatus.NO_ANSWER, tuple(queries))
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
     pairs = list(zip(queries, answers, strict=True))
-    leans = {_lean([a for q, a in pairs if q.predicted_optimal == side]) for side in (True, False)}
-    if {1, -1} <= leans:  # one label mostly right, the other mostly wrong
+    confident = [(q, a) for q, a in pairs if not q.label_check]
+    if _contradicts(confident) and _contradicts(pairs):
         status = AlignmentStatus.INCONSISTENT
     else:
-        flip = _lean([a for q, a in pairs if not q.label_check]) < 0
-        status = AlignmentStatus.FLIPPED if flip else AlignmentStatus.VERIFIED
+        status = AlignmentStatus.FLIPPED if _lean(answers) < 0 else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
 
 
@@ -227,6 +230,11 @@ def reread(outcome: AlignmentOutcome, ids: Sequence[str], scores: Sequence[np.nd
         queries.append(replace(q, score=score, predicted_optimal=score > 0.5))
         answers.append((score > 0.5) == (q.predicted_optimal == right))
     return decide(queries, answers)
+
+
+def _contradicts(pairs: Sequence[tuple[AlignmentQuery, bool]]) -> bool:
+    """One label's answers mostly "right", the other's mostly "wrong"."""
+    return {1, -1} <= {_lean([a for q, a in pairs if q.predicted_optimal == side]) for side in (True, False)}
 
 
 def _lean(answers: Sequence[bool]) -> int:
