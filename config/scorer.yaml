@@ -42,6 +42,8 @@
     batch_size: 1000
     # alignment queries asked of the expert (>= 0)
     n_queries: 5
+    # with each alignment query, samples drawn at random from each label for the expert to check (the labels' precision: too few confirmed optimal marks the result untrusted) (0 to 200)
+    label_checks: 5
     # random seed (>= 0)
     seed: 0
     # torch device: cpu, or cuda where present

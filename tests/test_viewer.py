@@ -151,7 +151,7 @@ def test_a_flip_logs_the_second_result_and_its_scores_as_revision_2(tmp_path):
     viewer = open_viewer(rerun_settings(tmp_path / "r.rrd"), None, FleetView.of(dataset))
     viewer.on_result(result, assess(result, dataset))
     viewer.on_result(result, assess(result, dataset))  # unchanged: no second copy of the scores
-    result.apply_alignment(AlignmentOutcome("flipped", (), (False,)))
+    result.apply_alignment(AlignmentOutcome("flipped"))
     viewer.on_result(result, trust := assess(result, dataset))
     viewer.close()
     _, rows = read_recording(tmp_path / "r.rrd")
