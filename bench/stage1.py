@@ -240,7 +240,7 @@ def main() -> None:
                 labels = truth.aligned(dataset)
                 true_alpha = truth.realised_alphas(dataset)
                 oracle = GroundTruthOracle(dataset, truth)  # the query ablation adds its own errors
-                expert = GroundTruthOracle(dataset, truth, args.expert_error, seed) if args.expert_error else oracle
+                expert = GroundTruthOracle(dataset, truth, args.expert_error, seed)
                 for name in args.variants:
                     cfg = dataclasses.replace(VARIANTS[name], seed=seed)
                     row = {

@@ -11,6 +11,7 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import e_step, fit_stage1, train_scoring_model
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.scoring_model import ScoringModel
+from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.synthetic import synthetic_fleet
 
 GENERAL = np.linspace(0.1, 0.9, 6)
@@ -156,6 +157,8 @@ def test_select_queries_adds_label_checks_drawn_at_random_from_each_label_after_
     assert len({(x.demonstrator_id, x.index) for x in checked}) == 16  # no sample asked twice
     with pytest.raises(ValueError, match="0 to 200"):
         select_queries(ds, scores, 6, np.random.default_rng(0), checks=201)
+    with pytest.raises(ValueError, match=r"label_checks must lie in 0\.\.200"):  # before a fit, not after
+        Stage1Config(label_checks=201)
 
 
 def test_a_careless_oracle_gets_the_asked_share_of_answers_wrong_and_a_seed_repeats_them():

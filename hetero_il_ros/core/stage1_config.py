@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from hetero_il_ros.core.alignment import MAX_QUERY_SAMPLES
 from hetero_il_ros.core.pooling import POOLS
 from hetero_il_ros.core.precision import check_precision
 
@@ -59,8 +60,8 @@ class Stage1Config:
         if self.pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
         check_precision(self.precision)
-        if self.label_checks < 0:
-            raise ValueError(f"label_checks must be >= 0 (0: none), got {self.label_checks}")
+        if not 0 <= self.label_checks <= MAX_QUERY_SAMPLES:  # here, not after the fit, when the query is made
+            raise ValueError(f"label_checks must lie in 0..{MAX_QUERY_SAMPLES} (0: none), got {self.label_checks}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0 (0: one per core), got {self.workers}")
         if min(self.restarts, self.epochs, self.e_step_every, self.batch_size, self.pool_steps) < 1:
