@@ -249,8 +249,13 @@ def test_colcon_builds_both_packages_and_ros2_run_works_from_its_install(tmp_pat
 
     write_fleet(tmp_path / "fleet", samples=200)
     ingest = ros_run("ingest", [f"fleet:={tmp_path / 'fleet'}"], install)
-    summary = echo_once("/fleet/ingest_summary", "hetero_il_msgs/msg/IngestSummary", install)
-    assert summary["finished"] and {r["demonstrator_id"]: r["accepted"] for r in summary["reports"]} == {
+    summary = until(
+        "the finished ingest summary",  # ingest latches progress summaries before the final one
+        lambda: (
+            (s := echo_once("/fleet/ingest_summary", "hetero_il_msgs/msg/IngestSummary", install))["finished"] and s
+        ),
+    )
+    assert {r["demonstrator_id"]: r["accepted"] for r in summary["reports"]} == {
         "demo_0": 200,
         "demo_1": 200,
         "demo_2": 200,
