@@ -47,6 +47,10 @@ from hetero_il_ros.core.stage2.reward import log_score, relabel_replay_buffer
 from hetero_il_ros.core.stage2.trainer import EVAL_SEED
 
 LAST = 5  # the paper reports the mean over the last five checkpoints
+REFERENCE_EPISODES = (
+    100  # episodes behind each shipped policy's reference return (π*'s standard error ≤ 5 % on every task)
+)
+REFERENCE_SEED = 900_000  # their start states, apart from every evaluation's (EVAL_SEED + seed)
 SAC_TRUE = "sac_true_reward_oracle"  # plain SAC on the env's reward: reads what imitation may not
 
 
@@ -54,7 +58,7 @@ def main() -> None:
     parser = build_parser()
     args = parser.parse_args()
     if args.merge:
-        merge(args.merge, args.out)
+        merge(args.merge, args.out, args.policies)
         return
     run(args)
 
@@ -112,8 +116,8 @@ def run(args: argparse.Namespace) -> None:
     meta = run_meta(
         env_id=env_id,
         budget={**budget, "sac": dataclasses.asdict(budget["sac"]), "iterations": args.iterations},
-        reference_returns={n: p.metadata.get("reeval_return_mean") for n, p in (("*", optimal), ("sub", sub))},
         samples=args.samples,
+        **measure_references(optimal, sub),
     )
     rows: list[dict] = []
     for seed in args.seeds:  # seed-major: a run cut short still covers every test and method
@@ -143,8 +147,33 @@ def report(out: Path, meta: dict, rows: list[dict]) -> None:
     print(summarise(rows, meta))
 
 
-def merge(paths: list[Path], out: Path) -> None:
-    """Report several result files of one task and budget (e.g. one process per test) as one run."""
+def measure_references(optimal, sub) -> dict:
+    """meta's `reference_returns` (what "÷ π*" divides by) and `reference_detail`: each shipped policy's
+    mean true return over REFERENCE_EPISODES start states of their own, with its spread.
+
+    Why not the return stored when the policy was selected: that is a 10-episode mean of the best of
+    several snapshots, so it is biased upward (the best of noisy means) and, for a policy that falls
+    in some episodes (Walker2d's π*: a standard deviation of half its mean), uncertain by more than
+    the margins the targets are set at. The stored figure stays in `reference_detail`.
+    """
+    detail = {}
+    for name, policy in (("*", optimal), ("sub", sub)):
+        returns = evaluate(policy, policy.metadata["env_id"], REFERENCE_EPISODES, seed=REFERENCE_SEED)
+        detail[name] = {
+            "mean": float(returns.mean()),
+            "std": float(returns.std()),
+            "standard_error": float(returns.std() / np.sqrt(len(returns))),
+            "episodes": len(returns),
+            "seed": REFERENCE_SEED,
+            "stored": policy.metadata.get("reeval_return_mean"),
+        }
+    return {"reference_returns": {n: d["mean"] for n, d in detail.items()}, "reference_detail": detail}
+
+
+def merge(paths: list[Path], out: Path, policies: Path) -> None:
+    """Report several result files of one task and budget (e.g. one process per test) as one run.
+    Files written before the bench measured its reference returns get them measured now, from
+    `policies`, which must be the task's."""
     loaded = [json.loads(p.read_text()) for p in paths]
     metas = [d["meta"] for d in loaded]
     for p, m in zip(paths[1:], metas[1:], strict=True):
@@ -153,6 +182,11 @@ def merge(paths: list[Path], out: Path) -> None:
     for m in metas:  # results written before meta held the fleet size: the command says it
         m.setdefault("samples", build_parser().parse_args(m["command"].split()[1:]).samples)
     meta = {**metas[0], "command": [m["command"] for m in metas], "merged_from": [str(p) for p in paths]}
+    if "reference_detail" not in meta:
+        optimal, sub = load_policies(policies)
+        if optimal.metadata["env_id"] != meta["env_id"]:
+            raise SystemExit(f"--policies {policies} is {optimal.metadata['env_id']}'s, the results {meta['env_id']}'s")
+        meta.update(measure_references(optimal, sub))
     rows = [r for d in loaded for r in d["rows"]]
     out.mkdir(parents=True, exist_ok=True)
     write(out, meta, rows)
@@ -333,14 +367,18 @@ def labelling(row: dict, samples: int) -> dict[str, float] | None:
 
 
 def summarise(rows: list[dict], meta: dict) -> str:
-    """Per test and method; π* is the shipped optimal policy's re-evaluated return."""
+    """Per test and method; π* is the shipped optimal policy's mean return (`measure_references`), and
+    the ratio to the return stored at its selection is beside it."""
     samples, optimal = meta["samples"], meta["reference_returns"]["*"]
+    ref = meta["reference_detail"]["*"]
     lines = [
-        f"| test | method | seeds | return, mean of last {LAST} iterations (mean ± std over seeds) | ÷ π* | "
+        f"| test | method | seeds | return, mean of last {LAST} iterations (mean ± std over seeds) | "
+        f"÷ π* ({ref['mean']:.0f} ± {ref['standard_error']:.0f}, {ref['episodes']} episodes) | "
+        f"÷ π* as stored ({ref['stored']:.0f}) | "
         "live actor ÷ π* (the policy handed out is the average) | "
         "best iteration | D_opt accuracy / precision | TP / TN / FP / FN (mean) | "
         "env steps/s, whole iteration but evaluation | env steps/s, SAC phase (iterations ≥ 2) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for test, method in dict.fromkeys((r["test"] or "any", r["method"]) for r in rows):
         sel = [r for r in rows if (r["test"] or "any", r["method"]) == (test, method)]
@@ -359,7 +397,8 @@ def summarise(rows: list[dict], meta: dict) -> str:
         phase = [it["timing"]["sac_steps_per_s"] for r in sel for it in r["log"][1:] if "sac_s" in it["timing"]]
         lines.append(
             f"| {test} | {method} | {len(sel)} | {last.mean():.0f} ± {last.std():.0f} | {last.mean() / optimal:.2f} | "
-            f"{live} | {best:.0f} | {quality} | {counts} | {_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
+            f"{last.mean() / ref['stored']:.2f} | {live} | {best:.0f} | {quality} | {counts} | "
+            f"{_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
         )
     return "\n".join(lines)
 
