@@ -161,6 +161,22 @@ def test_select_queries_adds_label_checks_drawn_at_random_from_each_label_after_
         Stage1Config(label_checks=201)
 
 
+def test_a_fit_that_calls_every_sample_optimal_gets_its_checks_from_that_label_alone():
+    """No sample to check on the empty label: the query holds the other label's checks, and the
+    expert's answers judge them (this divided by zero before)."""
+    from hetero_il_ros.core.alignment import select_queries
+
+    ds, truth, _ = synthetic_fleet(GENERAL[-3:], samples=400, separation=6.0, seed=4)  # mostly optimal
+    scores = [np.full(n, 0.9) for n in ds.sizes]
+    queries = select_queries(ds, scores, 5, np.random.default_rng(0), checks=5)
+    assert len(queries) == 10 and all(q.predicted_optimal for q in queries)
+    assert [q.label_check for q in queries] == [False] * 5 + [True] * 5
+    assert {q.represents for q in queries[5:]} == {sum(ds.sizes) / 5}
+    outcome = decide(queries, GroundTruthOracle(ds, truth)(queries))
+    share, n = outcome.label_precision
+    assert outcome.status == "verified" and n == 5 and share == sum(outcome.label_correct[5:]) / 5
+
+
 def test_a_careless_oracle_gets_the_asked_share_of_answers_wrong_and_a_seed_repeats_them():
     from hetero_il_ros.core.alignment import select_queries
 

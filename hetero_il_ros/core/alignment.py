@@ -161,13 +161,19 @@ def select_queries(
         take = min(want[optimal], len(pools[optimal]))
         chosen += [pools[optimal][i] for i in rng.choice(len(pools[optimal]), size=take, replace=False)]
     represents = [0.0] * len(chosen)
-    if checks:
-        asked = set(chosen)
+    if checks:  # over the fleet's samples numbered in one run, demonstrator by demonstrator
+        starts = np.cumsum([0, *(len(s) for s in scores)])
+        flat = np.concatenate([np.asarray(s) for s in scores]) > 0.5
+        asked = np.array([starts[d] + r for d, r in chosen], dtype=np.int64)
         for optimal in (True, False):
-            pool = [(d, int(r)) for d, s in enumerate(scores) for r in np.flatnonzero((s > 0.5) == optimal)]
-            free = [i for i, dr in enumerate(pool) if dr not in asked]
+            pool = np.flatnonzero(flat == optimal)
+            free = pool[~np.isin(pool, asked)]
             take = min(checks, len(free))
-            chosen += [pool[free[i]] for i in rng.choice(len(free), size=take, replace=False)]
+            if not take:  # f gives this label to no sample, or only to those already asked
+                continue
+            for i in free[rng.choice(len(free), size=take, replace=False)]:
+                d = int(np.searchsorted(starts, i, side="right")) - 1
+                chosen.append((d, int(i - starts[d])))
             represents += [len(pool) / take] * take
     demos = dataset.demonstrations
     return [
