@@ -16,7 +16,7 @@ from hetero_il_ros.core.fleet_sim import mixture_demonstrator
 from hetero_il_ros.core.pooling import pool_scores
 from hetero_il_ros.core.stage2 import METHODS, SACConfig, Stage2Config, Stage2Trainer
 from hetero_il_ros.core.stage2.actor import StandardisedStates, scaled_actions
-from hetero_il_ros.core.stage2.demo_replay import successor_rows
+from hetero_il_ros.core.stage2.demo_replay import successor_rows, terminated_rows
 from hetero_il_ros.core.stage2.reward import buffer_transitions, log_score
 from hetero_il_ros.core.stage2.trainer import EVAL_SEED
 
@@ -296,6 +296,39 @@ def test_demonstration_replay_fills_its_share_of_every_minibatch_with_d_opts_tra
     assert not batch.dones[32:].any()
     expected = log_score(t.f, *t._split(t.x[rows]), t.config.log_f_floor, t.config.shift_reward)
     np.testing.assert_allclose(batch.rewards[32:, 0].numpy(), expected, rtol=1e-6)
+
+
+def test_terminated_rows_are_early_episode_ends_with_another_episode_recorded_after():
+    states = np.arange(16, dtype=np.float32).reshape(8, 2)
+    actions = np.zeros((8, 1), np.float32)
+    dataset = FleetDataset.from_arrays(
+        {"a": (states[:6], actions[:6]), "b": (states[6:] + 100, actions[6:])},
+        episodes={"a": np.array([0, 0, 0, 1, 1, 1]), "b": np.array([4, 5])},
+        steps={"a": np.array([0, 1, 2, 0, 1, 2]), "b": np.array([8, 0])},
+    )
+    # a: episode 0 ends at step 2 and episode 1 follows; episode 1 is the recording's last (cut by
+    # the budget, perhaps); b: episode 4 ends at step 8, which is the time limit's last step at 9
+    np.testing.assert_array_equal(
+        terminated_rows(dataset, None), [False, False, True, False, False, False, True, False]
+    )
+    np.testing.assert_array_equal(terminated_rows(dataset, 9), [False, False, True, False, False, False, False, False])
+
+
+def test_demonstration_terminals_make_d_opts_early_episode_ends_terminal_transitions(fleet):
+    t = trainer(fleet, tiny("scoring_rlpd", demo_terminals=True))
+    [record] = t.run(1)
+    buf = t.sac.replay_buffer
+    ended = terminated_rows(fleet[0], 1000)  # Hopper-v5's time limit
+    successor = successor_rows(fleet[0])
+    starts = np.intersect1d(t.positives, np.flatnonzero((successor >= 0) | ended))
+    assert record.demo_transitions == len(starts) and np.intersect1d(starts, np.flatnonzero(ended)).size > 0
+    states = t._split(t.x)[0]
+    batch = buf.sample(4096)
+    rows = [int(np.flatnonzero((states == o).all(axis=1))[0]) for o in batch.observations[2048:].numpy()]
+    np.testing.assert_array_equal(batch.dones[2048:, 0].numpy().astype(bool), ended[rows])
+    assert ended[rows].any()
+    with pytest.raises(ValueError, match="demo_terminals"):
+        dataclasses.replace(METHODS["scoring"], demo_terminals=True)
 
 
 def test_successor_rows_follow_steps_inside_episodes_only():

@@ -78,6 +78,10 @@ class Stage2Config:
     demo_ratio    RL methods: this share of every SAC minibatch is the positive set's own
                   transitions (s, a, s'), rewarded by the same learned reward (RLPD's symmetric
                   sampling is 0.5; demo_replay.py). Needs the fleet's episode and step numbers.
+    demo_terminals  with demo_ratio: an episode that ended before the task's time limit, with
+                  another recorded after it, ended by termination, and its last row is a terminal
+                  transition in the replay (demo_replay.terminated_rows); off: no demonstration
+                  transition is terminal, as a recording does not say why an episode ended.
     f_precision   the arithmetic of f's updates (core/precision.py): auto is bfloat16 where the CPU
                   computes it natively, which cut an iteration's f updates and relabelling from 3.1 s
                   to 1.8 s on Hopper and moved f by 2e-4 against float32's 0.28 (tests/test_precision.py).
@@ -120,6 +124,7 @@ class Stage2Config:
     bc_weight: float = 0.0  # RL methods: + bc_weight · mean|Q| · MSE on the positives in SAC's actor loss (learner.py)
     demo_ratio: float = 0.0  # RL methods: share of each SAC minibatch drawn from the positives' transitions
     critic_layer_norm: bool = False  # RL methods: LayerNorm critics (critics.py)
+    demo_terminals: bool = False  # with demo_ratio: early episode ends read as terminations (see above)
     standardise_states: bool = True
     actor_average: float = 0.0
     eval_episodes: int = 5  # deterministic episodes on the true reward after every iteration
@@ -145,6 +150,9 @@ class Stage2Config:
         )
         check(self.demo_weights == "uniform" or self.reward_model == "gail", "WGAIL weights need reward_model='gail'")
         check(0.0 <= self.demo_ratio < 1.0, f"demo_ratio must lie in [0, 1), got {self.demo_ratio}")
+        check(
+            not self.demo_terminals or self.demo_ratio > 0, "demo_terminals shape demonstration replay: set demo_ratio"
+        )
         check(
             (self.demo_ratio == 0 and not self.critic_layer_norm) or self.learns_from_reward,
             "demo_ratio and critic_layer_norm shape SAC: they need a reward model",

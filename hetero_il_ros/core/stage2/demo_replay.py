@@ -6,8 +6,11 @@ agent's in every minibatch — half and half — with layer-normalised critics (
 reaches expert returns in a small fraction of plain SAC's steps. Here the offline data are the
 demonstrations Stage 1 trusts: bags are sequential, so within an episode the row of step t + 1 is
 the successor of step t, and (s, a, s') is known. An episode's last recorded row has no successor,
-and whether the episode ended there by termination is not recorded, so it is left out; no
-demonstration transition is ever terminal.
+and whether the episode ended there by termination is not recorded, so by default it is left out
+and no demonstration transition is terminal. With `terminated_rows` (Stage2Config.demo_terminals)
+an episode that ended before the task's time limit, and after which the demonstrator recorded
+another, is read as terminated there: its last row is a terminal transition, so the critic learns
+from the demonstrations too that a fall ends the reward.
 
 Which rows: D_opt, the positive set Stage 2 keeps (`set_rows` when it is relabelled), so the
 critic learns the value of what f calls optimal. Rewards: the same log f as the agent's, recomputed
@@ -46,6 +49,29 @@ def successor_rows(dataset: FleetDataset) -> np.ndarray:
     return np.concatenate(out)
 
 
+def terminated_rows(dataset: FleetDataset, time_limit: int | None) -> np.ndarray:
+    """For every row in `features()` order, whether its episode terminated right after it.
+
+    That is read from the recording alone: the row is its episode's last, the episode is shorter
+    than `time_limit` steps (None: no limit, every episode that ended early counts), and the
+    demonstrator's next row starts a new episode at step 0 — so the end of a recording (the sample
+    budget may cut its last episode) does not read as a termination. An episode whose last rows
+    were dropped as non-finite reads as ending at its last kept row; so does one the operator
+    stopped early by hand, which is why this is an option.
+    """
+    if not all(d.episodes is not None and d.steps is not None for d in dataset):
+        raise FleetError("demonstration terminals need each sample's episode and step numbers, and this fleet has none")
+    out = []
+    for d in dataset:
+        episodes, steps = np.asarray(d.episodes, np.int64), np.asarray(d.steps, np.int64)
+        ended = np.zeros(len(d), bool)
+        ended[:-1] = (episodes[1:] != episodes[:-1]) & (steps[1:] == 0)
+        if time_limit is not None:
+            ended &= steps + 1 < time_limit
+        out.append(ended)
+    return np.concatenate(out)
+
+
 class DemoReplayBuffer(ReplayBuffer):
     """SB3's replay buffer whose `sample` draws `demo_ratio` of each batch from demonstration transitions.
 
@@ -62,14 +88,20 @@ class DemoReplayBuffer(ReplayBuffer):
         self.demo_ratio = demo_ratio
         self._obs = self._next_obs = self._actions = np.empty((0, 0), np.float32)
         self._rewards = np.empty(0, np.float32)
+        self._dones = np.empty((0, 1), np.float32)
         self._rows = self._active = np.empty(0, np.int64)
 
-    def set_demonstrations(self, states: np.ndarray, actions: np.ndarray, successor: np.ndarray) -> None:
-        """Every demonstration row: raw states, actions in SAC's [-1, 1] units, each row's successor (-1: none)."""
-        has_next = successor >= 0
-        self._rows = np.flatnonzero(has_next)  # demonstration rows that are transitions
+    def set_demonstrations(
+        self, states: np.ndarray, actions: np.ndarray, successor: np.ndarray, terminated: np.ndarray | None = None
+    ) -> None:
+        """Every demonstration row: raw states, actions in SAC's [-1, 1] units, each row's successor
+        (-1: none) and, optionally, whether its episode terminated after it (`terminated_rows`)."""
+        ends = np.zeros(len(successor), bool) if terminated is None else np.asarray(terminated, bool) & (successor < 0)
+        self._rows = np.flatnonzero((successor >= 0) | ends)  # demonstration rows that are transitions
         self._obs = np.asarray(states[self._rows], np.float32)
-        self._next_obs = np.asarray(states[successor[self._rows]], np.float32)
+        # a terminal transition's next state is never read (its target is the reward alone): its own state
+        self._next_obs = np.asarray(states[np.where(ends[self._rows], self._rows, successor[self._rows])], np.float32)
+        self._dones = ends[self._rows].astype(np.float32).reshape(-1, 1)
         self._actions = np.asarray(actions[self._rows], np.float32)
         self._rewards = np.zeros(len(self._rows), np.float32)
         self._active = np.arange(len(self._rows))
@@ -101,7 +133,7 @@ class DemoReplayBuffer(ReplayBuffer):
             self.to_torch(self._normalize_obs(self._obs[pick], env)),
             self.to_torch(self._actions[pick]),
             self.to_torch(self._normalize_obs(self._next_obs[pick], env)),
-            torch.zeros((n_demo, 1), dtype=agent.dones.dtype, device=agent.dones.device),
+            self.to_torch(self._dones[pick]).to(agent.dones.dtype),
             self.to_torch(self._normalize_reward(self._rewards[pick].reshape(-1, 1), env)),
         )
         return ReplayBufferSamples(

@@ -47,7 +47,7 @@ from hetero_il_ros.core.stage2.checkpoint import (
 )
 from hetero_il_ros.core.stage2.config import Stage2Config
 from hetero_il_ros.core.stage2.critics import LayerNormSACPolicy
-from hetero_il_ros.core.stage2.demo_replay import DemoReplayBuffer, successor_rows
+from hetero_il_ros.core.stage2.demo_replay import DemoReplayBuffer, successor_rows, terminated_rows
 from hetero_il_ros.core.stage2.learner import Cloning, Stage2SAC
 from hetero_il_ros.core.stage2.refinement import Refiner, wgail_weights
 from hetero_il_ros.core.stage2.reward import LogScoreReward, buffer_transitions, log_score, relabel_replay_buffer
@@ -230,7 +230,8 @@ class Stage2Trainer:
         if config.demo_ratio:
             states, actions = self._split(self.x)
             demos = self.sac.replay_buffer
-            demos.set_demonstrations(states, scaled_actions(self.sac, actions), successor_rows(dataset))
+            ends = terminated_rows(dataset, env.spec.max_episode_steps) if config.demo_terminals else None
+            demos.set_demonstrations(states, scaled_actions(self.sac, actions), successor_rows(dataset), ends)
         self.average = ActorAverage(self.sac.actor, config.actor_average) if config.actor_average else None
         self._cloned: tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]] | None = None  # D_opt's cloning targets
         if config.bc_weight:
