@@ -89,3 +89,30 @@ def test_refinement_moves_f_the_same_way_in_both_precisions():
     assert scores["float32"][1500:].mean() < 0.2 < before[1500:].mean()  # it pushed the agent's samples down
     moved = np.abs(scores["float32"] - before).mean()  # measured: 0.28
     assert np.abs(scores["float32"] - scores["bfloat16"]).mean() < 0.05 * moved  # measured: 0.0002
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_the_optimiser_updates_f_bit_for_bit_as_adams_per_tensor_loop(precision):
+    """core/optimiser.adam is the multi-tensor update for speed only: 50 steps of f, each weight equal."""
+    from hetero_il_ros.core.optimiser import adam
+
+    def trained(make_opt) -> list[torch.Tensor]:
+        torch.manual_seed(0)
+        model = ScoringModel(11, 3, (64, 64), outputs=6, head="consensus")
+        opt = make_opt(model.parameters())
+        gen = torch.Generator().manual_seed(1)
+        x, z = torch.randn(256, 14, generator=gen), torch.randint(0, 6, (256,), generator=gen)
+        for _ in range(50):
+            with training_precision(precision):
+                loss = torch.nn.functional.cross_entropy(model.raw(x), z)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        return [p.detach() for p in model.parameters()]
+
+    fast = trained(lambda p: adam(p, 1e-3))
+    loop = trained(lambda p: torch.optim.Adam(p, lr=1e-3))
+    torch.manual_seed(0)
+    start = ScoringModel(11, 3, (64, 64), outputs=6, head="consensus")
+    assert all(torch.equal(a, b) for a, b in zip(fast, loop, strict=True))
+    assert not torch.equal(fast[0], start.net[0].weight)  # it trained

@@ -45,6 +45,7 @@ from hetero_il_ros.core.atomic import atomic_write, atomic_write_text
 from hetero_il_ros.core.components import components_loss, log_posteriors
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_base import (
@@ -127,7 +128,7 @@ def train_scoring_model(
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     model = new_classifier(dataset, x, config)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = adam(model.parameters(), config.lr)
     alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=config.device)
     mu = _priors(dataset, config)
     for _ in range(config.epochs):
@@ -424,7 +425,7 @@ def _run_restart(
     z = _labels(dataset)
     x_t, z_t = torch.from_numpy(x[~heldout]), torch.from_numpy(z[~heldout])
     model = new_classifier(dataset, x, config)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = adam(model.parameters(), config.lr)
     alpha = rng.uniform(*config.alpha_init, size=len(dataset))
     alpha_init = alpha.copy()
     sigma = 1.0 - alpha  # components start as the paper's model: no operator-specific share yet

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.pooling import markov_pool
 from hetero_il_ros.core.precision import training_precision
 from hetero_il_ros.core.scoring_model import robust_scale
@@ -128,7 +129,7 @@ def fit_mixture(
     z_all = torch.as_tensor(np.repeat(np.arange(len(sizes)), sizes))
     policy = MixturePolicy(s_all.shape[1], a_all.shape[1], len(sizes), hidden)
     policy.set_normalisation(s_all[~torch.as_tensor(heldout)].numpy(), a_all[~torch.as_tensor(heldout)].numpy())
-    opt = torch.optim.Adam(policy.parameters(), lr=LR)
+    opt = adam(policy.parameters(), LR)
     train = torch.as_tensor(np.flatnonzero(~heldout))
     r = np.full(len(z_all), 0.5) if start is None else np.asarray(start, np.float64)
     own_weight = None if start is None else torch.ones(len(z_all))

@@ -42,6 +42,7 @@ from hetero_il_ros.core import stage1_base as base
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.consensus import calibrate_temperature, fit_weights, posteriors
 from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.pooling import homogeneity_evidence, pool_fleet
 from hetero_il_ros.core.stage1_config import CONSENSUS_FOLDS, LAPSE_EVIDENCE, Stage1Config
 
@@ -176,7 +177,7 @@ def _train_fold(
     train, test = fold_of != k, fold_of == k
     xt, zt = torch.from_numpy(x[train]), torch.from_numpy(z[train])
     model = base.new_classifier(dataset, x, config)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = adam(model.parameters(), config.lr)
     losses = []
     for epoch in range(1, config.epochs + 1):
         loss = base.train_epoch(model, opt, xt, zt, config, gen, lambda xb, zb: cross_entropy(model.raw(xb), zb))

@@ -45,6 +45,7 @@ from hetero_il_ros.core import stage1_base as base
 from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.mixture import fit_mixture
+from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA, MIXTURE_FITS, Stage1Config
 
 
@@ -95,7 +96,7 @@ def _fit_job(
     best = max(range(len(fits)), key=lambda u: _rank(checks[u][0], fits[u][0].heldout_loglik))
     x, _ = dataset.features()
     model = base.new_classifier(dataset, x, config)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = adam(model.parameters(), config.lr)
     gen = torch.Generator().manual_seed(config.seed)
     targets = torch.as_tensor(np.concatenate(fits[best][0].posteriors), dtype=torch.float32)
     for _ in range(config.epochs):

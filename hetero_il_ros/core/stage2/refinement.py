@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.precision import training_precision
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage2.config import Stage2Config
@@ -88,7 +89,7 @@ class Refiner:
         self.x, self.z = torch.from_numpy(x), torch.from_numpy(z)
         self.alpha = None if alpha is None else torch.as_tensor(alpha, dtype=torch.float32)
         self.mu = torch.as_tensor(mu, dtype=torch.float32)
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=config.f_lr)
+        self.optimizer = adam(model.parameters(), config.f_lr)
 
     def update(
         self, agent_x: np.ndarray, positives: np.ndarray, weights: np.ndarray | None, rng: np.random.Generator
