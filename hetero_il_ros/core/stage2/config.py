@@ -81,7 +81,9 @@ class Stage2Config:
     demo_terminals  with demo_ratio: an episode that ended before the task's time limit, with
                   another recorded after it, ended by termination, and its last row is a terminal
                   transition in the replay (demo_replay.terminated_rows); off: no demonstration
-                  transition is terminal, as a recording does not say why an episode ended.
+                  transition is terminal, as a recording does not say why an episode ended. Off
+                  by default: a Walker2d fleet holds about 100 such rows in 30,000, and two seeds
+                  gave 1.13 / 0.99 of π* with them against 1.10 / 1.21 without.
     f_precision   the arithmetic of f's updates (core/precision.py): auto is bfloat16 where the CPU
                   computes it natively, which cut an iteration's f updates and relabelling from 3.1 s
                   to 1.8 s on Hopper and moved f by 2e-4 against float32's 0.28 (tests/test_precision.py).
