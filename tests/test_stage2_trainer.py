@@ -342,5 +342,8 @@ def test_successor_rows_follow_steps_inside_episodes_only():
     )
     # a keeps input rows 0,1,2,4,5,6 (steps 0,1,2 | 4 | episode 1: 0, 2); b's two rows follow on
     np.testing.assert_array_equal(successor_rows(dataset), [1, 2, -1, -1, -1, -1, 7, -1])
-    with pytest.raises(FleetError, match="episode and step numbers"):
-        successor_rows(FleetDataset.from_arrays({"a": (states, actions), "b": (states, actions)}))
+    unnumbered = FleetDataset.from_arrays({"a": (states, actions), "b": (states, actions)})
+    with pytest.raises(FleetError, match="episode and step numbers.*demo_ratio = 0"):
+        successor_rows(unnumbered)
+    with pytest.raises(FleetError, match="episode and step numbers.*demo_terminals off"):
+        terminated_rows(unnumbered, 1000)

@@ -28,22 +28,30 @@ from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import FleetError
 
 
-def successor_rows(dataset: FleetDataset) -> np.ndarray:
-    """For every row in `features()` order, the row of its next step in the same episode, or -1.
+def _episode_steps(dataset: FleetDataset, what: str, setting: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each demonstration's episode and step numbers, in `features()` order, which `what` needs;
+    without them the error names the `setting` that trains without it.
 
-    Needs each demonstration's episode and step numbers (bags and the fleet transport carry them);
-    a row whose next step was not recorded, or was dropped as non-finite, has no successor.
+    Bags and the fleet transport carry them; a fleet built from arrays alone has none.
     """
     if not all(d.episodes is not None and d.steps is not None for d in dataset):
         raise FleetError(
-            "demonstration replay needs each sample's episode and step numbers, and this fleet has none: "
-            "record the fleet as bags (or through the fleet transport), or train with demo_ratio = 0"
+            f"{what} needs each sample's episode and step numbers, and this fleet has none: "
+            f"record the fleet as bags (or through the fleet transport), or train with {setting}"
         )
+    return [(np.asarray(d.episodes, np.int64), np.asarray(d.steps, np.int64)) for d in dataset]
+
+
+def successor_rows(dataset: FleetDataset) -> np.ndarray:
+    """For every row in `features()` order, the row of its next step in the same episode, or -1.
+
+    A row whose next step was not recorded, or was dropped as non-finite, has no successor.
+    """
     out = []
-    for d, start in zip(dataset, dataset.offsets()[:-1], strict=True):
-        episodes, steps = np.asarray(d.episodes, np.int64), np.asarray(d.steps, np.int64)
+    numbers = _episode_steps(dataset, "demonstration replay", "demo_ratio = 0")
+    for (episodes, steps), start in zip(numbers, dataset.offsets()[:-1], strict=True):
         follows = (episodes[1:] == episodes[:-1]) & (steps[1:] == steps[:-1] + 1)
-        nxt = np.full(len(d), -1, np.int64)
+        nxt = np.full(len(episodes), -1, np.int64)
         nxt[:-1][follows] = start + np.flatnonzero(follows) + 1
         out.append(nxt)
     return np.concatenate(out)
@@ -59,12 +67,9 @@ def terminated_rows(dataset: FleetDataset, time_limit: int | None) -> np.ndarray
     were dropped as non-finite reads as ending at its last kept row; so does one the operator
     stopped early by hand, which is why this is an option.
     """
-    if not all(d.episodes is not None and d.steps is not None for d in dataset):
-        raise FleetError("demonstration terminals need each sample's episode and step numbers, and this fleet has none")
     out = []
-    for d in dataset:
-        episodes, steps = np.asarray(d.episodes, np.int64), np.asarray(d.steps, np.int64)
-        ended = np.zeros(len(d), bool)
+    for episodes, steps in _episode_steps(dataset, "reading demonstration terminals", "demo_terminals off"):
+        ended = np.zeros(len(episodes), bool)
         ended[:-1] = (episodes[1:] != episodes[:-1]) & (steps[1:] == 0)
         if time_limit is not None:
             ended &= steps + 1 < time_limit
