@@ -13,7 +13,9 @@ Kinds of fleet (6 demonstrators; pairs drawn unless said):
   identifiable        the general levels 0.1 ... 0.9, per-operator failures;
   identifiable-separate  the same levels with whole episodes from one policy (the shipped example
                       fleet's construction): every episode is π*'s or not.
-A fit counts as flagged when it is refused (not identifiable) or marked untrusted (core/trust.py).
+A fit counts as flagged when it is refused (not identifiable) or marked untrusted (core/trust.py);
+"cautioned" counts the fits, trusted or not, whose verdict carries a caution (that the operators'
+order is not supported, say): not a flag, beside it.
 Without --expert nobody answers the alignment queries; with it, the ground truth does (the orientation
 vote and the label checks), wrong on each sample with probability --expert-error.
 The target: >= 9 in 10 of homogeneous, homogeneous-shared and no-expert flagged, <= 1 in 10 of the
@@ -101,6 +103,7 @@ def main() -> None:
                     error=float(np.abs(res.alpha - truth).mean()),
                     trust=verdict.summary(),
                     flagged=not verdict.trusted,
+                    cautioned=bool(verdict.cautions),
                     flagged_plain=not plain.trusted,
                     covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
                     covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
@@ -119,19 +122,20 @@ def main() -> None:
             atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
     atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))
     print(
-        "| fleet | seeds | refused | untrusted | flagged | flagged, plain percentiles | interval coverage | "
-        "plain percentiles |\n|---|---|---|---|---|---|---|---|"
+        "| fleet | seeds | refused | untrusted | flagged | cautioned | flagged, plain percentiles | "
+        "interval coverage | plain percentiles |\n|---|---|---|---|---|---|---|---|---|"
     )
     for kind in args.kinds:
         sel = [r for r in rows if r["kind"] == kind]
         refused = sum("refused" in r for r in sel)
         flagged = sum(r["flagged"] for r in sel)
         flagged_plain = sum(r.get("flagged_plain", True) for r in sel)
+        cautioned = sum(r.get("cautioned", False) for r in sel)
         coverage = [
             np.mean([c for r in sel for c in r.get(name, [])] or [np.nan]) for name in ("covered", "covered_plain")
         ]
         print(
-            f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
+            f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | {cautioned}/{len(sel)} | "
             f"{flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
         )
 

@@ -137,7 +137,7 @@ def _score(args: argparse.Namespace) -> int:
     )
     if result.model_choice:  # auto: why this model and not another
         print(f"model choice: {result.model_choice['reason']}")
-    print(verdict_line(trust.trusted, trust.reasons))
+    print(verdict_line(trust.trusted, trust.reasons, trust.cautions))
     if viewer is not None:
         viewer.on_result(result, trust)
         print(f"wrote {viewer.close()} (open it with: rerun {viewer.path})", file=sys.stderr)

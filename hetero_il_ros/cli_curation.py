@@ -14,7 +14,7 @@ import shlex
 import shutil
 import sys
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -340,10 +340,8 @@ def _episode_clips(dataset, scores: list[np.ndarray], env_id: str) -> dict:
 
 def _aligned_trust(run: ScoringRun, ids: list[str]):
     """The run's Trust with its intervals in the order of `ids` (the fleet's, not necessarily the run's)."""
-    from hetero_il_ros.core.trust import Trust
-
     order = [run.meta["demonstrators"].index(i) for i in ids]
-    return Trust(run.trust.trusted, run.trust.reasons, run.trust.low[order], run.trust.high[order])
+    return replace(run.trust, low=run.trust.low[order], high=run.trust.high[order])
 
 
 def _alignment_queries(dataset, meta: dict):

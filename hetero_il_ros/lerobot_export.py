@@ -139,6 +139,7 @@ def export_lerobot(
         "weights": weights,
         "trusted": trust["trusted"],
         "trust_reasons": trust["reasons"],
+        "trust_cautions": trust.get("cautions", []),  # none in runs written before cautions existed
         "interval_level": trust["level"],
         "fps": spec["fps"],
         "episodes": episodes,

@@ -313,7 +313,7 @@ class Pipeline:
                 ids, [d.alpha for d in e.demonstrators], [d.num_samples for d in e.demonstrators], truth, interval
             )
         )
-        print(verdict_line(e.trusted, e.trust_reasons))
+        print(verdict_line(e.trusted, e.trust_reasons, e.trust_cautions))
         sys.stdout.flush()
 
     def iteration_reports(self) -> list:

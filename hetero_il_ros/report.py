@@ -186,7 +186,7 @@ h1 {{ margin-bottom: 0.2em; }} h2 {{ border-bottom: 1px solid #ccc; padding-bott
 table {{ border-collapse: collapse; margin: 0.6em 0; }}
 th, td {{ border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }}
 th {{ background: #f2f2f2; }} td:first-child, th:first-child {{ text-align: left; }}
-td.text {{ text-align: left; }} .ok {{ color: #1a7f37; }} .bad {{ color: #b3261e; }}
+td.text {{ text-align: left; }} .ok {{ color: #1a7f37; }} .bad {{ color: #b3261e; }} .caution {{ color: #8a5a00; }}
 .verdict {{ padding: 0.3em 0.9em; border-left: 0.4em solid #888; background: #f7f7f7; }}
 .verdict.ok, .verdict.bad {{ color: #222; }} .verdict.ok {{ border-left-color: #1a7f37; }}
 .verdict.bad {{ border-left-color: #b3261e; }} .verdict p.ok, .verdict p.bad {{ font-size: 1.25em; margin: 0.4em 0; }}
@@ -250,11 +250,15 @@ def _verdict_html(data: ReportData) -> str:
             "then score again.</p>"
         )
     reasons = "" if data.trust is None else "".join(f"<li>{html.escape(r)}</li>" for r in data.trust.reasons)
+    cautions = "" if data.trust is None else "".join(f"<li>{html.escape(c)}</li>" for c in data.trust.cautions)
+    if cautions:
+        cautions = f"<p class='caution'><b>Caution</b></p><ul class='caution' id='cautions'>{cautions}</ul>"
     items = "".join(f"<li>{html.escape(c)}</li>" for c in checks)
     terms = " ".join(DEFINITIONS[k] for k in ("alpha", "f", "heldout"))
     return (
         f"<div class='verdict {css}' id='verdict'><p class='{css}'><b>{html.escape(head)}</b></p>"
         + (f"<ul class='{css}'>{reasons}</ul>" if reasons else "")
+        + cautions
         + f"<p>Checks:</p><ul>{items}</ul>{advice}</div><p class='terms'><i>Terms.</i> {html.escape(terms)}</p>"
     )
 

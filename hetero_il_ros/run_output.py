@@ -35,6 +35,7 @@ def trust_document(result: Stage1Result, trust: Trust) -> dict:
     return {
         "trusted": trust.trusted,
         "reasons": list(trust.reasons),
+        "cautions": list(trust.cautions),
         "level": LEVEL,
         "model": result.config.model,
         "intervals": {i: [float(lo), float(hi)] for i, lo, hi in zip(result.ids, trust.low, trust.high, strict=True)},
@@ -42,10 +43,13 @@ def trust_document(result: Stage1Result, trust: Trust) -> dict:
 
 
 def read_trust(path: Path, ids: list[str]) -> tuple[Trust, float]:
-    """trust.json as a Trust aligned with `ids`, and its interval level; ValueError/KeyError when malformed."""
+    """trust.json as a Trust aligned with `ids`, and its interval level; ValueError/KeyError when malformed.
+    A run written before cautions existed has none."""
     doc = json.loads(path.read_text())
     bounds = np.array([doc["intervals"][i] for i in ids], dtype=np.float64).reshape(len(ids), 2)
-    return Trust(bool(doc["trusted"]), tuple(map(str, doc["reasons"])), bounds[:, 0], bounds[:, 1]), float(doc["level"])
+    cautions = tuple(map(str, doc.get("cautions", [])))
+    trust = Trust(bool(doc["trusted"]), tuple(map(str, doc["reasons"])), bounds[:, 0], bounds[:, 1], cautions)
+    return trust, float(doc["level"])
 
 
 def save_run(
@@ -65,7 +69,7 @@ def save_run(
     if dataset is not None and dataset.has_episodes:
         arrays |= {f"episodes/{d.demonstrator_id}": d.episodes for d in dataset}
     atomic_savez(out / "scores.npz", arrays)
-    expertise = {"trusted": trust.trusted, "alpha": result.expertise()}
+    expertise = {"trusted": trust.trusted, "cautions": list(trust.cautions), "alpha": result.expertise()}
     atomic_write_text(out / EXPERTISE_JSON, json.dumps(expertise, indent=2))
     atomic_write_text(out / TRUST_JSON, json.dumps(trust_document(result, trust), indent=2))
     if fleet is not None:

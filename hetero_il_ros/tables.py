@@ -9,9 +9,11 @@ def verdict_word(trusted: bool) -> str:
     return "TRUSTED" if trusted else "UNTRUSTED"
 
 
-def verdict_line(trusted: bool, reasons: Sequence[str]) -> str:
-    """The one wording of a trust verdict, for the terminal and logs (the report lists the reasons)."""
-    return verdict_word(trusted) + ("" if trusted else ": " + "; ".join(reasons))
+def verdict_line(trusted: bool, reasons: Sequence[str], cautions: Sequence[str] = ()) -> str:
+    """The one wording of a trust verdict, for the terminal and logs (the report lists the reasons): a
+    line `CAUTION: <caution>` for each caution, then the verdict, last, where scripts read it."""
+    verdict = verdict_word(trusted) + ("" if trusted else ": " + "; ".join(reasons))
+    return "".join(f"CAUTION: {c}\n" for c in cautions) + verdict
 
 
 def expertise_table(

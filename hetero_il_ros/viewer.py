@@ -317,6 +317,7 @@ def _summary_text(result: Stage1Result, trust: Trust, fleet: FleetView) -> str:
         [
             f"# Expertise ({result.config.model} model)",
             f"**{verdict_line(trust.trusted, trust.reasons)}**",
+            *(f"\n*Caution: {c}*" for c in trust.cautions),  # the ranks below are what it qualifies
             "",
             f"| rank | operator | α̂ | {LEVEL:.0%} interval | scored samples | episodes |",
             "| ---: | --- | ---: | --- | ---: | ---: |",

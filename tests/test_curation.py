@@ -324,6 +324,8 @@ def test_report_renders_every_figure_and_learning_curves_only_when_given(scored_
     assert verdict.startswith("bad' id='verdict'><p class='bad'><b>UNTRUSTED</b>") and not trust["trusted"]  # tiny fit
     assert "Do not act on α̂" in verdict and "EM restarts passed" in verdict and "held-out test" in verdict
     assert all(html.escape(r) in verdict for r in trust["reasons"])
+    assert ("id='cautions'" in verdict) == bool(trust["cautions"])
+    assert all(html.escape(c) in verdict for c in trust["cautions"])
     for low, high in trust["intervals"].values():  # the interval column, as trust.json has it
         assert f"<td>{low:.3f}–{high:.3f}</td>" in text
     with np.load(run / "scores.npz") as npz:  # the episode table: one row per episode, best mean f first
@@ -337,6 +339,16 @@ def test_report_renders_every_figure_and_learning_curves_only_when_given(scored_
     assert (
         rows[0].startswith(f"<td>{means[0][1]}</td><td>{means[0][2]}</td>") and f"<td>{means[0][0]:.3f}</td>" in rows[0]
     )
+
+    for cautions in (["the order of 'demo_0' & 'demo_1' is not supported"], None):  # None: a run from before cautions
+        copy = tmp_path / f"run_{cautions is None}"
+        shutil.copytree(run, copy)
+        doc = {k: v for k, v in trust.items() if k != "cautions"} | ({} if cautions is None else {"cautions": cautions})
+        (copy / "trust.json").write_text(json.dumps(doc))
+        assert main(["report", "--fleet", str(fleet), "--run", str(copy), "--out", str(copy / "r.html")]) == 0
+        shown = (copy / "r.html").read_text().split("<div class='verdict ", 1)[1].split("</div>", 1)[0]
+        expected = "" if cautions is None else f"<li>{html.escape(cautions[0])}</li>"
+        assert ("id='cautions'" in shown) == (cautions is not None) and expected in shown
 
     curves = {"episode return": [[i * 100, float(i)] for i in range(20)], "actor loss": [[0, 2.0], [100, 1.0]]}
     (tmp_path / "curves.json").write_text(json.dumps(curves))

@@ -103,6 +103,7 @@ def assert_trust_published(msg: FleetExpertise, out: Path) -> None:
     """The topic carries the verdict and intervals that trust.json holds, each interval around its α̂."""
     trust = json.loads((out / "trust.json").read_text())
     assert (msg.trusted, list(msg.trust_reasons)) == (trust["trusted"], trust["reasons"])
+    assert list(msg.trust_cautions) == trust["cautions"]
     assert msg.trusted == (not msg.trust_reasons) and msg.interval_level == trust["level"] == 0.9
     assert msg.model == trust["model"] == json.loads((out / "model" / "model.json").read_text())["model"]
     for d in msg.demonstrators:

@@ -15,9 +15,11 @@ from hetero_il_ros.core.trust import (
     MIN_SAMPLES,
     assess,
     bootstrap_intervals,
+    common_range,
     expanded_level,
     t_central,
 )
+from hetero_il_ros.tables import verdict_line
 
 
 def test_bootstrap_intervals_cover_the_mean_at_their_nominal_rate():
@@ -193,3 +195,35 @@ def test_behaviour_only_two_operators_share_is_not_vouched_for_as_pi_star():
     three, _ = per_operator_fleet([0.0, 0.5, 0.7, 0.7], samples=1000)
     fit = fit_stage1(three, Stage1Config(model="consensus", **FAST))
     assert not any("share the behaviour called optimal" in r for r in assess(fit, three).reasons)
+
+
+def test_equally_skilled_operators_get_their_alpha_with_a_caution_that_their_order_is_not_supported():
+    """Four operators at α 0.5, each failing its own way: the consensus model estimates them, and one
+    value lies inside every interval, so the order of their α̂ is noise. The caution says so without
+    failing the verdict, and goes where some two operators' intervals are apart."""
+    from test_components import FAST, per_operator_fleet
+
+    equal, _ = per_operator_fleet([0.5, 0.5, 0.5, 0.5], samples=1000)
+    res = fit_stage1(equal, Stage1Config(model="consensus", **FAST))
+    verdict = assess(res, equal)
+    assert np.abs(res.alpha - 0.5).max() < 0.15, res.alpha
+    low, high = verdict.low.max(), verdict.high.min()
+    assert low <= 0.5 <= high
+    assert verdict.cautions == (
+        f"every operator's 90% interval holds {low:.2f}-{high:.2f}: these recordings do not tell the 4 operators' "
+        "expertise apart, so their order by α̂ is not supported (each α̂ stands within its interval); more "
+        "episodes of each narrow the intervals, and operators equally skilled stay together",
+    )
+    assert verdict.summary()["cautions"] == list(verdict.cautions)
+    shown = verdict_line(verdict.trusted, verdict.reasons, verdict.cautions).splitlines()  # the verdict stays last
+    assert shown == [f"CAUTION: {verdict.cautions[0]}", verdict_line(verdict.trusted, verdict.reasons)]
+    assert not any("apart" in r for r in verdict.reasons)  # a caution, not a reason to distrust α̂
+    dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
+    clear = fit_stage1(dataset, Stage1Config(lr=1e-3, epochs=20, restarts=3, n_queries=0, pool="sample"))
+    assert assess(clear, dataset).cautions == ()
+
+
+def test_common_range_is_what_every_interval_holds():
+    assert common_range(np.array([0.1, 0.3, 0.2]), np.array([0.5, 0.6, 0.4])) == (0.3, 0.4)
+    assert common_range(np.array([0.1, 0.45]), np.array([0.4, 0.6])) is None  # two intervals apart
+    assert common_range(np.array([0.1]), np.array([0.9])) is None  # one operator has no order to doubt

@@ -252,8 +252,8 @@ class ScoringSession:
         """Save and publish (caller holds the lock)."""
         self.revision += 1
         model_dir, trust = self._save({**self._run_record(), "revision": self.revision})
-        if not trust.trusted:
-            self.log.warning(verdict_line(trust.trusted, trust.reasons))
+        if not trust.trusted or trust.cautions:
+            self.log.warning(verdict_line(trust.trusted, trust.reasons, trust.cautions))
         if self.viewer is not None:
             self.viewer.on_result(self.result, trust)
         self.publish(Results(f"{self.run_id}-r{self.revision}", self.result, trust, model_dir))

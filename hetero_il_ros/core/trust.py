@@ -15,6 +15,14 @@ Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound 
     part, and the truth has so far lain between or near them (a bias the bootstrap cannot see).
 A result is untrusted when any check in `assess` fails; the reasons say which, in words a user can
 act on. Untrusted results are still written and published, marked so everywhere.
+
+Cautions qualify a result, trusted or not, without failing it: what the intervals do not support
+though each α̂ stands. One so far: when one value lies inside every operator's interval, nothing in
+the recordings tells the operators' expertise apart, so their order is not supported. Fleets whose
+operators are equally skilled (α = 0.5 for all, each failing its own way) are estimated right, to
+0.03-0.06, with intervals that hold the truth; what is wrong there is to read a ranking off the
+α̂. On the stored fits of the benchmarks, every one of 10 such fleets of 6 x 5000 had a common
+value, and none of 61 fleets of the general levels 0.1-0.9 with per-operator failures.
 """
 
 from __future__ import annotations
@@ -62,11 +70,13 @@ class Trust:
     reasons: tuple[str, ...]  # why not; empty when trusted
     low: np.ndarray  # per operator, the interval's bounds
     high: np.ndarray
+    cautions: tuple[str, ...] = ()  # what the result does not support though it stands (module docstring)
 
     def summary(self) -> dict:
         return {
             "trusted": self.trusted,
             "reasons": list(self.reasons),
+            "cautions": list(self.cautions),
             "level": LEVEL,
             "low": self.low.tolist(),
             "high": self.high.tolist(),
@@ -185,6 +195,25 @@ def _wide_reason(ids: list[str], intervals: list[str], notes: list[str]) -> str:
     return reason
 
 
+def common_range(low: np.ndarray, high: np.ndarray) -> tuple[float, float] | None:
+    """The values every interval holds, or None when two of them are apart (or there is one interval)."""
+    if len(low) < 2 or float(np.max(low)) > float(np.min(high)):
+        return None
+    return float(np.max(low)), float(np.min(high))
+
+
+def order_caution(ids: list[str], low: np.ndarray, high: np.ndarray) -> str:
+    """'' when some two operators' intervals are apart, else why their order is not supported."""
+    common = common_range(low, high)
+    if common is None:
+        return ""
+    return (
+        f"every operator's {LEVEL:.0%} interval holds {common[0]:.2f}-{common[1]:.2f}: these recordings do not tell "
+        f"the {len(ids)} operators' expertise apart, so their order by α̂ is not supported (each α̂ stands within "
+        "its interval); more episodes of each narrow the intervals, and operators equally skilled stay together"
+    )
+
+
 def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
     """Per operator, the lowest and highest α̂ of the accepted restarts, each in the selected one's orientation.
 
@@ -271,4 +300,5 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
         )
     for i in np.flatnonzero(dataset.sizes < MIN_SAMPLES):
         reasons.append(f"{result.ids[i]!r} has only {dataset.sizes[i]} samples (fewer than {MIN_SAMPLES})")
-    return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high)
+    cautions = tuple(c for c in [order_caution(result.ids, low, high)] if c)
+    return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high, cautions)

@@ -47,6 +47,7 @@ def expertise_msg(out: Results) -> FleetExpertise:
         model=res.config.model,  # the model fitted (a choosing setting resolves to one)
         trusted=trust.trusted,
         trust_reasons=list(trust.reasons),
+        trust_cautions=list(trust.cautions),
         interval_level=LEVEL,
         demonstrators=[
             DemonstratorExpertise(

@@ -21,4 +21,5 @@ string model_dir                          # directory where the selected model w
 string model                              # Stage 1 model: paper | components | consensus | mixture
 bool trusted                              # false: the estimate failed a trust check; trust_reasons say which and what to do
 string[] trust_reasons                    # empty when trusted
+string[] trust_cautions                   # trusted or not: what the estimate does not support (the operators' order, say)
 float64 interval_level                    # nominal coverage of every alpha_low..alpha_high (e.g. 0.9)
