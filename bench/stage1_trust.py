@@ -135,8 +135,8 @@ def main() -> None:
             np.mean([c for r in sel for c in r.get(name, [])] or [np.nan]) for name in ("covered", "covered_plain")
         ]
         print(
-            f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | {cautioned}/{len(sel)} | "
-            f"{flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
+            f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
+            f"{cautioned}/{len(sel)} | {flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
         )
 
 
