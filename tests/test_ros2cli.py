@@ -10,6 +10,7 @@ runs with --no-daemon, so no daemon outlives the tests.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -209,6 +210,12 @@ def test_ros2_run_scores_a_fleet_and_answers_through_the_command_line(tmp_path, 
     alpha = np.array([d["alpha"] for d in expertise["demonstrators"]])
     assert np.abs(alpha - np.array(ALPHAS)).mean() < 0.03, alpha
     assert expertise["model_dir"] == str(tmp_path / "out" / "model")
+    trust = json.loads((tmp_path / "out" / "trust.json").read_text())  # echo shortens long strings: count them
+    assert expertise["trusted"] == trust["trusted"]
+    assert (len(expertise["trust_reasons"]), len(expertise["trust_cautions"])) == (
+        len(trust["reasons"]),
+        len(trust["cautions"]),
+    )
     assert scorer.stop() == 0 and ingest.stop() == 0  # Ctrl-C through ros2 run: both nodes stop cleanly
 
 
