@@ -20,9 +20,10 @@ Cautions qualify a result, trusted or not, without failing it: what the interval
 though each α̂ stands. One so far: when one value lies inside every operator's interval, nothing in
 the recordings tells the operators' expertise apart, so their order is not supported. Fleets whose
 operators are equally skilled (α = 0.5 for all, each failing its own way) are estimated right, to
-0.03-0.06, with intervals that hold the truth; what is wrong there is to read a ranking off the
-α̂. On the stored fits of the benchmarks, every one of 10 such fleets of 6 x 5000 had a common
-value, and none of 61 fleets of the general levels 0.1-0.9 with per-operator failures.
+0.004-0.033 on 10 Hopper fleets of 6 x 5000, with intervals that hold the truth; what would be
+wrong there is to read a ranking off the α̂. All 10 were cautioned, and none of 10 fleets of the
+general levels 0.1-0.9 (bench/stage1_trust.py). The low levels (0.05-0.15) mostly are: 30 of 39
+of the fits stored with the benchmarks, whose order is the least reliable too.
 """
 
 from __future__ import annotations
