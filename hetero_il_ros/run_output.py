@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
-from hetero_il_ros.core.trust import LEVEL, Trust
+from hetero_il_ros.core.trust import Trust
 
 if TYPE_CHECKING:
     from hetero_il_ros.core.dataset import FleetDataset
@@ -31,15 +31,10 @@ FLEET_JSON, EXPERTISE_JSON, TRUST_JSON = "fleet.json", "expertise.json", "trust.
 
 
 def trust_document(result: Stage1Result, trust: Trust) -> dict:
-    """trust.json's content: the verdict, its reasons and each demonstrator's interval, by id."""
-    return {
-        "trusted": trust.trusted,
-        "reasons": list(trust.reasons),
-        "cautions": list(trust.cautions),
-        "level": LEVEL,
-        "model": result.config.model,
-        "intervals": {i: [float(lo), float(hi)] for i, lo, hi in zip(result.ids, trust.low, trust.high, strict=True)},
-    }
+    """trust.json's content: Trust.summary() with its bounds keyed by demonstrator id, and the model."""
+    doc = trust.summary()
+    bounds = zip(result.ids, doc.pop("low"), doc.pop("high"), strict=True)
+    return {**doc, "model": result.config.model, "intervals": {i: [lo, hi] for i, lo, hi in bounds}}
 
 
 def read_trust(path: Path, ids: list[str]) -> tuple[Trust, float]:

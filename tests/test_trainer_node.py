@@ -14,6 +14,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -166,6 +167,26 @@ def test_trainer_takes_the_last_model_reports_and_resumes_after_a_kill(hopper_fl
         assert policy.metadata["stage2_iteration"] == done + 1 and policy.metadata["stage1"] == source
     finally:
         assert second.stop() == 0  # SIGTERM: clean exit
+
+
+def test_a_stop_mid_iteration_exits_cleanly_and_says_a_restart_resumes(hopper_fleet, tmp_path, client):
+    dataset, model_dir = hopper_fleet
+    upstream = FakeUpstream(client, dataset, model_dir)
+    params = {"checkpoint_dir": tmp_path / "ckpt", "iterations": 2, **TINY, "env_steps": 100_000}  # hours of SAC
+    trainer = NodeProcess("trainer", params, tmp_path)
+    try:
+        upstream.publish_expertise("a-r1")
+        upstream.publish_fleet()
+        wait_for_log(client, trainer, "Stage 2 (Hopper-v5) starts on 600 samples of 2 demonstrators")
+        time.sleep(2.0)  # inside SB3's learn, which a stop cannot interrupt
+    finally:
+        t0 = time.monotonic()
+        code = trainer.stop()  # SIGTERM
+    assert code == 0 and time.monotonic() - t0 < 10.0
+    log = trainer.output()
+    assert "stopped mid-iteration: a restart resumes from the last checkpoint" in log
+    assert "terminate called" not in log and "Traceback" not in log
+    assert not (tmp_path / "ckpt" / "latest").exists()  # no iteration finished: nothing claims to be one
 
 
 def pipeline(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:

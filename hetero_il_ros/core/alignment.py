@@ -147,34 +147,35 @@ def select_queries(
         raise ValueError(f"{n} alignment queries asked for: a query asks about 1 to {MAX_QUERY_SAMPLES} samples")
     if not 0 <= checks <= MAX_QUERY_SAMPLES:
         raise ValueError(f"{checks} label checks asked for: a query checks 0 to {MAX_QUERY_SAMPLES} of each label")
-    pools: dict[bool, list[tuple[int, int]]] = {True: [], False: []}
-    for d, s in enumerate(scores):
-        for optimal in (True, False):
+    # every sample by its number in one run over the fleet, demonstrator by demonstrator
+    starts = np.cumsum([0, *(len(s) for s in scores)])
+    flat = np.concatenate([np.asarray(s) for s in scores]) > 0.5
+    pools: dict[bool, np.ndarray] = {}
+    for optimal in (True, False):
+        confident = []
+        for d, s in enumerate(scores):
             rows = np.flatnonzero((s > 0.5) == optimal)
-            conf = np.abs(s[rows] - 0.5)
-            pools[optimal] += [(d, int(r)) for r in rows[np.argsort(-conf)[: max(1, len(rows) // 4)]]]
+            order = np.argsort(-np.abs(s[rows] - 0.5))
+            confident.append(starts[d] + rows[order[: max(1, len(rows) // 4)]])
+        pools[optimal] = np.concatenate(confident).astype(np.int64)
     want = {True: (n + 1) // 2, False: n // 2}
     for optimal in (True, False):  # one side short: take the rest from the other
         want[not optimal] += max(0, want[optimal] - len(pools[optimal]))
-    chosen: list[tuple[int, int]] = []
-    for optimal in (True, False):
-        take = min(want[optimal], len(pools[optimal]))
-        chosen += [pools[optimal][i] for i in rng.choice(len(pools[optimal]), size=take, replace=False)]
-    represents = [0.0] * len(chosen)
-    if checks:  # over the fleet's samples numbered in one run, demonstrator by demonstrator
-        starts = np.cumsum([0, *(len(s) for s in scores)])
-        flat = np.concatenate([np.asarray(s) for s in scores]) > 0.5
-        asked = np.array([starts[d] + r for d, r in chosen], dtype=np.int64)
-        for optimal in (True, False):
-            pool = np.flatnonzero(flat == optimal)
-            free = pool[~np.isin(pool, asked)]
-            take = min(checks, len(free))
-            if not take:  # f gives this label to no sample, or only to those already asked
-                continue
-            for i in free[rng.choice(len(free), size=take, replace=False)]:
-                d = int(np.searchsorted(starts, i, side="right")) - 1
-                chosen.append((d, int(i - starts[d])))
+    chosen = [
+        pools[optimal][rng.choice(len(pools[optimal]), size=min(want[optimal], len(pools[optimal])), replace=False)]
+        for optimal in (True, False)
+    ]
+    represents = [0.0] * sum(map(len, chosen))
+    for optimal in (True, False) if checks else ():
+        pool = np.flatnonzero(flat == optimal)
+        free = pool[~np.isin(pool, np.concatenate(chosen))]
+        take = min(checks, len(free))
+        if take:  # else f gives this label to no sample, or only to those already asked
+            chosen.append(free[rng.choice(len(free), size=take, replace=False)])
             represents += [len(pool) / take] * take
+    asked = np.concatenate(chosen)
+    owners = np.searchsorted(starts, asked, side="right") - 1
+    chosen_rows = [(int(d), int(i - starts[d])) for d, i in zip(owners, asked, strict=True)]
     demos = dataset.demonstrations
     return [
         AlignmentQuery(
@@ -186,7 +187,7 @@ def select_queries(
             predicted_optimal=bool(scores[d][r] > 0.5),
             represents=w,
         )
-        for (d, r), w in zip(chosen, represents, strict=True)
+        for (d, r), w in zip(chosen_rows, represents, strict=True)
     ]
 
 

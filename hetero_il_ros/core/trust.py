@@ -203,14 +203,14 @@ def common_range(low: np.ndarray, high: np.ndarray) -> tuple[float, float] | Non
     return float(np.max(low)), float(np.min(high))
 
 
-def order_caution(ids: list[str], low: np.ndarray, high: np.ndarray) -> str:
+def order_caution(low: np.ndarray, high: np.ndarray) -> str:
     """'' when some two operators' intervals are apart, else why their order is not supported."""
     common = common_range(low, high)
     if common is None:
         return ""
     return (
         f"every operator's {LEVEL:.0%} interval holds {common[0]:.2f}-{common[1]:.2f}: these recordings do not tell "
-        f"the {len(ids)} operators' expertise apart, so their order by α̂ is not supported (each α̂ stands within "
+        f"the {len(low)} operators' expertise apart, so their order by α̂ is not supported (each α̂ stands within "
         "its interval); more episodes of each narrow the intervals, and operators equally skilled stay together"
     )
 
@@ -301,5 +301,5 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
         )
     for i in np.flatnonzero(dataset.sizes < MIN_SAMPLES):
         reasons.append(f"{result.ids[i]!r} has only {dataset.sizes[i]} samples (fewer than {MIN_SAMPLES})")
-    cautions = tuple(c for c in [order_caution(result.ids, low, high)] if c)
+    cautions = tuple(c for c in [order_caution(low, high)] if c)
     return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high, cautions)

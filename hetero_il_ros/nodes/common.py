@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import array
 import faulthandler
+import os
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 import rclpy
@@ -21,6 +23,8 @@ from hetero_il_ros.app.contracts import EXIT_FAILED
 from hetero_il_ros.app.settings import SettingError
 from hetero_il_ros.fleet_transport import Chunk
 from hetero_il_ros.supervision import die_with_parent
+
+NodeT = TypeVar("NodeT", bound=Node)
 
 # Results a late subscriber must still get (expertise, summaries, the model location): the last
 # one is kept by the publisher and replayed to anyone who joins later.
@@ -168,6 +172,29 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
         if sum(dt for _, dt in steps) > SLOW_STOP_S:
             print("slow stop: " + ", ".join(f"{name} {dt:.1f} s" for name, dt in steps), file=sys.stderr, flush=True)
     return getattr(node, "exit_code", None) or 0
+
+
+def run_then_leave_if_busy(
+    make_node: Callable[[], NodeT], busy: Callable[[NodeT], bool], args: list[str] | None = None, note: str = ""
+) -> int:
+    """`run`, then leave the process at once (os._exit, streams flushed) when `busy(node)` says its worker
+    thread is still inside torch: an SB3 `learn` or an EM epoch cannot be interrupted, and finalising
+    the interpreter under a running torch thread aborts (SIGABRT). What the node wrote is atomic, so
+    leaving loses only the work in progress; `note`, when given, says so in the node's log first."""
+    made: list[NodeT] = []
+
+    def make() -> NodeT:
+        made.append(make_node())
+        return made[-1]
+
+    code = run(make, args)
+    if made and busy(made[0]):
+        if note:
+            made[0].get_logger().info(note)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 POLL_S = 0.2  # longest a stop request waits for the executor to notice it

@@ -10,8 +10,6 @@ training at the next epoch and the process exits 0.
 
 from __future__ import annotations
 
-import os
-import sys
 import time
 
 import torch
@@ -23,7 +21,7 @@ from hetero_il_ros.app import contracts as names
 from hetero_il_ros.app.contracts import ScorerPhase
 from hetero_il_ros.app.scoring import Results, ScoringSession
 from hetero_il_ros.app.settings import ScorerSettings, Stage1Settings, ViewerSettings
-from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, f32, run
+from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, f32, run_then_leave_if_busy
 from hetero_il_ros.nodes.fleet_input import fleet_source
 from hetero_il_ros.nodes.parameters import declare_settings
 from hetero_il_ros.nodes.scorer_messages import alignment_samples, expertise_msg, score_chunks, status_msg
@@ -94,18 +92,8 @@ class ScorerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    nodes: list[ScorerNode] = []
-
-    def make() -> ScorerNode:
-        nodes.append(ScorerNode())
-        return nodes[-1]
-
-    code = run(make, args)
-    if nodes and nodes[0].session.training():  # an epoch longer than STOP_JOIN_S: leave before finalisation aborts
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    return code
+    # an epoch longer than STOP_JOIN_S may still run after the stop
+    return run_then_leave_if_busy(ScorerNode, lambda node: node.session.training(), args)
 
 
 if __name__ == "__main__":

@@ -10,11 +10,8 @@ with code 1. One trainer per `checkpoint_dir` (a lock file names the holder).
 from __future__ import annotations
 
 import math
-import os
-import sys
 import time
 
-import rclpy.logging
 import torch
 from hetero_il_msgs.msg import FleetExpertise, TrainerProgress
 from rclpy.node import Node
@@ -22,7 +19,7 @@ from rclpy.node import Node
 from hetero_il_ros.app.contracts import SCORER_EXPERTISE, TRAINER_PROGRESS, TrainerPhase
 from hetero_il_ros.app.training import Expertise, Report, TrainerSettings, TrainingSession
 from hetero_il_ros.core.folder_lock import FolderLock
-from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, run
+from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, run_then_leave_if_busy
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.nodes.parameters import declare_settings
 
@@ -83,21 +80,9 @@ class TrainerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    nodes: list[TrainerNode] = []
-
-    def make() -> TrainerNode:
-        nodes.append(TrainerNode())
-        return nodes[-1]
-
-    code = run(make, args)
-    if nodes and nodes[0].session.running():
-        # SB3 cannot be interrupted inside `learn`, and finalising the interpreter under a running torch
-        # thread aborts (SIGABRT); the last checkpoint is whole, so leave at once and let resume redo it.
-        rclpy.logging.get_logger("trainer").info("stopped mid-iteration: a restart resumes from the last checkpoint")
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    return code
+    # SB3 cannot be interrupted inside `learn`; the last checkpoint is whole, and a restart resumes from it
+    note = "stopped mid-iteration: a restart resumes from the last checkpoint"
+    return run_then_leave_if_busy(TrainerNode, lambda node: node.session.running(), args, note)
 
 
 if __name__ == "__main__":
