@@ -53,13 +53,15 @@ def _progress_bar(config):
 
 def cmd_score(args: argparse.Namespace) -> int:
     """Stage 1 on a fleet: expertise per demonstrator, scores per sample, the model."""
+    from hetero_il_ros.app.fleet_read import refuse_out_in_fleet
     from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
 
     if not args.out:
         return _score(args)
     try:
+        refuse_out_in_fleet(args)
         lock = FolderLock(args.out, "hetero-il score").acquire()  # one writer per output folder
-    except FolderInUseError as err:
+    except (FolderInUseError, ValueError, OSError) as err:
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:

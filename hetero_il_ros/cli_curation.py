@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hetero_il_ros.app.contracts import EXIT_OK, EXIT_USAGE
+from hetero_il_ros.app.fleet_read import refuse_out_in_fleet
 from hetero_il_ros.curation import WEIGHTS
 
 if TYPE_CHECKING:
@@ -164,6 +165,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise InputError("nothing to export: give --top-k K or --threshold T, and/or --scored-bags")
         if rule is None and args.format != "bags":
             raise InputError(f"--format {args.format} writes the kept samples: give --top-k K or --threshold T")
+        refuse_out_in_fleet(args)
         if out.exists():
             raise InputError(f"{out} already exists: refusing to write over an export; choose a new folder")
         run = load_run(args.run)
@@ -257,6 +259,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from hetero_il_ros.report import write_report
 
     try:
+        refuse_out_in_fleet(args)
         curves = load_learning_curves(args.learning_curves) if args.learning_curves else None
         run = load_run(args.run)
         dataset, read, truth = load_scored_fleet(args.fleet, run, args)

@@ -43,6 +43,7 @@ from hetero_il_ros.app.contracts import (
     ScorerPhase,
     TrainerPhase,
 )
+from hetero_il_ros.app.fleet_read import refuse_out_in_fleet
 from hetero_il_ros.app.settings import (
     ScorerSettings,
     Stage1Settings,
@@ -382,6 +383,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         args.env_id = args.env_id or fleet_env_id(fleet)
         if not args.env_id:
             raise ValueError(f"{fleet} does not name its task (no recording.env_id in fleet.yaml): pass --env")
+        refuse_out_in_fleet(args)
         out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
         truth, description = _truth(args)
         params = node_parameters(args)
@@ -398,7 +400,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     try:
         lock = FolderLock(out, "hetero-il pipeline").acquire()
-    except FolderInUseError as err:
+    except (FolderInUseError, NotADirectoryError) as err:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:

@@ -357,6 +357,15 @@ def test_report_renders_every_figure_and_learning_curves_only_when_given(scored_
     assert len(full.sources) == 5 and full.headings[-1] == "Trainer learning curves"
 
 
+def test_a_report_asked_to_replace_a_folder_says_so_and_writes_nothing(scored_run, tmp_path, capsys):
+    fleet, run = scored_run
+    folder = tmp_path / "reports"
+    folder.mkdir()
+    assert main(["report", "--fleet", str(fleet), "--run", str(run), "--out", str(folder)]) == 2
+    assert f"hetero-il report: {folder} is a folder, not a file: name the file to write" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [folder] and not any(folder.iterdir())  # no temporary file left beside it
+
+
 def test_report_from_a_stage1_result(tmp_path, fast_config):
     from dataclasses import replace
 

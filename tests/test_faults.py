@@ -711,3 +711,98 @@ def test_unusable_demonstrators_are_skipped_by_score_with_their_reason(tmp_path,
     scored = json.loads((tmp_path / "run" / "expertise.json").read_text())["alpha"]
     assert set(scored) == set(dataset.ids)  # the usable ones, scored; the others named, not scored
     assert {p: p.read_bytes() for p in (tmp_path / "fleet").rglob("*") if p.is_file()} == before
+
+
+# -- an output among the recordings ----------------------------------------------------------------------
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("command", ["score", "export", "report", "pipeline"])
+@pytest.mark.parametrize("where, kind", [("", "folder"), ("demo_1", "bag"), ("demo_1/run", "bag")])
+def test_an_output_inside_the_fleet_is_refused_before_anything_is_written(tmp_path, capsys, command, where, kind):
+    from hetero_il_ros.cli import main as cli
+
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=200)
+    before = _tree(bags)
+    out = bags / where if where else bags
+    if command == "report":
+        out = out / "report.html"
+    extra = {
+        "score": ["--model", "paper", "--restarts", "1", "--epochs", "1"],
+        "export": ["--run", str(tmp_path / "no_run"), "--top-k", "0.5"],
+        "report": ["--run", str(tmp_path / "no_run")],
+        "pipeline": ["--env", "Hopper-v5", "--alignment", "none"],
+    }[command]
+    assert cli([command, "--fleet", str(bags), "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err
+    shown = bags / "demo_1" if kind == "bag" else bags
+    assert f"--out {out} lies inside the fleet's {kind} {shown}: nothing is written among the recordings" in err
+    assert f"choose a folder outside {bags}" in err
+    assert _tree(bags) == before and not (bags / "demo_1" / "run").exists()  # not even a lock or a folder
+
+
+def test_a_labels_folder_and_an_output_beside_the_fleet(tmp_path, capsys):
+    from hetero_il_ros.bag_io.manifest import OutputInFleetError, refuse_output_in_fleet
+
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=200)
+    (bags / "labels").mkdir()
+    (bags / "fleet.yaml").write_text(
+        "demonstrators: {demo_0: demo_0, demo_1: demo_1, demo_2: demo_2}\noracle_labels: labels\n"
+    )
+    with pytest.raises(OutputInFleetError, match=r"--out .*labels/x lies inside the fleet's labels folder"):
+        refuse_output_in_fleet(bags / "labels" / "x", bags / "fleet.yaml", {}, "--out")
+    refuse_output_in_fleet(tmp_path / "bags_run", bags, {}, "--out")  # a sibling whose name begins with the fleet's
+    refuse_output_in_fleet(tmp_path, bags, {}, "--out")  # a folder that holds the fleet: nothing lands among it
+    refuse_output_in_fleet(bags / "x", tmp_path / "missing", {}, "--out")  # not a fleet: the reader will say so
+
+
+def test_a_scorer_writing_into_its_fleet_stops_before_reading_it(tmp_path):
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=200)
+    before = _tree(bags)
+    scorer = NodeProcess("scorer", {"fleet": bags, "output_dir": bags / "out", **FAST}, tmp_path)
+    assert scorer.wait(60) == 1  # EXIT_FAILED, as for any setting that cannot work
+    log = scorer.output()
+    assert f"error: output_dir {bags / 'out'} lies inside the fleet's folder {bags}" in log
+    assert "Traceback" not in log and "reading" not in log.split("error:")[0]
+    assert _tree(bags) == before
+
+
+def test_score_refuses_a_file_for_out_and_a_bag_for_a_fleet_and_leaves_no_folder(tmp_path, capsys):
+    from hetero_il_ros.cli import main as cli
+
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=200)
+    before = _tree(bags)
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine\n")
+    assert cli(["score", "--fleet", str(bags), "--out", str(a_file)]) == 2
+    assert f"hetero-il score: {a_file} is a file, not a folder: choose a folder" in capsys.readouterr().err
+    assert a_file.read_text() == "mine\n"
+    one_bag = next((bags / "demo_0").glob("*.mcap"))
+    assert cli(["score", "--fleet", str(one_bag), "--out", str(tmp_path / "run")]) == 2
+    assert f"{one_bag} is one bag, and a fleet compares demonstrators: give the folder" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # the folder the lock made is gone with the failed job
+    binary = tmp_path / "fleet.yaml"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    assert cli(["score", "--fleet", str(binary)]) == 2
+    assert f"{binary}: not a text file, so not a fleet.yaml manifest" in capsys.readouterr().err
+    assert _tree(bags) == before
+
+
+def test_a_lock_removes_only_the_empty_folder_it_made(tmp_path):
+    made = FolderLock(tmp_path / "new", "test").acquire()
+    made.release()
+    assert not (tmp_path / "new").exists()
+    kept = FolderLock(tmp_path / "written", "test").acquire()
+    (tmp_path / "written" / "result.json").write_text("{}")
+    kept.release()
+    assert [p.name for p in (tmp_path / "written").iterdir()] == ["result.json"]
+    (tmp_path / "given").mkdir()
+    FolderLock(tmp_path / "given", "test").acquire().release()
+    assert (tmp_path / "given").is_dir()  # the user's folder stays, empty or not

@@ -32,6 +32,10 @@ class ManifestError(ValueError):
     """The fleet description is wrong; the message names the file and the key."""
 
 
+class OutputInFleetError(ValueError):
+    """An output path is, or lies inside, what a fleet is read from; the message names both."""
+
+
 @dataclass(frozen=True)
 class Fleet:
     bags: dict[str, tuple[Path, ...]]  # demonstrator id -> its bags, in the order given (time order)
@@ -67,6 +71,11 @@ def find_fleet(location: str | Path, given: dict[str, Any] | None = None) -> Fle
     given = dict(given or {})
     if not location.exists():
         raise FileNotFoundError(f"fleet {location} does not exist (give a folder of bags or a fleet.yaml manifest)")
+    if location.is_file() and location.suffix in BAG_SUFFIXES:
+        raise ManifestError(
+            f"{location} is one bag, and a fleet compares demonstrators: give the folder with one bag (or "
+            "sub-folder) per demonstrator, or a fleet.yaml naming each one's bags"
+        )
     manifest = location if location.is_file() else location / MANIFEST
     if manifest.is_file():
         return _from_manifest(manifest, given)
@@ -88,11 +97,34 @@ def find_fleet(location: str | Path, given: dict[str, Any] | None = None) -> Fle
     return Fleet(bags, location, DEFAULTS.replace(**given))
 
 
+def refuse_output_in_fleet(out: str | Path, location: str | Path, given: dict[str, Any] | None, what: str) -> None:
+    """OutputInFleetError when `out` is, or lies inside, what the fleet at `location` is read from: its
+    folder, a bag or its labels. A run's files among the recordings mix with them, and a folder of bags
+    read without fleet.yaml takes every sub-folder holding a bag (a scored-bags export) for a
+    demonstrator. A location that is not a fleet is left to the reader, which says what is wrong."""
+    try:
+        fleet = find_fleet(location, given)
+    except (OSError, ManifestError):
+        return
+    target = Path(out).resolve()
+    inputs = [("bag", b) for bags in fleet.bags.values() for b in bags]  # the most particular one is named
+    if fleet.labels_dir is not None:
+        inputs.append(("labels folder", fleet.labels_dir))
+    for kind, path in [*inputs, ("folder", fleet.root)]:
+        if target.is_relative_to(path.resolve()):
+            raise OutputInFleetError(
+                f"{what} {out} lies inside the fleet's {kind} {path}: nothing is written among the recordings "
+                f"a run reads; choose a folder outside {fleet.root}"
+            )
+
+
 def _from_manifest(manifest: Path, given: dict[str, Any]) -> Fleet:
     try:
         doc = yaml.safe_load(manifest.read_text())
     except yaml.YAMLError as err:
         raise ManifestError(f"{manifest}: not valid YAML: {err}") from err
+    except UnicodeDecodeError as err:
+        raise ManifestError(f"{manifest}: not a text file, so not a fleet.yaml manifest ({err.reason})") from err
     doc = {} if doc is None else doc
     if not isinstance(doc, dict):
         raise ManifestError(f"{manifest}: expected a mapping of keys ({', '.join(KEYS)})")

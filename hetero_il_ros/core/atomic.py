@@ -21,6 +21,8 @@ def atomic_target(path: str | Path) -> Iterator[str]:
     For writers that stream into a file over a long job (the Rerun recording of a fit), where the
     callback form of `atomic_write` does not fit: enter it with an ExitStack at the start."""
     path = Path(path)
+    if path.is_dir():  # os.replace would fail only after a temporary file was made in the folder above
+        raise IsADirectoryError(f"{path} is a folder, not a file: name the file to write (in it or elsewhere)")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)

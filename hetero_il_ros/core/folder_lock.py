@@ -29,11 +29,20 @@ class FolderLock:
         self.folder, self.what = Path(folder), what
         self.path = self.folder / LOCK_NAME
         self._fd: int | None = None
+        self._made = False  # acquire made the folder
 
     def acquire(self) -> FolderLock:
+        """FolderInUseError when another live process holds the folder; NotADirectoryError when it is a file."""
+        if self.folder.exists() and not self.folder.is_dir():
+            raise NotADirectoryError(f"{self.folder} is a file, not a folder: choose a folder for {self.what} to write")
+        self._made = not self.folder.exists()
         self.folder.mkdir(parents=True, exist_ok=True)
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except FileNotFoundError:  # a holder that had made the folder removed it on release: make it again
+                self.folder.mkdir(parents=True, exist_ok=True)
+                continue
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -62,6 +71,11 @@ class FolderLock:
         fcntl.flock(self._fd, fcntl.LOCK_UN)
         os.close(self._fd)
         self._fd = None
+        if self._made:  # a job that failed before writing leaves no empty folder behind
+            try:
+                self.folder.rmdir()
+            except OSError:  # it holds what the job wrote
+                pass
 
     def __enter__(self) -> FolderLock:
         return self.acquire()

@@ -34,11 +34,15 @@ class ScorerNode(Node):
         config = declare_settings(self, Stage1Settings).config()
         torch.set_num_threads(settings.torch_threads)
         viewer = declare_settings(self, ViewerSettings)
-        self.session = ScoringSession(settings, config, self.get_logger(), self._publish_results, viewer)
+        self.fleet = fleet_source(self, settings.fleet, settings.output_dir)  # before the session takes output_dir
+        try:
+            self.session = ScoringSession(settings, config, self.get_logger(), self._publish_results, viewer)
+        except BaseException:  # output_dir in use: stop the read the fleet began
+            self.fleet.close()
+            raise
         # The first optimiser pulls in torch._dynamo and sympy (~1 s of imports holding the GIL):
         # do it now, not in the training thread, where it stalled service calls by up to 180 ms.
         torch.optim.Adam([torch.zeros(1, requires_grad=True)])
-        self.fleet = fleet_source(self, settings.fleet)
         self.exit_code: int | None = None  # set when the node must exit (nodes/common.run)
         self._status = self.create_publisher(ScorerStatus, names.SCORER_STATUS.provided, STATUS)
         self._expertise = self.create_publisher(FleetExpertise, names.SCORER_EXPERTISE.provided, LATCHED)
