@@ -215,7 +215,7 @@ def _lapses(
         consensus.model_choice = {**choice, "mixture_refused": str(err)}
         return consensus
     result.model_choice = {**choice, "chosen": "mixture", "reason": reason}
-    result.replaced = consensus
+    result.rivals = (*result.rivals, consensus)
     return result
 
 
