@@ -309,7 +309,7 @@ def test_a_viewer_url_where_nothing_listens_is_refused_before_the_fit(tmp_path, 
     args = ["--synthetic", "general", "--viewer", "rerun", "--out", str(tmp_path / "run"), "--viewer-url", url]
     assert main([*SCORE, *args]) == EXIT_USAGE
     assert f"viewer_url '{url}': no viewer listens at 127.0.0.1:" in capsys.readouterr().err
-    assert list((tmp_path / "run").iterdir()) == []  # refused before anything was written (the folder: its lock's)
+    assert not (tmp_path / "run").exists()  # refused before anything was written; the lock's folder is gone
 
 
 def test_a_viewer_that_goes_away_costs_a_warning_not_the_recording(tmp_path, fit):
