@@ -28,7 +28,7 @@ from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
-from hetero_il_ros.core.alignment import GroundTruthOracle, decide, reread
+from hetero_il_ros.core.alignment import GroundTruthOracle, decide
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
@@ -138,28 +138,6 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     """Rank correlation of the estimated and the true expertise over the operators (ties by order)."""
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
-
-
-def fit_candidates(result, true_alpha: np.ndarray) -> list[dict]:
-    """The kept fit and every rival the expert's answers judged (Stage1Result.aligned): each one's α̂, error,
-    held-out log-likelihood (mixture fits) and how it reads the answers, so rules that choose among them
-    compare on the same fits and answers (bench/fit_choice.py)."""
-    out = []
-    for fit in (result, *result.rivals):
-        reason = fit.restarts[fit.selected].reason if fit.restarts else ""
-        loglik = float(reason.rsplit("held-out log-likelihood ", 1)[1]) if "log-likelihood " in reason else None
-        row = {
-            "fit": fit.describe_fit(),
-            "kept": fit is result,
-            "alpha": fit.alpha.tolist(),
-            "mean_abs_error": float(np.abs(fit.alpha - true_alpha).mean()),
-            "heldout_loglik": loglik,
-        }
-        if result.alignment.answered:
-            read = reread(result.alignment, fit.ids, fit.scores)
-            row.update(status=str(read.status), right=sum(read.label_correct), confident_right=read.votes[0])
-        out.append(row)
-    return out
 
 
 def query_ablation(result, dataset, oracle, truly_aligned: bool, trials: int, rng) -> dict[int, float]:
@@ -308,8 +286,6 @@ def main() -> None:
                         restarts_accepted=sum(r.accepted for r in res.restarts),
                         homogeneity=res.homogeneity,
                         heldout_t=[r.heldout_t for r in res.restarts],
-                        candidates=fit_candidates(res, true_alpha),
-                        contested_asked=sum(q.contested for q in res.alignment.queries),
                     )
                     if aligned:
                         truly = np.abs(res.alpha - true_alpha).mean() < np.abs(1 - res.alpha - true_alpha).mean()

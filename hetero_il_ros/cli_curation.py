@@ -368,7 +368,6 @@ def _alignment_queries(dataset, meta: dict):
                 q["score"],
                 q["predicted_optimal"],
                 q.get("represents", 0.0),  # runs saved before label checks have none
-                bool(q.get("contested", False)),  # nor, before contested samples, those
             )
         )
     answers = meta.get("alignment_answers") or None

@@ -533,7 +533,7 @@ def _alignment_html(data: ReportData) -> str:
         else:
             answer = "<span class='ok'>right</span>" if data.answers[i] else "<span class='bad'>wrong</span>"
         label = "optimal" if q.predicted_optimal else "suboptimal"
-        asked = _why_asked(q)
+        asked = "label check (drawn at random)" if q.label_check else "orientation (confident)"
         rows.append(
             f"<tr><td>{html.escape(q.demonstrator_id)}</td><td>{q.index}</td><td class='text'>{asked}</td>"
             f"<td>{q.score:.3f}</td><td class='text'>{label}</td><td class='text'>{answer}</td></tr>"
@@ -548,12 +548,6 @@ def _alignment_html(data: ReportData) -> str:
                 "result untrusted).</p>"
             )
     return out + "<p>Scores and labels as shown to the expert, before any flip.</p><table>" + "".join(rows) + "</table>"
-
-
-def _why_asked(q: AlignmentQuery) -> str:
-    if q.contested:
-        return "between fits (drawn where another fit labels it otherwise)"
-    return "label check (drawn at random)" if q.label_check else "orientation (confident)"
 
 
 def _learning_curve_figure(curves: dict[str, list[tuple[int, float]]]) -> Figure:

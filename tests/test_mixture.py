@@ -4,7 +4,7 @@ states their own failures led them into."""
 import numpy as np
 import pytest
 
-from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle, decide
+from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
@@ -126,8 +126,7 @@ def test_auto_fits_the_mixture_when_skill_switches_inside_episodes_and_keeps_con
     assert np.abs(res.alpha - realised).mean() < 0.05
     # the flat start, its refit, and a fit started from the consensus fit it replaced; the likeliest kept
     assert [r.restart for r in res.restarts] == [0, 1, 2]
-    assert res.rivals[-1].config.model == "consensus"
-    np.testing.assert_allclose(res.restarts[2].alpha_init, res.rivals[-1].alpha, atol=1e-6)
+    np.testing.assert_allclose(res.restarts[2].alpha_init, res.replaced.alpha, atol=1e-6)
     np.testing.assert_allclose(res.restarts[1].alpha_init, res.restarts[0].alpha, atol=1e-6)
     loglik = [float(r.reason.rsplit("held-out log-likelihood ", 1)[1]) for r in res.restarts]
     assert all(r.accepted for r in res.restarts) and loglik[res.selected] >= max(loglik) - 1e-3
@@ -137,43 +136,20 @@ def test_auto_fits_the_mixture_when_skill_switches_inside_episodes_and_keeps_con
     assert kept.config.model == "consensus" and "evidence_within_episodes" not in kept.model_choice
 
 
-def test_the_expert_keeps_the_fit_its_answers_call_right_among_the_mixture_starts_and_the_consensus_fit():
-    """auto's mixture fit carries its other start's fit and the consensus fit it replaced; the answers to one
-    query, contested samples among them, judge all three."""
+def test_the_expert_keeps_the_mixture_fit_it_verifies_and_brings_back_the_consensus_fit_it_agrees_with_more():
+    """auto's mixture fit carries the consensus fit it replaced; the answers to one query judge both."""
     dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    careful = GroundTruthOracle(dataset, GroundTruth(truth))
     config = Stage1Config(model="auto", restarts=2, **{**FAST, "n_queries": 8})
-    unasked = fit_stage1(dataset, config)
-    other_start, consensus = unasked.rivals
-    assert unasked.config.model == other_start.config.model == "mixture" and consensus.config.model == "consensus"
-    assert other_start.describe_fit() != unasked.describe_fit()
-    assert unasked.restarts[other_start.selected].accepted  # only a fit that passed the checks competes
-    # besides the confident samples and the label checks, samples where a rival labels otherwise
-    queries = unasked.alignment_queries(dataset)
-    contested = [q for q in queries if q.contested]
-    labels = [np.concatenate(r.scores) > 0.5 for r in (unasked, other_start, consensus)]
-    starts = np.cumsum([0, *map(len, unasked.scores)])
-    at = [starts[unasked.ids.index(q.demonstrator_id)] + q.index for q in contested]
-    assert 0 < len(contested) <= 2 * config.label_checks and all(q.represents == 0 for q in contested)
-    assert all(labels[0][i] != labels[1][i] or labels[0][i] != labels[2][i] for i in at)
-    assert len(queries) == config.n_queries + 2 * config.label_checks + len(contested)
-    answered = decide(queries, agreeing_with(other_start)(queries))
-    assert answered.votes[1] == config.n_queries  # contested answers do not vote on the orientation
-
-    careful = fit_stage1(dataset, config, query=GroundTruthOracle(dataset, GroundTruth(truth)))
-    assert careful.config.model == "mixture" and careful.alignment.status == AlignmentStatus.VERIFIED
-    assert len(careful.rivals) == 2  # whichever fit is kept, the other two stay candidates
-
-    # an expert who calls good what the other start's fit does: that fit is kept, with its reason
-    chosen = fit_stage1(dataset, config, query=agreeing_with(other_start))
-    assert chosen.describe_fit() == other_start.describe_fit()
-    np.testing.assert_allclose(chosen.alpha, other_start.alpha)
-    assert f"right under the {other_start.describe_fit()} against" in chosen.model_choice["reason"]
+    res = fit_stage1(dataset, config, query=careful)
+    assert res.config.model == "mixture" and res.alignment.status == AlignmentStatus.VERIFIED
+    assert res.replaced is not None and res.replaced.config.model == "consensus"
 
     # an expert whose "good" is what the consensus fit calls good: the mixture's labels are contradicted
-    again = fit_stage1(dataset, config, query=agreeing_with(consensus))
+    again = fit_stage1(dataset, config, query=agreeing_with(res.replaced))
     asked = again.alignment.queries
-    assert again.config.model == "consensus" and {r.config.model for r in again.rivals} == {"mixture"}
-    assert "right under the consensus fit against" in again.model_choice["reason"]
+    assert again.config.model == "consensus" and again.replaced is None
+    assert "agree more with the consensus fit" in again.model_choice["reason"]
     assert again.alignment.status == AlignmentStatus.VERIFIED and all(again.alignment.label_correct)
     # the same samples, each now shown with the consensus fit's label and score
     row = {d: k for k, d in enumerate(again.ids)}

@@ -225,9 +225,9 @@ def test_a_verdict_that_contradicts_the_mixture_fit_publishes_the_consensus_fit_
     run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, timeout=300)
     assert session.result.config.model == "mixture"
     asked = session.query(0)
-    answers = agreeing_with(session.result.rivals[-1])(asked.queries)  # the consensus fit's labels
+    answers = agreeing_with(session.result.replaced)(asked.queries)
     took = session.verdict(asked.query_id, answers, False)
-    assert took.ok and "the consensus fit is kept: the expert's answers call " in took.message
+    assert took.ok and "the consensus fit is kept: the expert's answers contradict the mixture fit" in took.message
     assert published[-1].result.config.model == "consensus"
     saved = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
     assert saved["model"] == "consensus" and saved["alignment"] == AlignmentStatus.VERIFIED

@@ -161,26 +161,6 @@ def test_select_queries_adds_label_checks_drawn_at_random_from_each_label_after_
         Stage1Config(label_checks=201)
 
 
-def test_contested_samples_come_from_where_a_rival_fit_labels_otherwise_and_only_pick_a_fit():
-    from hetero_il_ros.core.alignment import select_queries
-
-    ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
-    scores = [np.linspace(0, 1, n) for n in ds.sizes]
-    rival = [s.copy() for s in scores]
-    rival[1][:50] = 0.9  # the rival calls optimal 50 samples this fit does not
-    plain = select_queries(ds, scores, 6, np.random.default_rng(0), checks=5)
-    asked = select_queries(ds, scores, 6, np.random.default_rng(0), 5, rivals=[rival, scores])
-    assert [(x.demonstrator_id, x.index) for x in asked[:16]] == [(x.demonstrator_id, x.index) for x in plain]
-    contested = asked[16:]  # 5 from the rival's 50; none from a rival that agrees everywhere
-    assert len(contested) == 5 and all(x.contested and not x.label_check and x.represents == 0 for x in contested)
-    assert all(x.demonstrator_id == ds.ids[1] and x.index < 50 and not x.predicted_optimal for x in contested)
-    # their answers neither vote on the orientation nor change the verdict, whatever they say
-    for said in (True, False):
-        outcome = decide(asked, [True] * 16 + [said] * 5)
-        assert outcome.status == decide(plain, [True] * 16).status == "verified"
-        assert outcome.votes == (6, 6) and outcome.label_precision == decide(plain, [True] * 16).label_precision
-
-
 def test_a_fit_that_calls_every_sample_optimal_gets_its_checks_from_that_label_alone():
     """No sample to check on the empty label: the query holds the other label's checks, and the
     expert's answers judge them (this divided by zero before)."""

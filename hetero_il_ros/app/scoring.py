@@ -314,7 +314,7 @@ class ScoringSession:
                     f"this model already has its verdict, {self._verdict}; to replace it, submit again with "
                     "override: true",
                 )
-            replaced, fitted = self._verdict, self.result
+            replaced, fitted = self._verdict, self.result.config.model
             self.result = kept = self.result.aligned(decide(entry.queries, answers))
             outcome = kept.alignment  # as applied, to the fit kept
             del self._queries[query_id]
@@ -323,8 +323,8 @@ class ScoringSession:
             self._verdict = outcome.describe()
         self.phase = ScorerPhase.DONE
         self.message = f"expert verdict: {outcome.describe()}"
-        if kept is not fitted:
-            self.message += f"; the {kept.describe_fit()} is kept: {kept.model_choice['reason']}"
+        if kept.config.model != fitted:
+            self.message += f"; the {kept.config.model} fit is kept: {kept.model_choice['reason']}"
         if replaced is not None:
             self.log.warning(f"verdict override: {self.message} replaces the earlier verdict, {replaced}")
         else:

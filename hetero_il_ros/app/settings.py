@@ -188,8 +188,7 @@ class Stage1Settings:
     label_checks: int = setting(
         _S1.label_checks,
         "with each alignment query, samples drawn at random from each label for the expert to check (the labels' "
-        "precision: too few confirmed optimal marks the result untrusted), and as many from where each rival fit "
-        "labels otherwise (auto's mixture fits: the answers pick the fit)",
+        "precision: too few confirmed optimal marks the result untrusted)",
         low=0,
         high=MAX_QUERY_SAMPLES,
     )

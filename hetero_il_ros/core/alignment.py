@@ -30,18 +30,10 @@ class AlignmentQuery:
     # label's count over the draws from it), to estimate how many samples called optimal truly are.
     # 0: chosen for its confidence, a vote on the orientation
     represents: float = 0.0
-    # drawn at random from the samples this fit and another fit of the same fleet label differently:
-    # its answer picks between the fits (Stage1Result.aligned); it neither votes on the orientation
-    # nor stands for a label
-    contested: bool = False
 
     @property
     def label_check(self) -> bool:
         return self.represents > 0
-
-    @property
-    def votes_on_orientation(self) -> bool:
-        return not self.label_check and not self.contested
 
 
 # Most samples one alignment query may ask about: someone answers each one, and a handful decide
@@ -98,7 +90,7 @@ class AlignmentOutcome:
     @property
     def votes(self) -> tuple[int, int]:
         """Of the answers on the orientation's samples (not the label checks), how many said "right", of how many."""
-        votes = [right for q, right in zip(self.queries, self.label_correct, strict=True) if q.votes_on_orientation]
+        votes = [right for q, right in zip(self.queries, self.label_correct, strict=True) if not q.label_check]
         return sum(votes), len(votes)
 
     @property
@@ -138,16 +130,10 @@ class AlignmentOutcome:
 
 
 def select_queries(
-    dataset: FleetDataset,
-    scores: Sequence[np.ndarray],
-    n: int,
-    rng: np.random.Generator,
-    checks: int = 0,
-    rivals: Sequence[Sequence[np.ndarray]] = (),
+    dataset: FleetDataset, scores: Sequence[np.ndarray], n: int, rng: np.random.Generator, checks: int = 0
 ) -> list[AlignmentQuery]:
     """n confident samples from across the fleet, about half predicted optimal and half not, then
-    `checks` label checks: samples drawn at random from each label's; then, for each rival fit's
-    scores in `rivals`, up to `checks` samples drawn at random from those it labels otherwise.
+    `checks` label checks: samples drawn at random from each label's.
 
     Confident ones (the most extreme quarter of each demonstrator's scores on each side of 0.5)
     are where an inversion is unambiguous to an expert; asking about both labels keeps a biased
@@ -155,8 +141,7 @@ def select_queries(
     failures optimal: on the paper's construction at Swimmer's low levels, 4 of 5 fits called 36-63 %
     of π_sub's samples optimal while their confident samples were right. Only samples drawn at random
     from those called optimal measure that; drawing from both labels keeps the measure whichever way
-    the orientation vote goes. Where another fit of the fleet is a candidate (auto's mixture fits),
-    the samples the two fits label differently are the only ones whose answers tell them apart.
+    the orientation vote goes.
     """
     if not 1 <= n <= MAX_QUERY_SAMPLES:
         raise ValueError(f"{n} alignment queries asked for: a query asks about 1 to {MAX_QUERY_SAMPLES} samples")
@@ -181,15 +166,13 @@ def select_queries(
         for optimal in (True, False)
     ]
     represents = [0.0] * sum(map(len, chosen))
-    pools = [np.flatnonzero(flat == optimal) for optimal in (True, False)] if checks else []
-    for rival in rivals if checks else ():
-        pools.append(np.flatnonzero(flat != (np.concatenate([np.asarray(s) for s in rival]) > 0.5)))
-    for k, pool in enumerate(pools):
+    for optimal in (True, False) if checks else ():
+        pool = np.flatnonzero(flat == optimal)
         free = pool[~np.isin(pool, np.concatenate(chosen))]
         take = min(checks, len(free))
-        if take:  # else no sample has this label (or the fits agree), or only those already asked
+        if take:  # else f gives this label to no sample, or only to those already asked
             chosen.append(free[rng.choice(len(free), size=take, replace=False)])
-            represents += [len(pool) / take if k < 2 else -1.0] * take  # -1: contested, standing for no label
+            represents += [len(pool) / take] * take
     asked = np.concatenate(chosen)
     owners = np.searchsorted(starts, asked, side="right") - 1
     chosen_rows = [(int(d), int(i - starts[d])) for d, i in zip(owners, asked, strict=True)]
@@ -202,8 +185,7 @@ def select_queries(
             action=demos[d].actions[r].copy(),
             score=float(scores[d][r]),
             predicted_optimal=bool(scores[d][r] > 0.5),
-            represents=max(w, 0.0),
-            contested=w < 0,
+            represents=w,
         )
         for (d, r), w in zip(chosen_rows, represents, strict=True)
     ]
@@ -226,20 +208,18 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     that calls many failures optimal, or, inverted, many optimal samples failures: the flip (a
     majority of all answers) still rights what the confident samples show to be upside down, and
     the checks' estimate of the labels' precision (AlignmentOutcome.label_precision) says the rest.
-    Contested samples (drawn where another fit labels otherwise) are left out here: their answers
-    choose between the fits (Stage1Result.aligned).
     """
     if answers is None:
         return AlignmentOutcome(AlignmentStatus.NO_ANSWER, tuple(queries))
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
-    pairs = [(q, a) for q, a in zip(queries, answers, strict=True) if not q.contested]  # those pick a fit
+    pairs = list(zip(queries, answers, strict=True))
     confident = [(q, a) for q, a in pairs if not q.label_check]
     if _contradicts(confident) and _contradicts(pairs):
         status = AlignmentStatus.INCONSISTENT
     else:
-        status = AlignmentStatus.FLIPPED if _lean([a for _, a in pairs]) < 0 else AlignmentStatus.VERIFIED
+        status = AlignmentStatus.FLIPPED if _lean(answers) < 0 else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
 
 

@@ -215,7 +215,7 @@ def _lapses(
         consensus.model_choice = {**choice, "mixture_refused": str(err)}
         return consensus
     result.model_choice = {**choice, "chosen": "mixture", "reason": reason}
-    result.rivals = (*result.rivals, consensus)
+    result.replaced = consensus
     return result
 
 

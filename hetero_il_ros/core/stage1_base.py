@@ -94,9 +94,9 @@ class Stage1Result:
     model_choice: dict | None = None  # model "auto": which model was kept, and the evidence
     sigma: np.ndarray | None = None  # the alternative's share per demonstrator (paper: 1 - alpha)
     alt_scores: list[np.ndarray] | None = None  # each sample's posterior of that alternative
-    # other fits of the same fleet the expert's answers may prefer (`aligned`): auto's mixture fit from
-    # the other start and the consensus fit it replaced; in memory only, never saved
-    rivals: tuple[Stage1Result, ...] = field(default=(), repr=False)
+    # auto: the fit this one replaced (the consensus fit, by the mixture), which the expert's answers
+    # can bring back (`aligned`); in memory only, never saved
+    replaced: Stage1Result | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.sigma is None:
@@ -108,8 +108,7 @@ class Stage1Result:
         """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
         n = self.config.n_queries if n is None else n
         rng = np.random.default_rng(self.config.seed)
-        rivals = [r.scores for r in self.rivals]
-        return select_queries(dataset, self.scores, n, rng, self.config.label_checks, rivals)
+        return select_queries(dataset, self.scores, n, rng, self.config.label_checks)
 
     def apply_alignment(self, outcome: AlignmentOutcome) -> None:
         """Record the expert's verdict; on a majority inversion what was called optimal trades places with
@@ -124,44 +123,32 @@ class Stage1Result:
         self.alignment = outcome
 
     def aligned(self, outcome: AlignmentOutcome) -> Stage1Result:
-        """This result with the expert's verdict applied, or the rival fit (`rivals`) whose labels the
-        answers, read for it, call right on more of the asked samples; a tie keeps this one.
+        """This result with the expert's verdict applied, or the fit it replaced, with the same answers
+        read for its labels, when the answers do not verify this one and label more of the asked
+        samples right under the other.
 
-        Each answer says what its sample truly is, so it judges every fit of the fleet at once, and the
-        samples the fits label alike count the same for each: the contested samples (drawn where a
-        rival labels otherwise, select_queries) decide. The rivals are auto's mixture fit from the
-        other start, which the held-out likelihood ranked second, and the consensus fit the mixture
-        replaced. Measured (bench/stage1.py, lapses, 20 fleets) before contested samples, with the
-        consensus fit the one rival, brought back when its 5 confident answers favoured it: on 5 fleets
-        the mixture fit had called failures optimal (precision 0.16-0.28), and keeping the consensus
-        fit cut their mean α error from 0.39 to 0.24.
+        Measured (bench/stage1.py, lapses, 20 fleets): on 5 of them the mixture fit called failures
+        optimal (precision 0.16-0.28), the five answers contradicted it and favoured the consensus
+        fit it replaced, and keeping that fit cut the mean α error of those 5 from 0.39 to 0.24.
         """
-        right, asked = sum(outcome.label_correct), len(outcome.label_correct)
-        best, best_right, best_outcome = self, right, outcome
-        for rival in self.rivals if outcome.answered else ():
-            reread_outcome = reread(outcome, rival.ids, rival.scores)
-            if sum(reread_outcome.label_correct) > best_right:
-                best, best_right, best_outcome = rival, sum(reread_outcome.label_correct), reread_outcome
-        if best is not self:
-            best.model_choice = {
-                **(self.model_choice or {}),
-                "chosen": best.config.model,
-                "reason": (
-                    f"the expert's answers call {best_right}/{asked} of the asked samples' labels right under the "
-                    f"{best.describe_fit()} against {right}/{asked} under the {self.describe_fit()}"
-                ),
-            }
-            best.timing = self.timing  # the run's, which trained every fit
-            # the others stay candidates, this one among them, for a verdict that overrides this one
-            best.rivals, self.rivals = (self, *(r for r in self.rivals if r is not best)), ()
-        best.apply_alignment(best_outcome)
-        return best
-
-    def describe_fit(self) -> str:
-        """Which fit this is, in the words of a model choice: the model, and the start of a mixture fit."""
-        unit = self.restarts[self.selected].restart if self.restarts else 0
-        start = {0: "flat start", 1: "flat start, refitted"}.get(unit, "consensus start")
-        return f"{self.config.model} fit ({start})" if self.config.model == "mixture" else f"{self.config.model} fit"
+        other = self.replaced
+        if other is not None and outcome.answered and outcome.status != AlignmentStatus.VERIFIED:
+            reread_outcome = reread(outcome, other.ids, other.scores)
+            (right, n), (other_right, _) = outcome.votes, reread_outcome.votes
+            if other_right > right:
+                other.model_choice = {
+                    **(self.model_choice or {}),
+                    "chosen": other.config.model,
+                    "reason": (
+                        f"the expert's answers contradict the {self.config.model} fit ({right}/{n} labels right) "
+                        f"and agree more with the {other.config.model} fit it replaced ({other_right}/{n})"
+                    ),
+                }
+                other.timing = self.timing  # the run's, which trained both
+                other.apply_alignment(reread_outcome)
+                return other
+        self.apply_alignment(outcome)
+        return self
 
     def pooling_advice(self) -> str | None:
         """A warning when the recordings contradict the pooling choice (homogeneity evidence), else None."""
@@ -206,7 +193,6 @@ class Stage1Result:
                     "score": float(q.score),
                     "predicted_optimal": bool(q.predicted_optimal),
                     "represents": float(q.represents),
-                    "contested": bool(q.contested),
                 }
                 for q in self.alignment.queries
             ],

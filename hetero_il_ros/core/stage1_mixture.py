@@ -165,32 +165,26 @@ def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], tr
             )
     fits = [fit for out in outputs for fit in out["fits"]]
     trained = [i for i, restart in enumerate(restarts) if restart.state_dict]  # each job's best, which has an f
-    ranked = sorted(trained, key=lambda i: _rank(fits[i]["accepted"], fits[i]["heldout_loglik"]), reverse=True)
-    base.accepted_restarts([restarts[ranked[0]]])  # raises NotIdentifiableError with the reasons when refused
-
-    def result(selected: int) -> base.Stage1Result:
-        chosen = fits[selected]
-        model = base.new_classifier(dataset, None, config)  # its normalisation comes with the weights
-        model.load_state_dict(restarts[selected].state_dict)
-        model.eval()
-        return base.Stage1Result(
-            dataset.ids,
-            np.asarray(chosen["alpha"], np.float64),
-            model,
-            list(chosen["posteriors"]),
-            restarts,
-            selected,
-            AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
-            config,
-            {"train_s": train_s, "restart_s": [f["seconds"] for f in fits], "persistence": chosen["persistence"]},
-            dataset.dropped,
-            chosen["persistence"] > 0,
-            None,  # the chain chooses its persistence: there is no pooling choice for the evidence to contradict
-        )
-
-    best = result(ranked[0])
-    best.rivals = tuple(result(i) for i in ranked[1:] if fits[i]["accepted"])  # the other start's, if it passed
-    return best
+    selected = max(trained, key=lambda i: _rank(fits[i]["accepted"], fits[i]["heldout_loglik"]))
+    base.accepted_restarts([restarts[selected]])  # raises NotIdentifiableError with the reasons when refused
+    chosen = fits[selected]
+    model = base.new_classifier(dataset, None, config)  # its normalisation comes with the weights
+    model.load_state_dict(restarts[selected].state_dict)
+    model.eval()
+    return base.Stage1Result(
+        dataset.ids,
+        np.asarray(chosen["alpha"], np.float64),
+        model,
+        list(chosen["posteriors"]),
+        restarts,
+        selected,
+        AlignmentOutcome(AlignmentStatus.NOT_REQUESTED),
+        config,
+        {"train_s": train_s, "restart_s": [f["seconds"] for f in fits], "persistence": chosen["persistence"]},
+        dataset.dropped,
+        chosen["persistence"] > 0,
+        None,  # the chain chooses its persistence: there is no pooling choice for the evidence to contradict
+    )
 
 
 def _checks(alpha: np.ndarray, gain: float, t_stat: float, config: Stage1Config) -> tuple[bool, str]:
