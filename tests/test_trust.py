@@ -197,6 +197,23 @@ def test_behaviour_only_two_operators_share_is_not_vouched_for_as_pi_star():
     assert not any("share the behaviour called optimal" in r for r in assess(fit, three).reasons)
 
 
+def test_a_mixture_fit_is_untrusted_for_its_intervals_even_when_it_is_right():
+    """The mixture model's intervals are too narrow on lapsing fleets: a right fit still says so."""
+    from test_mixture import FAST, lapsing_fleet
+
+    from hetero_il_ros.core.trust import MIXTURE_INTERVALS
+
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    res = fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    assert np.abs(res.alpha - realised).mean() < 0.05  # right, as test_mixture measures it
+    verdict = assess(res, dataset)
+    assert not verdict.trusted and MIXTURE_INTERVALS in verdict.reasons
+    assert "about two thirds of operators" in MIXTURE_INTERVALS
+    consensus = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
+    assert MIXTURE_INTERVALS not in assess(consensus, dataset).reasons  # the other models are judged as before
+
+
 def test_equally_skilled_operators_get_their_alpha_with_a_caution_that_their_order_is_not_supported():
     """Four operators at α 0.5, each failing its own way: the consensus model estimates them, and one
     value lies inside every interval, so the order of their α̂ is noise. The caution says so without

@@ -13,8 +13,9 @@ Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound 
   - the labelling: the fraction of samples labelled optimal (f > 0.5) and the mean posterior that
     a sample is optimal are both consistent estimates of α when f is right; where f is unsure, they
     part, and the truth has so far lain between or near them (a bias the bootstrap cannot see).
-A result is untrusted when any check in `assess` fails; the reasons say which, in words a user can
-act on. Untrusted results are still written and published, marked so everywhere.
+A result is untrusted when any check in `assess` fails, and a fit of the mixture model always is
+(MIXTURE_INTERVALS); the reasons say which, in words a user can act on. Untrusted results are still
+written and published, marked so everywhere.
 
 Cautions qualify a result, trusted or not, without failing it: what the intervals do not support
 though each α̂ stands. One so far: when one value lies inside every operator's interval, nothing in
@@ -63,6 +64,17 @@ MIN_SHARERS = 3
 # paper's-model fit had α̂ 0, 0, 1, 1, 1, 1 against 0.10-0.89, was trusted once its expert's random
 # queries happened to agree with it
 ALL_OR_NOTHING = 0.01
+# the mixture model (skill that switches inside episodes) does not give calibrated intervals: on the
+# bench's lapsing fleets (4 tasks x 5 seeds, 6 x 5000, L = 20) its 90 % intervals held the truth for
+# 72 of 120 operators, and again 77 of 120 in a later run, whose α̂ were off by 0.085 on average and
+# whose one fit that passed every other check was off by 0.071 with 4 of its 6 intervals missing the
+# truth (bench/results/issue12/contested/). Until its intervals are, every mixture fit is untrusted.
+MIXTURE_INTERVALS = (
+    "the mixture model, which scores skill that switches inside episodes, gives intervals too narrow for "
+    "that skill (on the benchmark's lapsing fleets they held the truth for about two thirds of operators, "
+    "not 90 %), so α̂ may be off by more than its interval shows: read it as approximate, or record "
+    "episodes in which each operator's skill is steady"
+)
 
 
 @dataclass(frozen=True)
@@ -293,6 +305,8 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
             "each, or score with --model consensus (operators who fail each their own way) or --model mixture "
             "(skill that lapses inside episodes)"
         )
+    if result.config.model == "mixture":
+        reasons.append(MIXTURE_INTERVALS)
     share = float(np.dot(result.alpha, dataset.sizes) / dataset.sizes.sum())
     if share < MIN_OPTIMAL_SHARE:
         reasons.append(
