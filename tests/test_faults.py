@@ -756,6 +756,9 @@ def test_a_labels_folder_and_an_output_beside_the_fleet(tmp_path, capsys):
     )
     with pytest.raises(OutputInFleetError, match=r"--out .*labels/x lies inside the fleet's labels folder"):
         refuse_output_in_fleet(bags / "labels" / "x", bags / "fleet.yaml", {}, "--out")
+    with pytest.raises(OutputInFleetError, match=r"--out .*run lies inside the fleet's folder"):
+        refuse_output_in_fleet(bags / "run", bags, {}, "--out")  # the folder named as the fleet
+    refuse_output_in_fleet(bags / "run", bags / "fleet.yaml", {}, "--out")  # beside a manifest that names its bags
     refuse_output_in_fleet(tmp_path / "bags_run", bags, {}, "--out")  # a sibling whose name begins with the fleet's
     refuse_output_in_fleet(tmp_path, bags, {}, "--out")  # a folder that holds the fleet: nothing lands among it
     refuse_output_in_fleet(bags / "x", tmp_path / "missing", {}, "--out")  # not a fleet: the reader will say so

@@ -98,10 +98,11 @@ def find_fleet(location: str | Path, given: dict[str, Any] | None = None) -> Fle
 
 
 def refuse_output_in_fleet(out: str | Path, location: str | Path, given: dict[str, Any] | None, what: str) -> None:
-    """OutputInFleetError when `out` is, or lies inside, what the fleet at `location` is read from: its
-    folder, a bag or its labels. A run's files among the recordings mix with them, and a folder of bags
-    read without fleet.yaml takes every sub-folder holding a bag (a scored-bags export) for a
-    demonstrator. A location that is not a fleet is left to the reader, which says what is wrong."""
+    """OutputInFleetError when `out` is, or lies inside, what the fleet at `location` is read from: a bag,
+    its labels, or the folder given as the fleet (a manifest file given instead names its bags, so the
+    folder it sits in may hold other things). A run's files among the recordings mix with them, and a
+    folder of bags read without fleet.yaml takes every sub-folder holding a bag (a scored-bags export)
+    for a demonstrator. A location that is not a fleet is left to the reader, which says what is wrong."""
     try:
         fleet = find_fleet(location, given)
     except (OSError, ManifestError):
@@ -110,7 +111,9 @@ def refuse_output_in_fleet(out: str | Path, location: str | Path, given: dict[st
     inputs = [("bag", b) for bags in fleet.bags.values() for b in bags]  # the most particular one is named
     if fleet.labels_dir is not None:
         inputs.append(("labels folder", fleet.labels_dir))
-    for kind, path in [*inputs, ("folder", fleet.root)]:
+    if Path(location).is_dir():
+        inputs.append(("folder", fleet.root))
+    for kind, path in inputs:
         if target.is_relative_to(path.resolve()):
             raise OutputInFleetError(
                 f"{what} {out} lies inside the fleet's {kind} {path}: nothing is written among the recordings "
