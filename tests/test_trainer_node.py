@@ -177,8 +177,7 @@ def test_a_stop_mid_iteration_exits_cleanly_and_says_a_restart_resumes(hopper_fl
     try:
         upstream.publish_expertise("a-r1")
         upstream.publish_fleet()
-        wait_for_log(client, trainer, "Stage 2 (Hopper-v5) starts on 600 samples of 2 demonstrators")
-        time.sleep(2.0)  # inside SB3's learn, which a stop cannot interrupt
+        wait_for_log(client, trainer, "iteration 1/2 under way")  # inside it, which a stop cannot interrupt
     finally:
         t0 = time.monotonic()
         code = trainer.stop()  # SIGTERM

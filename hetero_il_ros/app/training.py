@@ -208,6 +208,8 @@ class TrainingSession:
         try:
             trainer = self.trainer(dataset)
             while trainer.iteration < total and not self._stop.is_set():
+                # an iteration runs for minutes and a stop waits for it: say when one is under way
+                self.log.info(f"iteration {trainer.iteration + 1}/{total} under way")
                 record = trainer.step()  # checkpointed before it returns
                 if trainer.iteration < total:
                     self.report(Report(TrainerPhase.TRAINING, self.describe(record), record, record.iteration))
