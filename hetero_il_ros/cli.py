@@ -53,15 +53,13 @@ def _progress_bar(config):
 
 def cmd_score(args: argparse.Namespace) -> int:
     """Stage 1 on a fleet: expertise per demonstrator, scores per sample, the model."""
-    from hetero_il_ros.app.fleet_read import refuse_out_in_fleet
-    from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
+    from hetero_il_ros.app.output_folder import take_out_folder
 
     if not args.out:
         return _score(args)
     try:
-        refuse_out_in_fleet(args)
-        lock = FolderLock(args.out, "hetero-il score").acquire()  # one writer per output folder
-    except (FolderInUseError, ValueError, OSError) as err:
+        lock = take_out_folder(args, "hetero-il score")
+    except ValueError as err:  # OutputFolderError, or a fleet flag outside its declaration
         print(f"hetero-il score: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hetero_il_ros.app.contracts import EXIT_OK, EXIT_USAGE
-from hetero_il_ros.app.fleet_read import refuse_out_in_fleet
+from hetero_il_ros.app.output_folder import refuse_out_in_fleet
 from hetero_il_ros.curation import WEIGHTS
 
 if TYPE_CHECKING:

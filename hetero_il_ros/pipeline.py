@@ -43,7 +43,7 @@ from hetero_il_ros.app.contracts import (
     ScorerPhase,
     TrainerPhase,
 )
-from hetero_il_ros.app.fleet_read import refuse_out_in_fleet
+from hetero_il_ros.app.output_folder import OutputFolderError, take_output_folder
 from hetero_il_ros.app.settings import (
     ScorerSettings,
     Stage1Settings,
@@ -54,7 +54,7 @@ from hetero_il_ros.app.settings import (
     from_args,
     options_given,
 )
-from hetero_il_ros.core.folder_lock import FolderInUseError, FolderLock
+from hetero_il_ros.bag_io.fleet_options import given_in_args
 from hetero_il_ros.supervision import PARENT_ENV
 
 LEARNING_CURVES = "learning_curves.json"  # in OUT/trainer
@@ -267,8 +267,6 @@ class Pipeline:
 
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> None:
-        from hetero_il_ros.bag_io.fleet_options import given_in_args
-
         a = self.args
         deadline = time.monotonic() + a.timeout
         fleet_params = given_in_args(a)  # the user's fleet flags, passed on as the nodes' parameters
@@ -383,7 +381,6 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         args.env_id = args.env_id or fleet_env_id(fleet)
         if not args.env_id:
             raise ValueError(f"{fleet} does not name its task (no recording.env_id in fleet.yaml): pass --env")
-        refuse_out_in_fleet(args)
         out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
         truth, description = _truth(args)
         params = node_parameters(args)
@@ -399,8 +396,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     try:
-        lock = FolderLock(out, "hetero-il pipeline").acquire()
-    except (FolderInUseError, NotADirectoryError) as err:
+        lock = take_output_folder(out, "hetero-il pipeline", "--out", args.fleet, given_in_args(args))
+    except OutputFolderError as err:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:

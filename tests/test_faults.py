@@ -402,9 +402,9 @@ def test_a_node_on_a_folder_in_use_exits_naming_the_holder(tmp_path, node, folde
     finally:
         holder.kill()
         holder.wait()
-    assert (
-        f"FolderInUseError: {tmp_path / 'out'} is in use by another writer (pid {holder.pid}: holder" in second.output()
-    )
+    log = second.output()
+    assert f"error: {tmp_path / 'out'} is in use by another writer (pid {holder.pid}: holder" in log
+    assert "Traceback" not in log
 
 
 # -- a damaged restart cache ---------------------------------------------------------------------------
@@ -510,7 +510,9 @@ def test_hostile_chunks_and_unusable_demonstrators_are_rejected_and_the_rest_sco
     again = verdict(kept_2.query_id, [False] * n)
     assert not again.accepted and again.message.startswith(f"query_id {kept_2.query_id!r} is already answered")
     late = verdict(kept_1.query_id, [False] * n)  # asked before the verdict: its labels are stale
-    assert not late.accepted and "predates the last flip" in late.message
+    assert not late.accepted
+    assert late.message.startswith(f"query_id {kept_1.query_id!r} was asked before the result now published (")
+    assert "-r1, after a verdict or a timeout): its predicted labels may be stale" in late.message
     second = query()
     refused = verdict(second.query_id, [False] * 3 + [True] * (n - 3))
     assert not refused.accepted
@@ -791,6 +793,9 @@ def test_score_refuses_a_file_for_out_and_a_bag_for_a_fleet_and_leaves_no_folder
     assert cli(["score", "--fleet", str(one_bag), "--out", str(tmp_path / "run")]) == 2
     assert f"{one_bag} is one bag, and a fleet compares demonstrators: give the folder" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # the folder the lock made is gone with the failed job
+    assert cli(["score", "--fleet", str(bags), "--out", str(a_file / "run")]) == 2
+    err = capsys.readouterr().err
+    assert f"hetero-il score: {a_file / 'run'} lies in a file: {a_file} is a file, not a folder" in err
     binary = tmp_path / "fleet.yaml"
     binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
     assert cli(["score", "--fleet", str(binary)]) == 2

@@ -110,6 +110,28 @@ def test_a_fleet_that_cannot_be_read_fails_the_session_with_its_reason(tmp_path,
     session.close()
 
 
+def test_a_session_refuses_an_output_dir_it_cannot_have_before_making_anything(tmp_path, fast_config):
+    from test_curation import write_fleet
+
+    from hetero_il_ros.app.output_folder import OutputFolderError
+    from hetero_il_ros.core.folder_lock import FolderLock
+
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=50)
+    before = {p: p.read_bytes() for p in bags.rglob("*") if p.is_file()}
+    inside = ScorerSettings(output_dir=str(bags / "demo_0" / "out"), fleet=str(bags))
+    with pytest.raises(OutputFolderError, match=r"output_dir .*demo_0/out lies inside the fleet's bag .*demo_0"):
+        ScoringSession(inside, fast_config, LOG, print)
+    assert {p: p.read_bytes() for p in bags.rglob("*") if p.is_file()} == before
+    assert not (bags / "demo_0" / "out").exists()
+    with FolderLock(tmp_path / "held", "another scorer"):
+        with pytest.raises(OutputFolderError, match=r"held is in use by another writer \(pid \d+: another scorer"):
+            ScoringSession(ScorerSettings(output_dir=str(tmp_path / "held")), fast_config, LOG, print)
+    beside = ScoringSession(ScorerSettings(output_dir=str(tmp_path / "out"), fleet=str(bags)), fast_config, LOG, print)
+    assert (tmp_path / "out" / ".lock").is_file()  # outside the fleet: taken
+    beside.close()
+
+
 @pytest.fixture(scope="module")
 def hopper_model(tmp_path_factory):
     """A Stage 1 model of two demonstrators of Hopper's dimensions, saved as the scorer saves one."""

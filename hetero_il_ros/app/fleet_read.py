@@ -27,12 +27,3 @@ def read_fleet_for(fleet: str, args: argparse.Namespace):
     except BagReadError:
         truth = None  # a real fleet: no labels
     return dataset, read, truth
-
-
-def refuse_out_in_fleet(args: argparse.Namespace) -> None:
-    """OutputInFleetError (a ValueError) when `--out` is, or lies inside, what `--fleet` is read from."""
-    from hetero_il_ros.bag_io.fleet_options import given_in_args
-    from hetero_il_ros.bag_io.manifest import refuse_output_in_fleet
-
-    if args.out and getattr(args, "fleet", None):
-        refuse_output_in_fleet(args.out, args.fleet, given_in_args(args), "--out")

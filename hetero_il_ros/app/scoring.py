@@ -30,17 +30,17 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from hetero_il_ros.app.contracts import ALIGNMENT_QUERY, ALIGNMENT_VERDICT, Log, ScorerPhase
+from hetero_il_ros.app.output_folder import take_output_folder
 from hetero_il_ros.app.settings import ScorerSettings, ViewerSettings
 from hetero_il_ros.core.alignment import MAX_QUERY_SAMPLES, AlignmentOutcome, AlignmentQuery, AlignmentStatus, decide
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.em import Stage1Config, Stage1Progress, Stage1Result, fit_stage1
 from hetero_il_ros.core.errors import FleetError, NotIdentifiableError
-from hetero_il_ros.core.folder_lock import FolderLock
 from hetero_il_ros.core.screening import screen_demonstrators
 from hetero_il_ros.core.trust import Trust, assess
 from hetero_il_ros.fleet_transport import FleetAssembler
@@ -104,12 +104,15 @@ class ScoringSession:
         log: Log,
         publish: Callable[[Results], None],
         viewer: ViewerSettings = ViewerSettings(),
+        fleet_options: dict[str, Any] | None = None,
     ) -> None:
+        """OutputFolderError, before anything is read or made, when `output_dir` cannot be this session's:
+        inside `settings.fleet` (read with `fleet_options`), a file, or held by another writer."""
         self.settings, self.config, self.log, self.publish = settings, config, log, publish
         self.viewer_settings = viewer
         self.viewer: RerunViewer | None = None  # the live view, opened when the fit starts
         self.output_dir = Path(settings.output_dir)
-        self._folder = FolderLock(self.output_dir, "scorer node").acquire()  # one writer per output folder
+        self._folder = take_output_folder(self.output_dir, "scorer node", "output_dir", settings.fleet, fleet_options)
         self.phase, self.message = ScorerPhase.WAITING, ""
         self.progress: Stage1Progress | None = None
         self.result: Stage1Result | None = None
@@ -302,7 +305,12 @@ class ScoringSession:
                     False, f"unknown query_id {query_id!r}: call {ALIGNMENT_QUERY.used} first and quote its id"
                 )
             if entry.revision != self.revision:
-                return Answer(False, "this query predates the last flip: its predicted labels are stale; ask again")
+                return Answer(
+                    False,
+                    f"query_id {query_id!r} was asked before the result now published ({self.run_id}-r{self.revision}, "
+                    f"after a verdict or a timeout): its predicted labels may be stale; call {ALIGNMENT_QUERY.used} "
+                    "for a new one",
+                )
             answers = list(answers)
             if len(answers) != len(entry.queries):
                 return Answer(

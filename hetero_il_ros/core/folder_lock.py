@@ -32,9 +32,14 @@ class FolderLock:
         self._made = False  # acquire made the folder
 
     def acquire(self) -> FolderLock:
-        """FolderInUseError when another live process holds the folder; NotADirectoryError when it is a file."""
-        if self.folder.exists() and not self.folder.is_dir():
-            raise NotADirectoryError(f"{self.folder} is a file, not a folder: choose a folder for {self.what} to write")
+        """FolderInUseError when another live process holds the folder; NotADirectoryError when it, or the
+        nearest of its parents that exists, is a file."""
+        existing = next(p for p in (self.folder, *self.folder.absolute().parents) if p.exists())
+        if not existing.is_dir():
+            inside = "" if existing == self.folder else f"{self.folder} lies in a file: "
+            raise NotADirectoryError(
+                f"{inside}{existing} is a file, not a folder: choose a folder for {self.what} to write"
+            )
         self._made = not self.folder.exists()
         self.folder.mkdir(parents=True, exist_ok=True)
         while True:

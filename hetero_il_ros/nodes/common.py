@@ -20,6 +20,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from hetero_il_ros.app.contracts import EXIT_FAILED
+from hetero_il_ros.app.output_folder import OutputFolderError
 from hetero_il_ros.app.settings import SettingError
 from hetero_il_ros.fleet_transport import Chunk
 from hetero_il_ros.supervision import die_with_parent
@@ -134,7 +135,7 @@ def chunk_from_msg(msg) -> Chunk:
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     """Spin until SIGINT/SIGTERM, or until the node sets `exit_code` (it failed), then close and destroy
     the node and shut rclpy down; 0 on a clean stop, else the node's `exit_code` (EXIT_FAILED, with the
-    reason and no traceback, when a parameter breaks its declaration).
+    reason and no traceback, when a parameter breaks its declaration or names a folder the node cannot write).
 
     The stop signals are handled here, not by rclpy: rclpy's handler wakes `spin` through a guard
     condition, and once in about 150 stops a SIGTERM was lost that way (the node then waited in
@@ -153,7 +154,8 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     try:
         try:
             node = make_node()
-        except SettingError as err:  # a parameter outside its declared range or choices: say which, no traceback
+        # a parameter outside its declared range or choices, or a folder it cannot write: say which, no traceback
+        except (SettingError, OutputFolderError) as err:
             print(f"error: {err}", file=sys.stderr, flush=True)
             return EXIT_FAILED
         executor.add_node(node)

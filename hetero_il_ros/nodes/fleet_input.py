@@ -11,15 +11,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
 from hetero_il_msgs.msg import DemonstrationChunk
 from rclpy.node import Node
 
 from hetero_il_ros.app.contracts import FLEET_DEMONSTRATIONS
 from hetero_il_ros.app.fleet_ingest import ingest_fleet
-from hetero_il_ros.app.settings import SettingError
-from hetero_il_ros.bag_io.fleet_options import declare_fleet_parameters
-from hetero_il_ros.bag_io.manifest import OutputInFleetError, refuse_output_in_fleet
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.fleet_transport import FleetAssembler
 from hetero_il_ros.nodes.common import REPLAYED_STREAM, MalformedChunkError, chunk_from_msg
@@ -73,13 +71,9 @@ class LocalFleet:
     """A recorded fleet read here, in a thread, with ingest's code and fleet parameters; `assembler`
     is an empty one until the read is over (`finished`), then holds every accepted demonstrator."""
 
-    def __init__(self, node: Node, location: str, output_dir: str) -> None:
-        """SettingError, before anything is read, when `output_dir` (what the node writes) lies in the fleet."""
-        self.location, self.given = location, declare_fleet_parameters(node)
-        try:
-            refuse_output_in_fleet(output_dir, location, self.given, "output_dir")
-        except OutputInFleetError as err:
-            raise SettingError(str(err)) from err
+    def __init__(self, node: Node, location: str, given: dict[str, Any]) -> None:
+        """`given`: the fleet parameters set (`declare_fleet_parameters`), as the ingest node takes them."""
+        self.location, self.given = location, given
         self.assembler, self._filling = FleetAssembler(), FleetAssembler()
         self.last_chunk = time.monotonic()
         self.started, self.finished, self.error = False, False, ""
@@ -107,7 +101,7 @@ class LocalFleet:
 CHUNK = 1 << 20  # samples per chunk read in-process: no message to bound, only the CRC checks to keep
 
 
-def fleet_source(node: Node, location: str, output_dir: str) -> FleetInput | LocalFleet:
-    """The recorded fleet at `location`, or (empty) the chunks ingest nodes publish; `output_dir`, what
-    the node writes, must lie outside the fleet."""
-    return LocalFleet(node, location, output_dir) if location else FleetInput(node)
+def fleet_source(node: Node, location: str, given: dict[str, Any]) -> FleetInput | LocalFleet:
+    """The recorded fleet at `location`, read with the fleet parameters `given`, or (location empty)
+    the chunks ingest nodes publish."""
+    return LocalFleet(node, location, given) if location else FleetInput(node)

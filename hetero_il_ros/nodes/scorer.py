@@ -21,6 +21,7 @@ from hetero_il_ros.app import contracts as names
 from hetero_il_ros.app.contracts import ScorerPhase
 from hetero_il_ros.app.scoring import Results, ScoringSession
 from hetero_il_ros.app.settings import ScorerSettings, Stage1Settings, ViewerSettings
+from hetero_il_ros.bag_io.fleet_options import declare_fleet_parameters
 from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, f32, run_then_leave_if_busy
 from hetero_il_ros.nodes.fleet_input import fleet_source
 from hetero_il_ros.nodes.parameters import declare_settings
@@ -34,11 +35,13 @@ class ScorerNode(Node):
         config = declare_settings(self, Stage1Settings).config()
         torch.set_num_threads(settings.torch_threads)
         viewer = declare_settings(self, ViewerSettings)
-        self.fleet = fleet_source(self, settings.fleet, settings.output_dir)  # before the session takes output_dir
+        given = declare_fleet_parameters(self) if settings.fleet else {}
+        # the session takes output_dir first: a folder refused (in the fleet, in use) leaves the fleet unread
+        self.session = ScoringSession(settings, config, self.get_logger(), self._publish_results, viewer, given)
         try:
-            self.session = ScoringSession(settings, config, self.get_logger(), self._publish_results, viewer)
-        except BaseException:  # output_dir in use: stop the read the fleet began
-            self.fleet.close()
+            self.fleet = fleet_source(self, settings.fleet, given)
+        except BaseException:
+            self.session.close()  # gives output_dir back
             raise
         # The first optimiser pulls in torch._dynamo and sympy (~1 s of imports holding the GIL):
         # do it now, not in the training thread, where it stalled service calls by up to 180 ms.

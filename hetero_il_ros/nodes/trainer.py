@@ -17,8 +17,8 @@ from hetero_il_msgs.msg import FleetExpertise, TrainerProgress
 from rclpy.node import Node
 
 from hetero_il_ros.app.contracts import SCORER_EXPERTISE, TRAINER_PROGRESS, TrainerPhase
+from hetero_il_ros.app.output_folder import take_output_folder
 from hetero_il_ros.app.training import Expertise, Report, TrainerSettings, TrainingSession
-from hetero_il_ros.core.folder_lock import FolderLock
 from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, run_then_leave_if_busy
 from hetero_il_ros.nodes.fleet_input import FleetInput
 from hetero_il_ros.nodes.parameters import declare_settings
@@ -30,7 +30,7 @@ class TrainerNode(Node):
         settings = declare_settings(self, TrainerSettings)
         torch.set_num_threads(settings.torch_threads)
         self.session = TrainingSession(settings, self.get_logger(), self._publish)
-        self._folder = FolderLock(settings.checkpoint_dir, "trainer node").acquire()  # one writer per folder
+        self._folder = take_output_folder(settings.checkpoint_dir, "trainer node", "checkpoint_dir")
         self.fleet = FleetInput(self)
         self._failed_at = math.inf
         self.exit_code: int | None = None  # set when the node must exit (nodes/common.run)
