@@ -778,6 +778,55 @@ def test_a_scorer_writing_into_its_fleet_stops_before_reading_it(tmp_path):
     assert _tree(bags) == before
 
 
+def test_a_bag_named_twice_is_refused_naming_both_demonstrators(tmp_path, capsys):
+    from hetero_il_ros.cli import main as cli
+
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=200)
+    (bags / "demo_3").symlink_to("demo_1")  # a link: the same bag under a second name
+    before = _tree(bags)
+    assert cli(["score", "--fleet", str(bags), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        f"both 'demo_1' and 'demo_3' name the bag {bags / 'demo_1'} (as {bags / 'demo_1'} and {bags / 'demo_3'})" in err
+    )
+    assert "fix the fleet so every bag appears once" in err
+    (bags / "demo_3").unlink()
+    manifest = tmp_path / "fleet.yaml"
+    for demos, said in [
+        ("{demo_0: bags/demo_0, demo_1: bags/demo_1, demo_2: bags/demo_1}", "both 'demo_1' and 'demo_2' name the bag"),
+        ("{demo_0: bags/demo_0, demo_1: [bags/demo_1, bags/demo_1]}", "'demo_1' names twice the bag"),
+    ]:
+        manifest.write_text(f"demonstrators: {demos}\n")
+        assert cli(["score", "--fleet", str(manifest), "--out", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err
+        assert f"{manifest}: demonstrators: {said} {bags / 'demo_1'}: each demonstrator is one" in err
+    assert _tree(bags) == {k: v for k, v in before.items() if not k.startswith("demo_3")}
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_copied_bag_is_skipped_as_the_same_recording_and_the_rest_scored(tmp_path, capsys):
+    from hetero_il_ros.cli import main as cli
+
+    bags = tmp_path / "bags"
+    write_fleet(bags, samples=200)
+    shutil.copytree(bags / "demo_1", bags / "demo_1_copy")
+    before = _tree(bags)
+    args = ["score", "--fleet", str(bags), "--model", "paper", "--restarts", "1", "--epochs", "5", "--lr", "1e-3"]
+    code = cli([*args, "--out", str(tmp_path / "run"), "--accept-untrusted"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert (
+        f"warning: demonstrator 'demo_1_copy': bag {bags / 'demo_1_copy'} skipped: its 200 samples are exactly "
+        "those of 'demo_1' (one recording under two names?): scored once, as 'demo_1'"
+    ) in err
+    scored = json.loads((tmp_path / "run" / "expertise.json").read_text())["alpha"]
+    assert sorted(scored) == ["demo_0", "demo_1", "demo_2"]
+    skipped = json.loads((tmp_path / "run" / "fleet.json").read_text())["skipped"]
+    assert [s["demonstrator"] for s in skipped] == ["demo_1_copy"]
+    assert _tree(bags) == before
+
+
 def test_score_refuses_a_file_for_out_and_a_bag_for_a_fleet_and_leaves_no_folder(tmp_path, capsys):
     from hetero_il_ros.cli import main as cli
 

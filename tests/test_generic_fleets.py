@@ -374,7 +374,7 @@ def test_fleet_yaml_mistakes_are_errors_naming_the_key(tmp_path, capsys, manifes
 def test_paths_outside_the_manifest_folder_need_the_explicit_flag(tmp_path):
     fleet = tmp_path / "fleet"
     for name in ("a", "b"):
-        robot_bag(tmp_path / name, seed=len(name))
+        robot_bag(tmp_path / name, seed=ord(name))
     fleet.mkdir()
     (fleet / "fleet.yaml").write_text(
         "demonstrators: {a: ../a, b: ../b}\nstate_topic: /joint_states\naction_topic: /cmd\n"

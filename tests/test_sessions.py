@@ -103,6 +103,25 @@ def test_without_a_verdict_in_time_the_result_is_published_as_timeout(tmp_path, 
     session.close()
 
 
+def test_a_demonstrator_streamed_twice_under_two_names_is_skipped_and_the_rest_scored(tmp_path, fleet, fast_config):
+    dataset, _, _ = fleet
+    source = assembled(dataset)
+    first = list(dataset)[1]
+    record = Samples.of(first.states, first.actions, first.episodes, np.arange(len(first)))
+    for c in make_chunks("test", "demo_1_again", "", record, 300):
+        source.assembler.add(c)
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=4, wait_for_verdict=False)
+    session = ScoringSession(settings, fast_config, LOG, published.append)
+    run_until(lambda: session.phase == ScorerPhase.DONE, tick=lambda: session.tick(source))
+    assert session.skipped == {
+        "demo_1_again": f"its {len(first)} samples are exactly those of 'demo_1' (one recording under two "
+        "names?): scored once, as 'demo_1'"
+    }
+    assert list(published[0].result.ids) == list(dataset.ids)
+    session.close()
+
+
 def test_a_fleet_that_cannot_be_read_fails_the_session_with_its_reason(tmp_path, fast_config):
     session = ScoringSession(ScorerSettings(output_dir=str(tmp_path / "out")), fast_config, LOG, print)
     session.tick(Fleet(FleetAssembler(), finished=True, error="cannot read the fleet 'x'"))

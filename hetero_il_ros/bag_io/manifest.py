@@ -94,7 +94,27 @@ def find_fleet(location: str | Path, given: dict[str, Any] | None = None) -> Fle
         raise FileNotFoundError(
             f"{location}: no bags found (expected one sub-folder or .mcap/.db3 file per demonstrator)"
         )
+    _each_bag_once(bags, str(location))
     return Fleet(bags, location, DEFAULTS.replace(**given))
+
+
+def _each_bag_once(bags: dict[str, tuple[Path, ...]], where: str) -> None:
+    """ManifestError when one bag (after links) is named twice: under two demonstrators it would make
+    one operator's recording look like two equally skilled operators, and twice under one it would
+    count that recording double."""
+    owner: dict[Path, tuple[str, Path]] = {}
+    for demo_id, paths in bags.items():
+        for path in paths:
+            real = path.resolve()
+            if real in owner:
+                first, named = owner[real]
+                whom = f"both {first!r} and {demo_id!r} name" if first != demo_id else f"{demo_id!r} names twice"
+                given = f" (as {named} and {path})" if named != path else ""
+                raise ManifestError(
+                    f"{where}: {whom} the bag {real}{given}: each demonstrator is one "
+                    "operator's own recordings, each bag read once; fix the fleet so every bag appears once"
+                )
+            owner[real] = (demo_id, path)
 
 
 def refuse_output_in_fleet(out: str | Path, location: str | Path, given: dict[str, Any] | None, what: str) -> None:
@@ -159,6 +179,7 @@ def _from_manifest(manifest: Path, given: dict[str, Any]) -> Fleet:
         for entry in entries:
             found += bags_at(_resolve(root, entry, f"demonstrators.{demo_id}", manifest, outside), where)
         bags[demo_id] = tuple(found)
+    _each_bag_once(bags, f"{manifest}: demonstrators")
     return Fleet(bags, root, DEFAULTS.replace(**{**settings, **given}), manifest, dict(doc.get("recording") or {}))
 
 
