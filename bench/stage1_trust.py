@@ -28,6 +28,7 @@ import argparse
 import json
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,7 @@ from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
 from hetero_il_ros.core.operators import load_calibration
+from hetero_il_ros.core.stage1_config import MODELS
 from hetero_il_ros.core.trust import assess
 
 
@@ -73,6 +75,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--expert", action="store_true", help="answer the alignment queries from the ground truth")
     parser.add_argument("--expert-error", type=float, default=0.0, help="with --expert: P(an answer is wrong)")
+    parser.add_argument(
+        "--models", nargs="+", default=["auto"], choices=MODELS, help="each fits every fleet, side by side"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
@@ -91,41 +96,55 @@ def main() -> None:
                 dataset, recordings, _ = load_fleet(fleet)
                 labels = load_ground_truth(fleet, recordings)
                 truth = labels.realised_alphas(dataset)
-            row = {"kind": kind, "seed": seed, "alpha_true": truth.tolist()}
-            expert = GroundTruthOracle(dataset, labels, args.expert_error, seed) if args.expert else None
-            try:
-                config = Stage1Config(seed=seed, n_queries=Stage1Config.n_queries if expert else 0)
-                res = fit_stage1(dataset, config, query=expert)
-                verdict = assess(res, dataset)
-                plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
-                row.update(
-                    alpha_hat=res.alpha.tolist(),
-                    error=float(np.abs(res.alpha - truth).mean()),
-                    trust=verdict.summary(),
-                    flagged=not verdict.trusted,
-                    cautioned=bool(verdict.cautions),
-                    flagged_plain=not plain.trusted,
-                    covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
-                    covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
-                    model=res.config.model,
-                    alignment=res.alignment.status,
-                    label_precision=res.alignment.label_precision,
-                )
-            except NotIdentifiableError as err:
-                row.update(refused=str(err), flagged=True)
-            rows.append(row)
-            print(
-                f"{kind} seed {seed}: {'FLAGGED' if row['flagged'] else 'trusted'} {row.get('error', 'refused')}",
-                file=sys.stderr,
-                flush=True,
-            )
-            atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
+            for model in args.models:
+                rows.append(_fit_row(kind, seed, model, dataset, labels, truth, args))
+                atomic_write_text(args.out, json.dumps({"rows": rows}, indent=1))
     atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))
+    for model in args.models:
+        _table([r for r in rows if r["model_asked"] == model], model, args.kinds)
+
+
+def _fit_row(kind: str, seed: int, model: str, dataset, labels, truth: np.ndarray, args) -> dict:
+    """One fit of one fleet by `model`: its α̂, error, verdict and interval coverage (or its refusal)."""
+    row = {"kind": kind, "seed": seed, "model_asked": model, "alpha_true": truth.tolist()}
+    expert = GroundTruthOracle(dataset, labels, args.expert_error, seed) if args.expert else None
+    try:
+        config = Stage1Config(seed=seed, model=model, n_queries=Stage1Config.n_queries if expert else 0)
+        t0 = time.monotonic()
+        res = fit_stage1(dataset, config, query=expert)
+        row["seconds"] = time.monotonic() - t0
+        verdict = assess(res, dataset)
+        plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
+        row.update(
+            alpha_hat=res.alpha.tolist(),
+            error=float(np.abs(res.alpha - truth).mean()),
+            trust=verdict.summary(),
+            flagged=not verdict.trusted,
+            cautioned=bool(verdict.cautions),
+            flagged_plain=not plain.trusted,
+            covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
+            covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
+            model=res.config.model,
+            alignment=res.alignment.status,
+            label_precision=res.alignment.label_precision,
+        )
+    except NotIdentifiableError as err:
+        row.update(refused=str(err), flagged=True)
+    print(
+        f"{kind} seed {seed} {model}: {'FLAGGED' if row['flagged'] else 'trusted'} {row.get('error', 'refused')}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return row
+
+
+def _table(rows: list[dict], model: str, kinds: list[str]) -> None:
+    print(f"\nmodel {model}")
     print(
         "| fleet | seeds | refused | untrusted | flagged | cautioned | flagged, plain percentiles | "
         "interval coverage | plain percentiles |\n|---|---|---|---|---|---|---|---|---|"
     )
-    for kind in args.kinds:
+    for kind in kinds:
         sel = [r for r in rows if r["kind"] == kind]
         refused = sum("refused" in r for r in sel)
         flagged = sum(r["flagged"] for r in sel)
