@@ -40,7 +40,7 @@ from run_meta import run_meta
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
 from hetero_il_ros.bag_io.record import record_fleet
 from hetero_il_ros.core.alignment import GroundTruthOracle
-from hetero_il_ros.core.atomic import atomic_write_text
+from hetero_il_ros.core.atomic import atomic_savez, atomic_write_text
 from hetero_il_ros.core.demonstrators import DemonstratorPolicy
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
@@ -78,7 +78,12 @@ def main() -> None:
     parser.add_argument(
         "--models", nargs="+", default=["auto"], choices=MODELS, help="each fits every fleet, side by side"
     )
+    parser.add_argument(
+        "--scores", type=Path, help="also save each fit's per-sample scores and the true labels here (.npz per fit)"
+    )
     args = parser.parse_args()
+    if args.scores:
+        args.scores.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     optimal = DemonstratorPolicy.load(args.policies / "optimal.safetensors")
     checkpoint = DemonstratorPolicy.load(args.policies / "suboptimal.safetensors")
@@ -113,6 +118,10 @@ def _fit_row(kind: str, seed: int, model: str, dataset, labels, truth: np.ndarra
         t0 = time.monotonic()
         res = fit_stage1(dataset, config, query=expert)
         row["seconds"] = time.monotonic() - t0
+        if args.scores:  # for bench/rival_answers.py: what an expert answering any sample would say
+            arrays = {"scores": np.concatenate(res.scores), "optimal": np.concatenate(labels.aligned(dataset))}
+            arrays.update(sizes=dataset.sizes, alpha_hat=res.alpha, alpha_true=truth)
+            atomic_savez(args.scores / f"{kind}_s{seed}_{model}.npz", arrays)
         verdict = assess(res, dataset)
         plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
         row.update(
