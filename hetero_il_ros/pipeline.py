@@ -43,7 +43,7 @@ from hetero_il_ros.app.contracts import (
     ScorerPhase,
     TrainerPhase,
 )
-from hetero_il_ros.app.output_folder import OutputFolderError, take_output_folder
+from hetero_il_ros.app.output_folder import OutputFolderError, refuse_out_in_fleet, take_output_folder
 from hetero_il_ros.app.settings import (
     ScorerSettings,
     Stage1Settings,
@@ -381,6 +381,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         args.env_id = args.env_id or fleet_env_id(fleet)
         if not args.env_id:
             raise ValueError(f"{fleet} does not name its task (no recording.env_id in fleet.yaml): pass --env")
+        refuse_out_in_fleet(args)  # before the fleet is read: a refused --out costs no read
         out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="hetero-il-pipeline-"))
         truth, description = _truth(args)
         params = node_parameters(args)
@@ -396,7 +397,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     try:
-        lock = take_output_folder(out, "hetero-il pipeline", "--out", args.fleet, given_in_args(args))
+        lock = take_output_folder(out, "hetero-il pipeline", "--out")  # the fleet refused it already
     except OutputFolderError as err:
         print(f"hetero-il pipeline: {err}", file=sys.stderr)
         return EXIT_USAGE
