@@ -134,6 +134,7 @@ def _fit_row(kind: str, seed: int, model: str, dataset, labels, truth: np.ndarra
             covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
             covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
             model=res.config.model,
+            model_choice=res.model_choice,
             alignment=res.alignment.status,
             label_precision=res.alignment.label_precision,
         )

@@ -181,7 +181,11 @@ class ScoringSession:
     def _train(self) -> None:
         try:
             result = fit_stage1(
-                self.dataset, self.config, progress=self._on_progress, cache_dir=self.output_dir / "restarts"
+                self.dataset,
+                self.config,
+                progress=self._on_progress,
+                cache_dir=self.output_dir / "restarts",
+                expert=self.settings.wait_for_verdict,
             )
         except _Stopped:
             self.log.info("stopped before Stage 1 finished: a restart resumes from the finished restarts")
@@ -323,7 +327,7 @@ class ScoringSession:
                     "override: true",
                 )
             replaced, fitted = self._verdict, self.result.config.model
-            self.result = kept = self.result.aligned(decide(entry.queries, answers))
+            self.result = kept = self.result.aligned(decide(entry.queries, answers), self.dataset)
             outcome = kept.alignment  # as applied, to the fit kept
             del self._queries[query_id]
             self._close(query_id, "is already answered")

@@ -30,10 +30,22 @@ class AlignmentQuery:
     # label's count over the draws from it), to estimate how many samples called optimal truly are.
     # 0: chosen for its confidence, a vote on the orientation
     represents: float = 0.0
+    # contested: the label a rival fit of the same fleet gives this sample (the other one); its answer
+    # says which fit labels this operator's samples right, not which way f points (Stage1Result.aligned)
+    rival_optimal: bool | None = None
 
     @property
     def label_check(self) -> bool:
         return self.represents > 0
+
+    @property
+    def contested(self) -> bool:
+        return self.rival_optimal is not None
+
+    @property
+    def votes_on_orientation(self) -> bool:
+        """Chosen for its confidence: the orientation vote's sample (neither a label check nor contested)."""
+        return not (self.label_check or self.contested)
 
 
 # Most samples one alignment query may ask about: someone answers each one, and a handful decide
@@ -45,6 +57,14 @@ MAX_QUERY_SAMPLES = 200
 # (bench/precision_queries_offline.py), a perfect expert would flag 3.94 of the 5 fits that were
 # trusted while wrong, and 0.39 of the 77 right within 0.05.
 MIN_LABEL_PRECISION = 0.5
+
+# Contested samples asked of each operator whose α̂ two fits put further apart than RIVAL_MIN_GAP.
+# Measured by simulation on saved fits (bench/rival_answers.py, 10 Hopper fleets of whole-episode
+# skill, 6 x 5000): 5 per operator, 14.5 per fleet, chose the fit per operator to a mean abs α error of
+# 0.018 (0.024 with 1 answer in 5 wrong), against 0.060 for the consensus fit alone and 0.038 for
+# 5 answers choosing one fit for the whole fleet.
+CONTESTED_PER_OPERATOR = 5
+RIVAL_MIN_GAP = 0.05
 
 # Returns, per query, whether the predicted label is correct; None when nobody answered.
 QueryCallback = Callable[[Sequence[AlignmentQuery]], Sequence[bool] | None]
@@ -90,8 +110,21 @@ class AlignmentOutcome:
     @property
     def votes(self) -> tuple[int, int]:
         """Of the answers on the orientation's samples (not the label checks), how many said "right", of how many."""
-        votes = [right for q, right in zip(self.queries, self.label_correct, strict=True) if not q.label_check]
+        votes = [right for q, right in zip(self.queries, self.label_correct, strict=True) if q.votes_on_orientation]
         return sum(votes), len(votes)
+
+    def contests(self) -> dict[str, tuple[int, int, int]]:
+        """Per operator asked about contested samples: (how many, how many the fit's own labels got
+        right, how many the rival's did)."""
+        tally: dict[str, list[int]] = {}
+        for q, right in zip(self.queries, self.label_correct, strict=True):
+            if q.contested:
+                truly_optimal = q.predicted_optimal == right
+                counts = tally.setdefault(q.demonstrator_id, [0, 0, 0])
+                counts[0] += 1
+                counts[1] += int(right)
+                counts[2] += int(q.rival_optimal == truly_optimal)
+        return {demo_id: (n, own, rival) for demo_id, (n, own, rival) in tally.items()}
 
     @property
     def label_precision(self) -> tuple[float, int] | None:
@@ -117,10 +150,13 @@ class AlignmentOutcome:
         """The verdict with the answers behind it, as the scorer and `hetero-il score` report it."""
         if not self.label_correct:
             return str(self.status)
-        text = f"{self.status} ({sum(self.label_correct)}/{len(self.label_correct)} labels right"
+        fair = [right for q, right in zip(self.queries, self.label_correct, strict=True) if not q.contested]
+        text = f"{self.status} ({sum(fair)}/{len(fair)} labels right"
         if self.label_precision is not None:
             share, n = self.label_precision
             text += f"; label checks: about {share:.0%} of {n} samples called optimal truly are"
+        if contests := self.contests():
+            text += f"; {sum(n for n, _, _ in contests.values())} contested samples of {len(contests)} operators"
         return text + ")"
 
     @property
@@ -191,6 +227,44 @@ def select_queries(
     ]
 
 
+def contested_queries(
+    dataset: FleetDataset,
+    own: tuple[np.ndarray, Sequence[np.ndarray]],
+    rival: tuple[np.ndarray, Sequence[np.ndarray]],
+    rng: np.random.Generator,
+    asked: Sequence[AlignmentQuery] = (),
+    per_operator: int = CONTESTED_PER_OPERATOR,
+) -> list[AlignmentQuery]:
+    """For every operator whose α̂ the two fits (each (alpha, per-sample scores)) put more than
+    RIVAL_MIN_GAP apart, up to `per_operator` samples drawn at random from those they label
+    differently, leaving out the samples already `asked`.
+
+    The answers on an operator's contested samples say which fit labels its recordings right; where
+    the fits agree they would tell nothing apart, and where they part on few samples the α̂ are close.
+    """
+    (alpha, scores), (rival_alpha, rival_scores) = own, rival
+    taken = {(q.demonstrator_id, q.index) for q in asked}
+    queries = []
+    for d, demo in enumerate(dataset.demonstrations):
+        if abs(float(alpha[d]) - float(rival_alpha[d])) <= RIVAL_MIN_GAP:
+            continue
+        labels, rival_labels = np.asarray(scores[d]) > 0.5, np.asarray(rival_scores[d]) > 0.5
+        rows = [r for r in np.flatnonzero(labels != rival_labels) if (demo.demonstrator_id, int(r)) not in taken]
+        for r in rng.choice(rows, size=min(per_operator, len(rows)), replace=False) if rows else ():
+            queries.append(
+                AlignmentQuery(
+                    demonstrator_id=demo.demonstrator_id,
+                    index=int(r),
+                    state=demo.states[r].copy(),
+                    action=demo.actions[r].copy(),
+                    score=float(scores[d][r]),
+                    predicted_optimal=bool(labels[r]),
+                    rival_optimal=bool(rival_labels[r]),
+                )
+            )
+    return queries
+
+
 def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) -> AlignmentOutcome:
     """Flip on a strict majority of 'wrong' answers, unless the two labels' answers contradict it.
 
@@ -214,12 +288,13 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
-    pairs = list(zip(queries, answers, strict=True))
+    # contested samples are where two fits disagree, not a fair view of either: they choose between the fits
+    pairs = [(q, a) for q, a in zip(queries, answers, strict=True) if not q.contested]
     confident = [(q, a) for q, a in pairs if not q.label_check]
     if _contradicts(confident) and _contradicts(pairs):
         status = AlignmentStatus.INCONSISTENT
     else:
-        status = AlignmentStatus.FLIPPED if _lean(answers) < 0 else AlignmentStatus.VERIFIED
+        status = AlignmentStatus.FLIPPED if _lean([a for _, a in pairs]) < 0 else AlignmentStatus.VERIFIED
     return AlignmentOutcome(status, tuple(queries), answers)
 
 

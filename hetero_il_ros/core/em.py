@@ -65,7 +65,7 @@ from hetero_il_ros.core.stage1_config import LAPSE_EVIDENCE, Stage1Config
 from hetero_il_ros.core.stage1_consensus import consensus_plan
 from hetero_il_ros.core.stage1_mixture import mixture_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
-from hetero_il_ros.core.trust import MAX_RESTART_SPREAD, restart_range
+from hetero_il_ros.core.trust import MAX_RESTART_SPREAD, assess, restart_range
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
@@ -147,14 +147,19 @@ def fit_stage1(
     query: QueryCallback | None = None,
     progress: Callable[[Stage1Progress], None] | None = None,
     cache_dir: str | Path | None = None,
+    expert: bool | None = None,
 ) -> Stage1Result:
     """Run R restarts of Algorithm 1, keep the dispersed ones, pick one, align it with the expert.
 
     `cache_dir`, when given, keeps every finished restart so a rerun with the same fleet and
-    settings loads it instead of training it again.
+    settings loads it instead of training it again. `expert`: whether someone will answer the
+    alignment query (default: when `query` is given); auto then fits a rival to an untrusted
+    consensus fit, for the answers to choose between (core/rival.py).
     """
     started = time.monotonic()
-    return _align(_fit(dataset, config, progress, cache_dir, started), dataset, query, config, started)
+    expert = query is not None if expert is None else expert
+    fit = _fit(dataset, config, progress, cache_dir, started, expert and config.n_queries > 0)
+    return _align(fit, dataset, query, config, started)
 
 
 def _fit(
@@ -163,8 +168,10 @@ def _fit(
     progress: Callable[[Stage1Progress], None] | None,
     cache_dir: str | Path | None,
     started: float,
+    rival: bool = False,
 ) -> Stage1Result:
-    """Train the configured model (for auto: both, their jobs side by side in one pool) and finish it."""
+    """Train the configured model (for auto: both, their jobs side by side in one pool) and finish it;
+    `rival`: for auto, a rival fit beside a consensus fit the trust verdict does not trust (`_rival`)."""
     if config.model != "auto":
         plan = _plan(dataset, config, cache_dir)
         outputs = _train(dataset, [plan], config, progress, started)[0]
@@ -179,9 +186,37 @@ def _fit(
         except NotIdentifiableError as err:
             fits[plan.name] = err
     chosen = _choose(fits)
-    if chosen.config.model != "consensus" or chosen.homogeneity is None or chosen.homogeneity > -LAPSE_EVIDENCE:
+    if chosen.config.model != "consensus":
         return chosen
-    return _lapses(dataset, config, chosen, progress, started)
+    if chosen.homogeneity is not None and chosen.homogeneity <= -LAPSE_EVIDENCE:
+        return _lapses(dataset, config, chosen, progress, started)
+    if rival:
+        _rival(dataset, config, chosen, progress, started)
+    return chosen
+
+
+def _rival(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    consensus: Stage1Result,
+    progress: Callable[[Stage1Progress], None] | None,
+    started: float,
+) -> None:
+    """auto, when the consensus fit is kept but not trusted and an expert will answer: the mixture
+    model's fit of the fleet as its rival (Stage1Result.rival), for the answers to choose between per
+    operator (core/rival.py). Its flat start, as the choice was measured; a refusal leaves no rival."""
+    verdict = assess(consensus, dataset)
+    if verdict.trusted:
+        return
+    plan = mixture_plan(dataset, replace(config, model="mixture"))
+    outputs = _train(dataset, [plan], config, progress, started)[0]
+    try:
+        consensus.rival = plan.finish(outputs, time.monotonic() - started)
+        why = "the consensus fit is not trusted: the mixture fit is its rival, for the expert's answers to choose from"
+    except NotIdentifiableError as err:
+        why = f"the consensus fit is not trusted, and its rival, the mixture fit, refused the fleet: {err}"
+    consensus.model_choice = {**(consensus.model_choice or {}), "rival": why}
+    consensus.timing["train_s"] = time.monotonic() - started
 
 
 def _lapses(
@@ -347,7 +382,7 @@ def _align(
     if query is not None and config.n_queries > 0:
         t_align = time.monotonic()
         queries = result.alignment_queries(dataset, config.n_queries)
-        result = result.aligned(decide(queries, query(queries)))
+        result = result.aligned(decide(queries, query(queries)), dataset)
         result.timing["alignment_s"] = time.monotonic() - t_align
     result.timing["total_s"] = time.monotonic() - started
     return result

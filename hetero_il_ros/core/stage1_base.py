@@ -14,7 +14,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentQuery, AlignmentStatus, reread, select_queries
+from hetero_il_ros.core.alignment import (
+    AlignmentOutcome,
+    AlignmentQuery,
+    AlignmentStatus,
+    contested_queries,
+    reread,
+    select_queries,
+)
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.precision import training_precision
@@ -97,6 +104,10 @@ class Stage1Result:
     # auto: the fit this one replaced (the consensus fit, by the mixture), which the expert's answers
     # can bring back (`aligned`); in memory only, never saved
     replaced: Stage1Result | None = field(default=None, repr=False)
+    # auto, where the consensus fit was kept but not trusted and an expert is to answer: the mixture
+    # model's fit of the same fleet, whose labels the alignment query contests operator by operator
+    # (core/rival.py); in memory only
+    rival: Stage1Result | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.sigma is None:
@@ -108,7 +119,11 @@ class Stage1Result:
         """The samples to show an expert; seeded by the run's seed so a rerun asks the same ones."""
         n = self.config.n_queries if n is None else n
         rng = np.random.default_rng(self.config.seed)
-        return select_queries(dataset, self.scores, n, rng, self.config.label_checks)
+        queries = select_queries(dataset, self.scores, n, rng, self.config.label_checks)
+        if self.rival is None:
+            return queries
+        own, rival = (self.alpha, self.scores), (self.rival.alpha, self.rival.scores)
+        return queries + contested_queries(dataset, own, rival, rng, queries)
 
     def apply_alignment(self, outcome: AlignmentOutcome) -> None:
         """Record the expert's verdict; on a majority inversion what was called optimal trades places with
@@ -122,10 +137,11 @@ class Stage1Result:
             self.scores, self.alt_scores = self.alt_scores, self.scores
         self.alignment = outcome
 
-    def aligned(self, outcome: AlignmentOutcome) -> Stage1Result:
-        """This result with the expert's verdict applied, or the fit it replaced, with the same answers
+    def aligned(self, outcome: AlignmentOutcome, dataset: FleetDataset) -> Stage1Result:
+        """This result with the expert's verdict applied; or the fit it replaced, with the same answers
         read for its labels, when the answers do not verify this one and label more of the asked
-        samples right under the other.
+        samples right under the other; or, given a rival fit, each contested operator's α̂ and scores
+        taken from the fit its answers confirm (core/rival.py).
 
         Measured (bench/stage1.py, lapses, 20 fleets): on 5 of them the mixture fit called failures
         optimal (precision 0.16-0.28), the five answers contradicted it and favoured the consensus
@@ -148,6 +164,10 @@ class Stage1Result:
                 other.apply_alignment(reread_outcome)
                 return other
         self.apply_alignment(outcome)
+        if self.rival is not None and outcome.answered:
+            from hetero_il_ros.core.rival import choose_per_operator  # it builds results of this module
+
+            return choose_per_operator(self, self.rival, dataset)
         return self
 
     def pooling_advice(self) -> str | None:
@@ -193,6 +213,7 @@ class Stage1Result:
                     "score": float(q.score),
                     "predicted_optimal": bool(q.predicted_optimal),
                     "represents": float(q.represents),
+                    "rival_optimal": q.rival_optimal,
                 }
                 for q in self.alignment.queries
             ],

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -46,6 +47,7 @@ from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.mixture import fit_mixture
 from hetero_il_ros.core.optimiser import adam
+from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA, MIXTURE_FITS, Stage1Config
 
 
@@ -94,27 +96,35 @@ def _fit_job(
         fits.append((fit, time.monotonic() - t0, alpha_init))
     checks = [_checks(fit.alpha, fit.heldout_gain, fit.heldout_t, config) for fit, _, _ in fits]
     best = max(range(len(fits)), key=lambda u: _rank(checks[u][0], fits[u][0].heldout_loglik))
-    x, _ = dataset.features()
-    model = base.new_classifier(dataset, x, config)
-    opt = adam(model.parameters(), config.lr)
-    gen = torch.Generator().manual_seed(config.seed)
-    targets = torch.as_tensor(np.concatenate(fits[best][0].posteriors), dtype=torch.float32)
-    for _ in range(config.epochs):
-        base.train_epoch(
-            model,
-            opt,
-            torch.from_numpy(x),
-            targets,
-            config,
-            gen,
-            lambda xb, tb: binary_cross_entropy_with_logits(model.logit(xb), tb),
-        )
+    model = soft_label_f(dataset, config, fits[best][0].posteriors)
     return {
         "units": list(units),
         "fits": [_summary(*fit, check) for fit, check in zip(fits, checks, strict=True)],
         "best": best,
         "state_dict": {n: v.detach().cpu().clone() for n, v in model.state_dict().items()},
     }
+
+
+def soft_label_f(dataset: FleetDataset, config: Stage1Config, targets: list[np.ndarray]) -> ScoringModel:
+    """The paper's one-logit f trained, `config.epochs` epochs, on each sample's P(π*) (`targets`, per
+    operator) as a soft label: a scorer of a single (s, a) that knows nothing of who recorded it."""
+    x, _ = dataset.features()
+    model = base.new_classifier(dataset, x, replace(config, model="mixture"))
+    opt = adam(model.parameters(), config.lr)
+    gen = torch.Generator().manual_seed(config.seed)
+    labels = torch.as_tensor(np.concatenate(targets), dtype=torch.float32)
+    for _ in range(config.epochs):
+        base.train_epoch(
+            model,
+            opt,
+            torch.from_numpy(x),
+            labels,
+            config,
+            gen,
+            lambda xb, tb: binary_cross_entropy_with_logits(model.logit(xb), tb),
+        )
+    model.eval()
+    return model
 
 
 def _rank(accepted: bool, heldout_loglik: float) -> tuple[bool, float]:

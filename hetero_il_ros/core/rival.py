@@ -1,0 +1,83 @@
+"""A rival fit, and the expert's answers choosing between it and the default fit operator by operator.
+
+Where auto keeps the consensus fit but cannot trust it, and an expert is to answer the alignment
+query, it also fits the mixture model to the same fleet (em._fit). The query then adds, for every
+operator whose α̂ the two fits put apart, samples the two label differently (alignment.contested_queries);
+each operator keeps the α̂ and scores of the fit whose labels its answers confirm more often, a tie
+keeping the consensus fit's.
+
+Why: on fleets of whole-episode skill and few long episodes the two models fail on different
+operators. Measured (bench/stage1_trust.py --models auto mixture, Hopper identifiable-separate,
+6 x 5000, 10 seeds): mean abs α error 0.060 for the consensus fit, 0.054 for the mixture's, and
+every operator either missed by more than 0.1 (20 of 60) was one where the fits part by 0.115 or
+more. The consensus classifier calls whole π* episodes failures for operators whose failures
+derive from π* (noise, bias, lag), the mixture model takes some failures for π*; an expert can tell
+which from a few samples. Simulated on those fits (bench/rival_answers.py), 5 answers per operator
+apart chose to 0.018 (0.024 with 1 answer in 5 wrong).
+
+A result that mixes the two takes the mixture fit's settings and restarts (its α̂ are judged by
+the trust verdict as a mixture fit's, whose intervals widen to hold both fits' estimates) and a new f,
+the one-logit classifier trained on the chosen scores, so that Stage 2 and new samples are scored
+by the labels that were kept.
+"""
+
+from __future__ import annotations
+
+from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.stage1_base import Stage1Result
+from hetero_il_ros.core.stage1_mixture import soft_label_f
+
+
+def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDataset) -> Stage1Result:
+    """`own`, its expert's verdict applied, with each contested operator's α̂ and scores replaced by
+    `rival`'s where the answers on its contested samples confirm the rival's labels more often."""
+    outcome = own.alignment
+    contests = outcome.contests()
+    names = own.config.model, rival.config.model
+    record = {
+        demo_id: {"asked": n, f"{names[0]}_right": right, f"{names[1]}_right": rival_right}
+        for demo_id, (n, right, rival_right) in contests.items()
+    }
+    rival_wins = {demo_id for demo_id, (_, right, rival_right) in contests.items() if rival_right > right}
+    taken = [i for i, demo_id in enumerate(own.ids) if demo_id in rival_wins]
+    for i, demo_id in enumerate(own.ids):
+        if demo_id in record:
+            record[demo_id]["kept"] = names[1] if i in taken else names[0]
+    chosen_names = [own.ids[i] for i in taken]
+    kept_text = ", ".join(repr(d) for d in chosen_names) if chosen_names else "no operator"
+    reason = (
+        f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently chose the "
+        f"{names[1]} fit for {kept_text} and the {names[0]} fit for {len(contests) - len(taken)} other contested "
+        f"operator(s); the fits agree within the gap on the rest"
+    )
+    choice = {**(own.model_choice or {}), "per_operator": record, "rival_reason": reason}
+    if not taken:
+        own.model_choice = choice
+        own.rival = None
+        return own
+    alpha, scores = own.alpha.copy(), list(own.scores)
+    for i in taken:
+        alpha[i], scores[i] = rival.alpha[i], rival.scores[i]
+    if len(taken) == len(own.ids):
+        model = rival.model
+    else:
+        model = soft_label_f(dataset, rival.config, scores)
+    return Stage1Result(
+        own.ids,
+        alpha,
+        model,
+        scores,
+        rival.restarts,
+        rival.selected,
+        outcome,
+        rival.config,
+        {**own.timing, "persistence": rival.timing.get("persistence", 0.0)},
+        own.dropped,
+        own.pooled or rival.pooled,
+        None,  # the chain of the operators taken chooses its persistence: no pooling choice to contradict
+        {
+            **choice,
+            "chosen": names[1] if len(taken) == len(own.ids) else f"{names[0]} and {names[1]}, per operator",
+            "reason": reason,
+        },
+    )
