@@ -137,6 +137,9 @@ def _score(args: argparse.Namespace) -> int:
     )
     if result.model_choice:  # auto: why this model and not another
         print(f"model choice: {result.model_choice['reason']}")
+        contested = result.model_choice.get("per_operator")  # the expert's answers chose between two fits
+        if contested and contested["reason"] != result.model_choice["reason"]:
+            print(f"per operator: {contested['reason']}")
     print(verdict_line(trust.trusted, trust.reasons, trust.cautions))
     if viewer is not None:
         viewer.on_result(result, trust)

@@ -533,7 +533,10 @@ def _alignment_html(data: ReportData) -> str:
         else:
             answer = "<span class='ok'>right</span>" if data.answers[i] else "<span class='bad'>wrong</span>"
         label = "optimal" if q.predicted_optimal else "suboptimal"
-        asked = "label check (drawn at random)" if q.label_check else "orientation (confident)"
+        if q.contested:
+            asked = "contested (the rival fit labels it otherwise)"
+        else:
+            asked = "label check (drawn at random)" if q.label_check else "orientation (confident)"
         rows.append(
             f"<tr><td>{html.escape(q.demonstrator_id)}</td><td>{q.index}</td><td class='text'>{asked}</td>"
             f"<td>{q.score:.3f}</td><td class='text'>{label}</td><td class='text'>{answer}</td></tr>"

@@ -55,7 +55,8 @@ def test_an_untrusted_result_is_written_marked_and_exits_3_unless_accepted(tmp_p
     written = json.loads((tmp_path / "run" / "expertise.json").read_text())
     assert written["trusted"] is False  # the verdict beside α̂, as in trust.json
     expertise = written["alpha"]
-    assert trust["trusted"] is False and trust["level"] == 0.9 and trust["model"] in ("paper", "consensus")
+    assert trust["trusted"] is False and trust["level"] == 0.9
+    assert trust["model"] in ("paper", "consensus", "mixture")  # mixture: the expert chose it for some operator
     assert f"'demo_5' has only {MIN_SAMPLES - 50} samples (fewer than {MIN_SAMPLES})" in trust["reasons"]
     assert trust["intervals"].keys() == expertise.keys()
     for demo_id, (low, high) in trust["intervals"].items():

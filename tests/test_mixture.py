@@ -1,10 +1,18 @@
 """The mixture model (core/mixture.py): expertise of operators whose skill lapses inside episodes, in
 states their own failures led them into."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
+from hetero_il_ros.core.alignment import (
+    CONTESTED_PER_OPERATOR,
+    RIVAL_MIN_GAP,
+    AlignmentStatus,
+    GroundTruthOracle,
+    decide,
+)
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
@@ -156,3 +164,45 @@ def test_the_expert_keeps_the_mixture_fit_it_verifies_and_brings_back_the_consen
     for q in asked:
         assert q.score == float(again.scores[row[q.demonstrator_id]][q.index])
     assert "alignment_s" in again.timing and "total_s" in again.timing
+
+
+def test_a_rival_fit_is_chosen_per_operator_by_the_answers_on_the_samples_the_two_fits_label_differently():
+    """A consensus fit with the mixture fit as its rival (what auto keeps where it cannot trust the
+    consensus fit and an expert will answer): each operator the fits part on keeps the fit its own
+    contested answers confirm, and f is trained anew on the scores kept."""
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    consensus = fit_stage1(dataset, Stage1Config(model="consensus", restarts=2, **FAST))
+    mixture = fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
+    apart = np.abs(consensus.alpha - mixture.alpha) > RIVAL_MIN_GAP
+    assert apart.sum() >= 2  # the consensus classifier fails here (test above), the mixture does not
+
+    careful = GroundTruthOracle(dataset, GroundTruth(truth))
+    contested = replace(consensus, rival=mixture)
+    queries = contested.alignment_queries(dataset, 5)
+    asked = {q.demonstrator_id for q in queries if q.contested}
+    assert asked == {dataset.ids[i] for i in np.flatnonzero(apart)}
+    kept = contested.aligned(decide(queries, careful(queries)), dataset)
+    record = kept.model_choice["per_operator"]["operators"]
+    for i, demo_id in enumerate(dataset.ids):
+        if apart[i]:  # the fit its answers confirmed, and that fit's α̂
+            entry = record[demo_id]
+            n, right, rival_right = entry["asked"], entry["consensus_right"], entry["mixture_right"]
+            assert n == CONTESTED_PER_OPERATOR and right + rival_right == n
+            fit = mixture if rival_right > right else consensus
+            assert record[demo_id]["kept"] == fit.config.model and kept.alpha[i] == fit.alpha[i]
+        else:
+            assert demo_id not in record and kept.alpha[i] == consensus.alpha[i]
+    assert np.abs(kept.alpha - realised).mean() < 0.5 * np.abs(consensus.alpha - realised).mean()
+    assert kept.config.model == "mixture" and kept.alignment.status == AlignmentStatus.VERIFIED
+    labels = np.concatenate([truth[i] for i in dataset.ids])
+    f = kept.model.score(dataset.features()[0])  # one f for every operator, from the scores kept
+    assert f[labels].mean() > 0.7 and f[~labels].mean() < 0.3
+
+    # an expert whose "optimal" is the consensus fit's: it stands, every contest recorded as kept
+    stands = replace(consensus, rival=mixture)
+    queries = stands.alignment_queries(dataset, 5)
+    same = stands.aligned(decide(queries, agreeing_with(consensus)(queries)), dataset)
+    assert same is stands and same.rival is None and same.config.model == "consensus"
+    np.testing.assert_array_equal(same.alpha, consensus.alpha)
+    assert {v["kept"] for v in same.model_choice["per_operator"]["operators"].values()} == {"consensus"}

@@ -161,6 +161,34 @@ def test_select_queries_adds_label_checks_drawn_at_random_from_each_label_after_
         Stage1Config(label_checks=201)
 
 
+def test_contested_samples_are_drawn_where_two_fits_part_and_choose_between_them_without_voting():
+    """Only operators whose α̂ the fits put apart get contested samples, each one labelled differently
+    by the two; their answers tally per operator which fit was right and leave the orientation vote alone."""
+    from hetero_il_ros.core.alignment import RIVAL_MIN_GAP, contested_queries, select_queries
+
+    ds, _, _ = synthetic_fleet(GENERAL[:3], samples=400, separation=6.0, seed=4)
+    own = [np.full(n, 0.9) for n in ds.sizes]
+    rival = [s.copy() for s in own]
+    rival[0][:100] = 0.1  # operator 0: the rival calls 100 of its samples failures, α̂ 1.0 against 0.75
+    rival[1][:10] = 0.1  # operator 1: 10 of 400, within the gap
+    alpha = lambda scores: np.array([(s > 0.5).mean() for s in scores])  # noqa: E731
+    assert abs(alpha(own)[1] - alpha(rival)[1]) <= RIVAL_MIN_GAP
+    asked = select_queries(ds, own, 5, np.random.default_rng(0))
+    contested = contested_queries(ds, (alpha(own), own), (alpha(rival), rival), np.random.default_rng(0), asked)
+    op0 = ds.ids[0]
+    assert len(contested) == 5 and {q.demonstrator_id for q in contested} == {op0}
+    assert all(q.index < 100 and q.predicted_optimal and q.rival_optimal is False for q in contested)
+    assert all(q.contested and not q.votes_on_orientation for q in contested)
+    assert not {(q.demonstrator_id, q.index) for q in contested} & {(q.demonstrator_id, q.index) for q in asked}
+    # every orientation answer right, 4 of 5 contested ones say the rival is: verified, and the tally
+    outcome = decide(asked + contested, [True] * len(asked) + [False, False, True, False, False])
+    assert outcome.status == "verified" and outcome.votes == (len(asked), len(asked))
+    assert outcome.contests() == {op0: (5, 1, 4)}
+    assert "5 contested samples of 1 operators" in outcome.describe()
+    # contested answers alone cannot flip f: all "wrong" there, the orientation's right
+    assert decide(asked + contested, [True] * len(asked) + [False] * 5).status == "verified"
+
+
 def test_a_fit_that_calls_every_sample_optimal_gets_its_checks_from_that_label_alone():
     """No sample to check on the empty label: the query holds the other label's checks, and the
     expert's answers judge them (this divided by zero before)."""

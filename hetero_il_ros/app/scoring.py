@@ -335,8 +335,11 @@ class ScoringSession:
             self._verdict = outcome.describe()
         self.phase = ScorerPhase.DONE
         self.message = f"expert verdict: {outcome.describe()}"
+        contested = (kept.model_choice or {}).get("per_operator")
         if kept.config.model != fitted:
             self.message += f"; the {kept.config.model} fit is kept: {kept.model_choice['reason']}"
+        elif contested:
+            self.message += f"; {contested['reason']}"
         if replaced is not None:
             self.log.warning(f"verdict override: {self.message} replaces the earlier verdict, {replaced}")
         else:

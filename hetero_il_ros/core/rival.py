@@ -50,7 +50,7 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
         f"{names[1]} fit for {kept_text} and the {names[0]} fit for {len(contests) - len(taken)} other contested "
         f"operator(s); the fits agree within the gap on the rest"
     )
-    choice = {**(own.model_choice or {}), "per_operator": record, "rival_reason": reason}
+    choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
     if not taken:
         own.model_choice = choice
         own.rival = None
