@@ -16,13 +16,14 @@ which from a few samples. Simulated on those fits (bench/rival_answers.py), 5 an
 apart chose to 0.018 (0.024 with 1 answer in 5 wrong).
 
 A result that mixes the two takes the mixture fit's settings and restarts (its α̂ are judged by
-the trust verdict as a mixture fit's, whose intervals widen to hold both fits' estimates) and a new f,
+the trust verdict as a mixture fit's, whose intervals widen to hold the mixture fits' estimates as well) and a new f,
 the one-logit classifier trained on the chosen scores, so that Stage 2 and new samples are scored
 by the labels that were kept.
 """
 
 from __future__ import annotations
 
+from hetero_il_ros.core.alignment import RIVAL_MIN_GAP
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.stage1_base import Stage1Result
 from hetero_il_ros.core.stage1_mixture import soft_label_f
@@ -47,8 +48,8 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
     kept_text = ", ".join(repr(d) for d in chosen_names) if chosen_names else "no operator"
     reason = (
         f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently chose the "
-        f"{names[1]} fit for {kept_text} and the {names[0]} fit for {len(contests) - len(taken)} other contested "
-        f"operator(s); the fits agree within the gap on the rest"
+        f"{names[1]} fit for {kept_text} and kept the {names[0]} fit for {len(contests) - len(taken)} other "
+        f"operator(s) they part on; on the rest the fits agree within {RIVAL_MIN_GAP:g}"
     )
     choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
     if not taken:
