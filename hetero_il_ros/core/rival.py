@@ -13,12 +13,14 @@ every operator either missed by more than 0.1 (20 of 60) was one where the fits 
 more. The consensus classifier calls whole π* episodes failures for operators whose failures
 derive from π* (noise, bias, lag), the mixture model takes some failures for π*; an expert can tell
 which from a few samples. Simulated on those fits (bench/rival_answers.py), 5 answers per operator
-apart chose to 0.018 (0.024 with 1 answer in 5 wrong).
+apart chose to 0.018 (0.024 with 1 answer in 5 wrong); built, on the same 10 fleets with the ground
+truth answering, 0.021 (0.033 with 1 answer in 5 wrong, one fleet made worse), each fit taking
+about 1.9x as long (BENCHMARKS.md, "Few long episodes: the expert's answers now choose").
 
-A result that mixes the two takes the mixture fit's settings and restarts (its α̂ are judged by
-the trust verdict as a mixture fit's, whose intervals widen to hold the mixture fits' estimates as well) and a new f,
-the one-logit classifier trained on the chosen scores, so that Stage 2 and new samples are scored
-by the labels that were kept.
+A result that mixes the two takes the mixture fit's settings and restarts (the trust verdict
+judges its α̂ as a mixture fit's, whose intervals widen to hold the mixture fits' estimates too)
+and a new f, the one-logit classifier trained on the chosen scores, so that Stage 2 and new
+samples are scored by the labels that were kept.
 """
 
 from __future__ import annotations
