@@ -306,6 +306,7 @@ def report_data(dataset, truth, run: ScoringRun, sources: dict[str, str], skippe
         interval_level=run.interval_level,
         homogeneity=meta["homogeneity"],
         pooled=meta["pooled"],
+        model_choice=meta.get("model_choice"),
         **(_episode_clips(dataset, scores, env_id) if env_id else {}),
     )
 

@@ -86,6 +86,7 @@ class ReportData:
     interval_level: float = LEVEL
     homogeneity: float | None = None  # nats/sample for whole-episode skill (core/pooling.py); None: no episodes
     pooled: bool = False  # f was pooled over episodes
+    model_choice: dict | None = None  # auto: which model, and per operator which fit the answers kept
     clips: Sequence[tuple[str, bytes]] = ()  # (caption, GIF) of the best- and worst-scored episodes
     clip_note: str = ""  # why there are no clips, when a simulated fleet has none
 
@@ -121,6 +122,7 @@ class ReportData:
             trust=trust,
             homogeneity=result.homogeneity,
             pooled=result.pooled,
+            model_choice=result.model_choice,
         )
 
 
@@ -550,7 +552,26 @@ def _alignment_html(data: ReportData) -> str:
                 f"are truly optimal by the expert's answers (fewer than {MIN_LABEL_PRECISION:.0%} marks the "
                 "result untrusted).</p>"
             )
+    out += _per_operator_html(data.model_choice)
     return out + "<p>Scores and labels as shown to the expert, before any flip.</p><table>" + "".join(rows) + "</table>"
+
+
+def _per_operator_html(model_choice: dict | None) -> str:
+    """Which fit each contested operator kept, with the answers behind it (core/rival.py); '' when none."""
+    contested = (model_choice or {}).get("per_operator")
+    if not contested:
+        return ""
+    first = next(iter(contested["operators"].values()))
+    fits = [k.removesuffix("_right") for k in first if k.endswith("_right")]
+    head = "".join(f"<th>{html.escape(f)} labels right</th>" for f in fits)
+    rows = [f"<tr><th>demonstrator</th><th>contested samples</th>{head}<th>fit kept</th></tr>"]
+    for demo_id, entry in contested["operators"].items():
+        cells = "".join(f"<td>{entry[f + '_right']}</td>" for f in fits)
+        rows.append(
+            f"<tr><td>{html.escape(demo_id)}</td><td>{entry['asked']}</td>{cells}"
+            f"<td class='text'>{html.escape(entry['kept'])}</td></tr>"
+        )
+    return f"<p>{html.escape(contested['reason'])}.</p><table>" + "".join(rows) + "</table>"
 
 
 def _learning_curve_figure(curves: dict[str, list[tuple[int, float]]]) -> Figure:

@@ -48,10 +48,12 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
             record[demo_id]["kept"] = names[1] if i in taken else names[0]
     chosen_names = [own.ids[i] for i in taken]
     kept_text = ", ".join(repr(d) for d in chosen_names) if chosen_names else "no operator"
+    others = len(contests) - len(taken)
     reason = (
         f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently chose the "
-        f"{names[1]} fit for {kept_text} and kept the {names[0]} fit for {len(contests) - len(taken)} other "
-        f"operator(s) they part on; on the rest the fits agree within {RIVAL_MIN_GAP:g}"
+        f"{names[1]} fit for {kept_text}"
+        + (f" and kept the {names[0]} fit for {others} other operator(s) they part on" if others else "")
+        + f"; on the rest the fits agree within {RIVAL_MIN_GAP:g}"
     )
     choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
     if not taken:
