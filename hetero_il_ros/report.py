@@ -561,6 +561,8 @@ def _per_operator_html(model_choice: dict | None) -> str:
     contested = (model_choice or {}).get("per_operator")
     if not contested:
         return ""
+    if not contested["operators"]:
+        return f"<p>{html.escape(contested['reason'])}.</p>"
     first = next(iter(contested["operators"].values()))
     fits = [k.removesuffix("_right") for k in first if k.endswith("_right")]
     head = "".join(f"<th>{html.escape(f)} labels right</th>" for f in fits)

@@ -395,6 +395,10 @@ def test_report_from_a_stage1_result(tmp_path, fast_config):
     assert "<p>chose the mixture fit for &#x27;demo_0&#x27;.</p>" in text
     assert "<th>consensus labels right</th><th>mixture labels right</th><th>fit kept</th>" in text
     assert "<tr><td>demo_0</td><td>5</td><td>1</td><td>4</td><td class='text'>mixture</td></tr>" in text
+    quiet = {"per_operator": {"operators": {}, "reason": "no sample was contested"}}  # a rival that agreed
+    write_report(tmp_path / "q.html", replace(data, trust=trust, model_choice=quiet))
+    text = (tmp_path / "q.html").read_text()
+    assert "<p>no sample was contested.</p>" in text and "fit kept" not in text
 
 
 @pytest.mark.parametrize(

@@ -16,8 +16,9 @@ from hetero_il_ros.app.scoring import ANSWERED_BY, ScoringSession
 from hetero_il_ros.app.settings import ScorerSettings
 from hetero_il_ros.app.training import POLICY, Expertise, Report, TrainerSettings, TrainingSession
 from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
-from hetero_il_ros.core.dataset import FleetDataset
+from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.samples import Samples
+from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
 
@@ -273,3 +274,39 @@ def test_a_verdict_that_contradicts_the_mixture_fit_publishes_the_consensus_fit_
     saved = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
     assert saved["model"] == "consensus" and saved["alignment"] == AlignmentStatus.VERIFIED
     assert saved["model_choice"]["chosen"] == "consensus"
+
+
+def test_an_untrusted_consensus_fit_gets_a_rival_and_the_verdict_chooses_per_operator(tmp_path):
+    """The scorer awaiting a verdict fits the mixture model beside an untrusted consensus fit; the query
+    contests the operators they part on, and the verdict publishes and saves each operator's chosen fit."""
+    from test_components import per_operator_fleet
+
+    dataset, truth = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9], samples=600, episode_length=100)
+    config = Stage1Config(lr=1e-3, epochs=30, batch_size=500, restarts=3, n_queries=5, workers=1)
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=5)
+    session = ScoringSession(settings, config, LOG, published.append)
+    source = assembled(dataset)
+    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, tick=lambda: session.tick(source))
+    fitted = session.result
+    assert fitted.config.model == "consensus" and fitted.rival is not None and "rival" in fitted.model_choice
+    asked = session.query(0)
+    contested = [q for q in asked.queries if q.contested]
+    plain = len(asked.queries) - len(contested)
+    assert plain == config.n_queries + 2 * config.label_checks and contested
+    answers = GroundTruthOracle(session.dataset, GroundTruth(truth))(asked.queries)
+    took = session.verdict(asked.query_id, answers, False)
+    assert took.ok and session.phase == ScorerPhase.DONE and len(published) == 1
+    kept = published[0].result
+    record = kept.model_choice["per_operator"]["operators"]
+    assert set(record) == {q.demonstrator_id for q in contested}
+    for i, demo_id in enumerate(kept.ids):  # each operator has the α̂ of the fit its answers confirmed
+        fit = fitted.rival if record.get(demo_id, {}).get("kept") == "mixture" else fitted
+        assert kept.alpha[i] == fit.alpha[i]
+    assert kept.model_choice["per_operator"]["reason"] in session.message
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    assert np.abs(kept.alpha - realised).mean() <= np.abs(fitted.alpha - realised).mean()
+    meta = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
+    assert meta["model_choice"]["per_operator"]["operators"] == record
+    assert [q["rival_optimal"] is not None for q in meta["alignment_queries"]] == [q.contested for q in asked.queries]
+    session.close()

@@ -46,15 +46,7 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
     for i, demo_id in enumerate(own.ids):
         if demo_id in record:
             record[demo_id]["kept"] = names[1] if i in taken else names[0]
-    chosen_names = [own.ids[i] for i in taken]
-    kept_text = ", ".join(repr(d) for d in chosen_names) if chosen_names else "no operator"
-    others = len(contests) - len(taken)
-    reason = (
-        f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently chose the "
-        f"{names[1]} fit for {kept_text}"
-        + (f" and kept the {names[0]} fit for {others} other operator(s) they part on" if others else "")
-        + f"; on the rest the fits agree within {RIVAL_MIN_GAP:g}"
-    )
+    reason = _reason(names, [own.ids[i] for i in taken], len(contests))
     choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
     if not taken:
         own.model_choice = choice
@@ -85,4 +77,20 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
             "chosen": names[1] if len(taken) == len(own.ids) else f"{names[0]} and {names[1]}, per operator",
             "reason": reason,
         },
+    )
+
+
+def _reason(names: tuple[str, str], taken: list[str], contested: int) -> str:
+    """What the choice was, in words: which operators took the rival fit, how many kept their own."""
+    if not contested:
+        return (
+            f"no sample was contested: the {names[0]} and {names[1]} fits put no operator's α̂ more than "
+            f"{RIVAL_MIN_GAP:g} apart with labels that differ"
+        )
+    kept = f" and kept the {names[0]} fit for {contested - len(taken)} other operator(s) they part on"
+    return (
+        f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently chose the "
+        f"{names[1]} fit for {', '.join(repr(d) for d in taken) if taken else 'no operator'}"
+        + (kept if contested > len(taken) else "")
+        + f"; on the rest the fits agree within {RIVAL_MIN_GAP:g}"
     )
