@@ -369,7 +369,7 @@ def _alignment_queries(dataset, meta: dict):
                 q["score"],
                 q["predicted_optimal"],
                 q.get("represents", 0.0),  # runs saved before label checks have none
-                q.get("rival_optimal"),  # runs saved before contested samples have none
+                q.get("contested", False),  # runs saved before contested samples have none
             )
         )
     answers = meta.get("alignment_answers") or None

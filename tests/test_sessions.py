@@ -308,5 +308,5 @@ def test_an_untrusted_consensus_fit_gets_a_rival_and_the_verdict_chooses_per_ope
     assert np.abs(kept.alpha - realised).mean() <= np.abs(fitted.alpha - realised).mean()
     meta = json.loads((tmp_path / "out" / "model" / "model.json").read_text())
     assert meta["model_choice"]["per_operator"]["operators"] == record
-    assert [q["rival_optimal"] is not None for q in meta["alignment_queries"]] == [q.contested for q in asked.queries]
+    assert [q["contested"] for q in meta["alignment_queries"]] == [q.contested for q in asked.queries]
     session.close()

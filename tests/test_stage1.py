@@ -177,7 +177,7 @@ def test_contested_samples_are_drawn_where_two_fits_part_and_choose_between_them
     contested = contested_queries(ds, (alpha(own), own), (alpha(rival), rival), np.random.default_rng(0), asked)
     op0 = ds.ids[0]
     assert len(contested) == 5 and {q.demonstrator_id for q in contested} == {op0}
-    assert all(q.index < 100 and q.predicted_optimal and q.rival_optimal is False for q in contested)
+    assert all(q.index < 100 and q.predicted_optimal and rival[0][q.index] < 0.5 for q in contested)
     assert all(q.contested and not q.votes_on_orientation for q in contested)
     assert not {(q.demonstrator_id, q.index) for q in contested} & {(q.demonstrator_id, q.index) for q in asked}
     # every orientation answer right, 4 of 5 contested ones say the rival is: verified, and the tally

@@ -30,17 +30,13 @@ class AlignmentQuery:
     # label's count over the draws from it), to estimate how many samples called optimal truly are.
     # 0: chosen for its confidence, a vote on the orientation
     represents: float = 0.0
-    # contested: the label a rival fit of the same fleet gives this sample (the other one); its answer
-    # says which fit labels this operator's samples right, not which way f points (Stage1Result.aligned)
-    rival_optimal: bool | None = None
+    # a rival fit of the same fleet gives this sample the other label; its answer says which fit labels
+    # this operator's samples right, not which way f points (Stage1Result.aligned)
+    contested: bool = False
 
     @property
     def label_check(self) -> bool:
         return self.represents > 0
-
-    @property
-    def contested(self) -> bool:
-        return self.rival_optimal is not None
 
     @property
     def votes_on_orientation(self) -> bool:
@@ -115,16 +111,14 @@ class AlignmentOutcome:
 
     def contests(self) -> dict[str, tuple[int, int, int]]:
         """Per operator asked about contested samples: (how many, how many the fit's own labels got
-        right, how many the rival's did)."""
+        right, how many the rival's did): the two label each one differently, so one of them is right."""
         tally: dict[str, list[int]] = {}
         for q, right in zip(self.queries, self.label_correct, strict=True):
             if q.contested:
-                truly_optimal = q.predicted_optimal == right
-                counts = tally.setdefault(q.demonstrator_id, [0, 0, 0])
+                counts = tally.setdefault(q.demonstrator_id, [0, 0])
                 counts[0] += 1
                 counts[1] += int(right)
-                counts[2] += int(q.rival_optimal == truly_optimal)
-        return {demo_id: (n, own, rival) for demo_id, (n, own, rival) in tally.items()}
+        return {demo_id: (n, own, n - own) for demo_id, (n, own) in tally.items()}
 
     @property
     def label_precision(self) -> tuple[float, int] | None:
@@ -213,18 +207,21 @@ def select_queries(
     owners = np.searchsorted(starts, asked, side="right") - 1
     chosen_rows = [(int(d), int(i - starts[d])) for d, i in zip(owners, asked, strict=True)]
     demos = dataset.demonstrations
-    return [
-        AlignmentQuery(
-            demonstrator_id=demos[d].demonstrator_id,
-            index=r,
-            state=demos[d].states[r].copy(),
-            action=demos[d].actions[r].copy(),
-            score=float(scores[d][r]),
-            predicted_optimal=bool(scores[d][r] > 0.5),
-            represents=w,
-        )
-        for (d, r), w in zip(chosen_rows, represents, strict=True)
-    ]
+    rows = zip(chosen_rows, represents, strict=True)
+    return [_query(demos[d], r, float(scores[d][r]), represents=w) for (d, r), w in rows]
+
+
+def _query(demo, row: int, score: float, **kind) -> AlignmentQuery:
+    """Sample `row` of demonstrator `demo` as the expert is shown it, labelled by `score`."""
+    return AlignmentQuery(
+        demonstrator_id=demo.demonstrator_id,
+        index=int(row),
+        state=demo.states[row].copy(),
+        action=demo.actions[row].copy(),
+        score=score,
+        predicted_optimal=score > 0.5,
+        **kind,
+    )
 
 
 def contested_queries(
@@ -251,17 +248,7 @@ def contested_queries(
         labels, rival_labels = np.asarray(scores[d]) > 0.5, np.asarray(rival_scores[d]) > 0.5
         rows = [r for r in np.flatnonzero(labels != rival_labels) if (demo.demonstrator_id, int(r)) not in taken]
         for r in rng.choice(rows, size=min(per_operator, len(rows)), replace=False) if rows else ():
-            queries.append(
-                AlignmentQuery(
-                    demonstrator_id=demo.demonstrator_id,
-                    index=int(r),
-                    state=demo.states[r].copy(),
-                    action=demo.actions[r].copy(),
-                    score=float(scores[d][r]),
-                    predicted_optimal=bool(labels[r]),
-                    rival_optimal=bool(rival_labels[r]),
-                )
-            )
+            queries.append(_query(demo, r, float(scores[d][r]), contested=True))
     return queries
 
 

@@ -37,15 +37,17 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
     outcome = own.alignment
     contests = outcome.contests()
     names = own.config.model, rival.config.model
+    rival_wins = {demo_id for demo_id, (_, right, rival_right) in contests.items() if rival_right > right}
     record = {
-        demo_id: {"asked": n, f"{names[0]}_right": right, f"{names[1]}_right": rival_right}
+        demo_id: {
+            "asked": n,
+            f"{names[0]}_right": right,
+            f"{names[1]}_right": rival_right,
+            "kept": names[1] if demo_id in rival_wins else names[0],
+        }
         for demo_id, (n, right, rival_right) in contests.items()
     }
-    rival_wins = {demo_id for demo_id, (_, right, rival_right) in contests.items() if rival_right > right}
     taken = [i for i, demo_id in enumerate(own.ids) if demo_id in rival_wins]
-    for i, demo_id in enumerate(own.ids):
-        if demo_id in record:
-            record[demo_id]["kept"] = names[1] if i in taken else names[0]
     reason = _reason(names, [own.ids[i] for i in taken], len(contests))
     choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
     if not taken:

@@ -213,7 +213,7 @@ class Stage1Result:
                     "score": float(q.score),
                     "predicted_optimal": bool(q.predicted_optimal),
                     "represents": float(q.represents),
-                    "rival_optimal": q.rival_optimal,
+                    "contested": q.contested,
                 }
                 for q in self.alignment.queries
             ],
