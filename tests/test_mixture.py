@@ -16,6 +16,7 @@ from hetero_il_ros.core.alignment import (
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.em import Stage1Config, fit_stage1
 from hetero_il_ros.core.errors import NotIdentifiableError
+from hetero_il_ros.core.stage1_base import Rival
 from hetero_il_ros.core.stage1_mixture import heldout_episodes
 
 FAST = dict(lr=1e-3, epochs=30, batch_size=500, n_queries=0, workers=1)
@@ -178,7 +179,7 @@ def test_a_rival_fit_is_chosen_per_operator_by_the_answers_on_the_samples_the_tw
     assert apart.sum() >= 2  # the consensus classifier fails here (test above), the mixture does not
 
     careful = GroundTruthOracle(dataset, GroundTruth(truth))
-    contested = replace(consensus, rival=mixture)
+    contested = replace(consensus, rival=Rival(("consensus", "mixture"), mixture.alpha, mixture.scores, mixture))
     queries = contested.alignment_queries(dataset, 5)
     asked = {q.demonstrator_id for q in queries if q.contested}
     assert asked == {dataset.ids[i] for i in np.flatnonzero(apart)}
@@ -200,9 +201,68 @@ def test_a_rival_fit_is_chosen_per_operator_by_the_answers_on_the_samples_the_tw
     assert f[labels].mean() > 0.7 and f[~labels].mean() < 0.3
 
     # an expert whose "optimal" is the consensus fit's: it stands, every contest recorded as kept
-    stands = replace(consensus, rival=mixture)
+    stands = replace(consensus, rival=contested.rival)
     queries = stands.alignment_queries(dataset, 5)
     same = stands.aligned(decide(queries, agreeing_with(consensus)(queries)), dataset)
     assert same is stands and same.rival is None and same.config.model == "consensus"
     np.testing.assert_array_equal(same.alpha, consensus.alpha)
     assert {v["kept"] for v in same.model_choice["per_operator"]["operators"].values()} == {"consensus"}
+
+
+def test_the_flat_start_is_the_rival_only_where_another_fit_was_kept_it_passed_and_they_part():
+    """`_flat_rival` on hand-made fits: the rival is the flat fit's α̂ and posteriors, and there is none
+    when the flat fit is the one kept, failed its checks, or agrees within the gap."""
+    from hetero_il_ros.core.stage1_base import RestartResult
+    from hetero_il_ros.core.stage1_mixture import FIT_NAMES, _flat_rival
+
+    def restart(unit):
+        return RestartResult(unit, unit, [0.5] * 2, [0.5] * 2, [], [], 0.0, True, "", 0.0, 0.1, 5.0, {})
+
+    restarts = [restart(0), restart(1), restart(2)]
+    posteriors = [np.array([0.9, 0.1]), np.array([0.2, 0.8, 0.3])]
+
+    def fits(flat_alpha, accepted=True):
+        flat = {"alpha": np.array(flat_alpha), "accepted": accepted, "posteriors": posteriors}
+        others = [{"alpha": np.array([0.5, 0.4]), "accepted": True, "posteriors": []} for _ in range(2)]
+        return [flat, *others]
+
+    rival = _flat_rival(restarts, fits([0.5, 0.4 + 2 * RIVAL_MIN_GAP]), selected=2)
+    assert rival.names == FIT_NAMES and rival.result is None
+    np.testing.assert_array_equal(rival.alpha, [0.5, 0.4 + 2 * RIVAL_MIN_GAP])
+    assert all(a is b for a, b in zip(rival.scores, posteriors, strict=True))
+    assert _flat_rival(restarts, fits([0.9, 0.9]), selected=0) is None  # the flat fit is the one kept
+    assert _flat_rival(restarts, fits([0.9, 0.9], accepted=False), selected=1) is None
+    assert _flat_rival(restarts, fits([0.5 + RIVAL_MIN_GAP / 2, 0.4]), selected=1) is None
+
+
+def test_the_mixture_fit_from_its_flat_start_contests_the_fit_kept_and_the_answers_choose_per_operator():
+    """A lapsing fleet where the kept fit (the refit, by held-out likelihood) and the flat fit part on
+    one operator: only that operator is contested; the ground truth keeps the fit that is right there,
+    and an expert who calls the flat fit's labels right takes its α̂ and scores for it, f trained anew."""
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6, 0.8])
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    fit = fit_stage1(dataset, Stage1Config(model="mixture", precision="float32", **FAST))
+    flat = next(r for r in fit.restarts if r.restart == 0)
+    assert fit.restarts[fit.selected].restart != 0 and fit.rival is not None
+    np.testing.assert_array_equal(fit.rival.alpha, flat.alpha)
+    apart = np.abs(fit.alpha - fit.rival.alpha) > RIVAL_MIN_GAP
+    assert apart.sum() == 1  # the flat start called one operator's steps failures that the refit did not
+    contested = {dataset.ids[i] for i in np.flatnonzero(apart)}
+
+    queries = fit.alignment_queries(dataset, 5)
+    assert {q.demonstrator_id for q in queries if q.contested} == contested
+    careful = replace(fit).aligned(decide(queries, GroundTruthOracle(dataset, GroundTruth(truth))(queries)), dataset)
+    record = careful.model_choice["per_operator"]["operators"]
+    assert set(record) == contested and {e["kept"] for e in record.values()} == {"mixture"}
+    np.testing.assert_array_equal(careful.alpha, fit.alpha)
+    assert careful.model is fit.model and np.abs(careful.alpha - realised).mean() < 0.03
+
+    flat_fit = type("Flat", (), {"ids": fit.ids, "scores": fit.rival.scores})
+    took = replace(fit).aligned(decide(queries, agreeing_with(flat_fit)(queries)), dataset)
+    record = took.model_choice["per_operator"]["operators"]
+    assert {e["kept"] for e in record.values()} == {"flat-start mixture"}
+    for i in range(len(dataset)):
+        assert took.alpha[i] == (fit.rival.alpha[i] if apart[i] else fit.alpha[i])
+    assert took.config.model == "mixture" and took.model is not fit.model
+    assert took.model_choice["chosen"] == "mixture and flat-start mixture, per operator"
+    assert "chose the flat-start mixture fit for" in took.model_choice["reason"]

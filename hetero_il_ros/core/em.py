@@ -51,6 +51,7 @@ from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_base import (
     Plan,
     RestartResult,
+    Rival,
     Stage1Progress,
     Stage1Result,
     acceptance,
@@ -211,7 +212,8 @@ def _rival(
     plan = mixture_plan(dataset, replace(config, model="mixture"))
     outputs = _train(dataset, [plan], config, progress, started)[0]
     try:
-        consensus.rival = plan.finish(outputs, time.monotonic() - started)
+        mixture = plan.finish(outputs, time.monotonic() - started)
+        consensus.rival = Rival(("consensus", "mixture"), mixture.alpha, mixture.scores, mixture)
         why = "the consensus fit is not trusted: the mixture fit is its rival, for the expert's answers to choose from"
     except NotIdentifiableError as err:
         why = f"the consensus fit is not trusted, and its rival, the mixture fit, refused the fleet: {err}"
@@ -249,6 +251,11 @@ def _lapses(
     except NotIdentifiableError as err:
         consensus.model_choice = {**choice, "mixture_refused": str(err)}
         return consensus
+    if result.rival is not None:
+        choice["rival"] = (
+            "the mixture fit from its flat start parts from the fit kept: it is that fit's rival, for the "
+            "expert's answers to choose from operator by operator"
+        )
     result.model_choice = {**choice, "chosen": "mixture", "reason": reason}
     result.replaced = consensus
     return result

@@ -27,16 +27,16 @@ from __future__ import annotations
 
 from hetero_il_ros.core.alignment import RIVAL_MIN_GAP
 from hetero_il_ros.core.dataset import FleetDataset
-from hetero_il_ros.core.stage1_base import Stage1Result
+from hetero_il_ros.core.stage1_base import Rival, Stage1Result
 from hetero_il_ros.core.stage1_mixture import soft_label_f
 
 
-def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDataset) -> Stage1Result:
+def choose_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -> Stage1Result:
     """`own`, its expert's verdict applied, with each contested operator's α̂ and scores replaced by
     `rival`'s where the answers on its contested samples confirm the rival's labels more often."""
     outcome = own.alignment
     contests = outcome.contests()
-    names = own.config.model, rival.config.model
+    names = rival.names
     rival_wins = {demo_id for demo_id, (_, right, rival_right) in contests.items() if rival_right > right}
     record = {
         demo_id: {
@@ -57,26 +57,25 @@ def choose_per_operator(own: Stage1Result, rival: Stage1Result, dataset: FleetDa
     alpha, scores = own.alpha.copy(), list(own.scores)
     for i in taken:
         alpha[i], scores[i] = rival.alpha[i], rival.scores[i]
-    if len(taken) == len(own.ids):
-        model = rival.model
-    else:
-        model = soft_label_f(dataset, rival.config, scores)
+    whole = len(taken) == len(own.ids)
+    base = own if rival.result is None else rival.result  # whose settings and restarts the result carries
+    model = rival.result.model if whole and rival.result is not None else soft_label_f(dataset, base.config, scores)
     return Stage1Result(
         own.ids,
         alpha,
         model,
         scores,
-        rival.restarts,
-        rival.selected,
+        base.restarts,
+        base.selected,
         outcome,
-        rival.config,
-        {**own.timing, "persistence": rival.timing.get("persistence", 0.0)},
+        base.config,
+        {**own.timing, "persistence": base.timing.get("persistence", 0.0)},
         own.dropped,
-        own.pooled or rival.pooled,
+        own.pooled or base.pooled,
         None,  # the chain of the operators taken chooses its persistence: no pooling choice to contradict
         {
             **choice,
-            "chosen": names[1] if len(taken) == len(own.ids) else f"{names[0]} and {names[1]}, per operator",
+            "chosen": names[1] if whole else f"{names[0]} and {names[1]}, per operator",
             "reason": reason,
         },
     )

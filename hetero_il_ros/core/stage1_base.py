@@ -85,6 +85,20 @@ class RestartResult:
 
 
 @dataclass
+class Rival:
+    """Another fit of the same fleet, for the expert's answers to choose from operator by operator
+    (core/rival.py): auto's mixture fit beside a consensus fit it cannot trust, or the mixture model's
+    fit from its flat start beside the fit it kept."""
+
+    names: tuple[str, str]  # what the record, the report and the messages call the fit and its rival
+    alpha: np.ndarray
+    scores: list[np.ndarray]
+    # the rival as a whole result when it is another model's fit (its f, settings and restarts are then
+    # what a result taking it over carries); None when it is another start of the fit's own model
+    result: Stage1Result | None = None
+
+
+@dataclass
 class Stage1Result:
     ids: list[str]
     alpha: np.ndarray  # aligned with ids, after the alignment criterion
@@ -104,10 +118,9 @@ class Stage1Result:
     # auto: the fit this one replaced (the consensus fit, by the mixture), which the expert's answers
     # can bring back (`aligned`); in memory only, never saved
     replaced: Stage1Result | None = field(default=None, repr=False)
-    # auto, where the consensus fit was kept but not trusted and an expert is to answer: the mixture
-    # model's fit of the same fleet, whose labels the alignment query contests operator by operator
+    # another fit of the same fleet whose labels the alignment query contests operator by operator
     # (core/rival.py); in memory only
-    rival: Stage1Result | None = field(default=None, repr=False)
+    rival: Rival | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.sigma is None:

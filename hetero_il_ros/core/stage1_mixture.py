@@ -43,12 +43,15 @@ import torch
 from torch.nn.functional import binary_cross_entropy_with_logits
 
 from hetero_il_ros.core import stage1_base as base
-from hetero_il_ros.core.alignment import AlignmentOutcome, AlignmentStatus
+from hetero_il_ros.core.alignment import RIVAL_MIN_GAP, AlignmentOutcome, AlignmentStatus
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.mixture import fit_mixture
 from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA, MIXTURE_FITS, Stage1Config
+
+# what the per-operator record, the report and the messages call the kept fit and its flat-start rival
+FIT_NAMES = ("mixture", "flat-start mixture")
 
 
 def mixture_plan(dataset: FleetDataset, config: Stage1Config, start: list[np.ndarray] | None = None) -> base.Plan:
@@ -181,7 +184,7 @@ def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], tr
     model = base.new_classifier(dataset, None, config)  # its normalisation comes with the weights
     model.load_state_dict(restarts[selected].state_dict)
     model.eval()
-    return base.Stage1Result(
+    result = base.Stage1Result(
         dataset.ids,
         np.asarray(chosen["alpha"], np.float64),
         model,
@@ -195,6 +198,28 @@ def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], tr
         chosen["persistence"] > 0,
         None,  # the chain chooses its persistence: there is no pooling choice for the evidence to contradict
     )
+    result.rival = _flat_rival(restarts, fits, selected)
+    return result
+
+
+def _flat_rival(restarts: list[base.RestartResult], fits: list[dict], selected: int) -> base.Rival | None:
+    """The fit from the flat start as the kept fit's rival, where another fit was kept, the flat one
+    passed its checks, and the two put some operator's α̂ more than RIVAL_MIN_GAP apart.
+
+    Why: the held-out likelihood can prefer a split that is wrong on one operator, most often one whose
+    failure is a constant bias. The shared network then takes the biased actions in the states that
+    operator's lapses led it into, and its own alternative goes broad. The flat start sometimes
+    escapes this, and its refit or the consensus start falls back into it. On lapsing HalfCheetah
+    seed 0, the flat fit was off by 0.010 and the kept fit by 0.069: the bias operator was at 0.94
+    against a truth of 0.59, and the held-out log-likelihood was 4.82 against 3.77. An expert can
+    tell the two fits apart from a few samples they label differently."""
+    flat = next(i for i, r in enumerate(restarts) if r.restart == 0)
+    if flat == selected or not fits[flat]["accepted"]:
+        return None
+    alpha = np.asarray(fits[flat]["alpha"], np.float64)
+    if np.abs(alpha - fits[selected]["alpha"]).max() <= RIVAL_MIN_GAP:
+        return None
+    return base.Rival(FIT_NAMES, alpha, list(fits[flat]["posteriors"]))
 
 
 def _checks(alpha: np.ndarray, gain: float, t_stat: float, config: Stage1Config) -> tuple[bool, str]:
