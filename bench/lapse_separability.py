@@ -17,7 +17,11 @@ For every seed a per-operator lapsing fleet (Table 6 general levels, 6 x 5000, m
 3. Does the objective prefer the truth? `fit_mixture` from its flat start and from the true labels
    (the same EM, only the start changes): α error and held-out log-likelihood of each. When the
    true-labels start drifts away and ends with the higher likelihood, the model's objective itself
-   prefers a wrong split of these data, and no search or restart can fix it.
+   prefers a wrong split of these data, and no search or restart can fix it. Per operator and fit:
+   α̂, the alternative's σ (mean over action dimensions, normalised units), the mean posterior of
+   its good and of its bad steps, and how far the shared mean μ*(s) lies from π*(s) in the states of
+   its good and of its bad steps (median, / half-range). A shared mean far from π* in an operator's
+   bad states is the shared network taking that operator's failure there.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from hetero_il_ros.bag_io.record import record_fleet
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.em import Stage1Config
 from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, operator_kinds, suboptimal_policies, table6_alphas
-from hetero_il_ros.core.mixture import BATCH, LR, MixturePolicy, fit_mixture
+from hetero_il_ros.core.mixture import BATCH, LR, MIN_LOG_STD, MixturePolicy, fit_mixture
 from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.stage1_mixture import heldout_episodes
 
@@ -97,8 +101,34 @@ def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int]
     return out
 
 
-def objective_check(dataset, labels, true_alpha, config: Stage1Config) -> dict:
-    """The mixture EM from its flat start and from the true labels: α error and held-out log-likelihood."""
+def per_operator(fit, optimal, dataset, labels, kinds: list[str], half: np.ndarray) -> list[dict]:
+    """What one fit makes of each operator: α̂, its alternative's σ, the posteriors of its good and bad
+    steps, and the shared mean's distance from π* in the states of each."""
+    policy, rows = fit.policy, []
+    for i, (demo, good, kind) in enumerate(zip(dataset, labels, kinds, strict=True)):
+        states = torch.as_tensor(demo.states, dtype=torch.float32)
+        with torch.no_grad():
+            normalised = ((states - policy.s_center) / policy.s_scale).clamp(-10, 10)
+            mu = (policy.shared(normalised).float() * policy.a_scale + policy.a_center).numpy()
+        gap = np.linalg.norm((mu - np.stack([optimal.act(s) for s in demo.states])) / half, axis=1)
+        post = fit.posteriors[i]
+        rows.append(
+            {
+                "kind": kind,
+                "alpha_hat": float(fit.alpha[i]),
+                "own_sigma": float(policy.own_log_std[i].detach().clamp_min(MIN_LOG_STD).exp().mean()),
+                "posterior_good": float(post[good].mean()) if good.any() else None,
+                "posterior_bad": float(post[~good].mean()) if (~good).any() else None,
+                "shared_gap_good": float(np.median(gap[good])) if good.any() else None,
+                "shared_gap_bad": float(np.median(gap[~good])) if (~good).any() else None,
+            }
+        )
+    return rows
+
+
+def objective_check(dataset, labels, true_alpha, config: Stage1Config, optimal, kinds: list[str], half) -> dict:
+    """The mixture EM from its flat start and from the true labels: α error, held-out log-likelihood and
+    what each makes of every operator."""
     heldout = heldout_episodes(dataset, config)
     result = {}
     for name, start in (("flat", None), ("truth", np.concatenate(labels).astype(np.float64))):
@@ -118,12 +148,21 @@ def objective_check(dataset, labels, true_alpha, config: Stage1Config) -> dict:
             "mean_abs_error": float(np.abs(fit.alpha - true_alpha).mean()),
             "heldout_loglik": fit.heldout_loglik,
             "persistence": fit.persistence,
+            "shared_sigma": float(fit.policy.shared_log_std.detach().clamp_min(MIN_LOG_STD).exp().mean()),
+            "operators": per_operator(fit, optimal, dataset, labels, kinds, half),
         }
         print(
             f"  {name:5s} start: α error {result[name]['mean_abs_error']:.3f}, "
-            f"held-out log-likelihood {fit.heldout_loglik:.3f}",
+            f"held-out log-likelihood {fit.heldout_loglik:.3f}, shared σ {result[name]['shared_sigma']:.2f}",
             flush=True,
         )
+        for op, a in zip(result[name]["operators"], true_alpha, strict=True):
+            print(
+                f"    {op['kind']:10s} α {a:.2f} -> {op['alpha_hat']:.2f}, own σ {op['own_sigma']:.2f}, "
+                f"posterior good/bad {op['posterior_good']:.2f}/{op['posterior_bad']:.2f}, "
+                f"|μ* - π*| in good/bad states {op['shared_gap_good']:.2f}/{op['shared_gap_bad']:.2f}",
+                flush=True,
+            )
     return result
 
 
@@ -164,7 +203,8 @@ def main() -> None:
         labels, true_alpha = truth.aligned(dataset), truth.realised_alphas(dataset)
         config = Stage1Config(model="mixture", seed=seed)
         print(f"{env_id} seed {seed}", flush=True)
-        operators = separability(optimal, dataset, labels, operator_kinds(6, seed, calibration))
+        kinds = operator_kinds(6, seed, calibration)
+        operators = separability(optimal, dataset, labels, kinds)
         for op, a in zip(operators, true_alpha, strict=True):
             print(
                 f"  {op['kind']:10s} α {a:.3f}: bad steps at {op['bad_distance_median']:.3f} "
@@ -183,7 +223,7 @@ def main() -> None:
                 "alpha_true": true_alpha.tolist(),
                 "operators": operators,
                 "shared_precision": precision,
-                "objective": objective_check(dataset, labels, true_alpha, config),
+                "objective": objective_check(dataset, labels, true_alpha, config, optimal, kinds, half),
             }
         )
     atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))

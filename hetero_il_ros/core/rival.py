@@ -1,10 +1,11 @@
 """A rival fit, and the expert's answers choosing between it and the default fit operator by operator.
 
-Where auto keeps the consensus fit but cannot trust it, and an expert is to answer the alignment
-query, it also fits the mixture model to the same fleet (em._fit). The query then adds, for every
-operator whose α̂ the two fits put apart, samples the two label differently (alignment.contested_queries);
-each operator keeps the α̂ and scores of the fit whose labels its answers confirm more often, a tie
-keeping the consensus fit's.
+Two fits have a rival (stage1_base.Rival). Where auto keeps the consensus fit but cannot trust it, and
+an expert is to answer the alignment query, it also fits the mixture model to the same fleet
+(em._rival). And a mixture fit carries its fit from the flat start when it kept another one and the
+two part (stage1_mixture._flat_rival). The query then adds, for every operator whose α̂ the two fits
+put apart, samples the two label differently (alignment.contested_queries); each operator keeps the
+α̂ and scores of the fit whose labels its answers confirm more often, a tie keeping the fit's own.
 
 Why: on fleets of whole-episode skill and few long episodes the two models fail on different
 operators. Measured (bench/stage1_trust.py --models auto mixture, Hopper identifiable-separate,
@@ -17,10 +18,12 @@ apart chose to 0.018 (0.024 with 1 answer in 5 wrong); built, on the same 10 fle
 truth answering, 0.021 (0.033 with 1 answer in 5 wrong, one fleet made worse), each fit taking
 about 1.9x as long (BENCHMARKS.md, "Few long episodes: the expert's answers now choose").
 
-A result that mixes the two takes the mixture fit's settings and restarts (the trust verdict
-judges its α̂ as a mixture fit's, whose intervals widen to hold the mixture fits' estimates too)
-and a new f, the one-logit classifier trained on the chosen scores, so that Stage 2 and new
-samples are scored by the labels that were kept.
+A result that mixes a consensus fit and its mixture rival takes the mixture fit's settings and
+restarts (the trust verdict judges its α̂ as a mixture fit's, whose intervals widen to hold the
+mixture fits' estimates too). Any result that takes some operator from its rival gets a new f,
+the one-logit classifier trained on the chosen scores, so that Stage 2 and new samples are scored
+by the labels that were kept; only a rival that takes every operator and has an f of its own
+brings that f.
 """
 
 from __future__ import annotations

@@ -7,7 +7,9 @@ consensus fit's), a third fit from those, in a worker beside the first two. Wher
 failure acts much like π* (a small bias, a short lag), the model can explain its steps either way and
 the fits part; their spread on each operator is what the trust verdict reads as the fit's doubt
 (core/trust.py), so such an α̂ is flagged rather than stated. The fit with the higher held-out
-likelihood is kept.
+likelihood is kept. Where that is not the flat fit and the flat fit parts from it on some operator,
+the flat fit is the kept fit's rival (`_flat_rival`, core/rival.py): an expert's answers on samples
+the two label differently choose between them per operator.
 
 Why the third start: which split the EM reaches from the flat start is largely chance (on lapsing
 HalfCheetah fleets the same fleet gave 0.37 or 0.015 mean abs α error with another seed), while the
@@ -212,7 +214,10 @@ def _flat_rival(restarts: list[base.RestartResult], fits: list[dict], selected: 
     escapes this, and its refit or the consensus start falls back into it. On lapsing HalfCheetah
     seed 0, the flat fit was off by 0.010 and the kept fit by 0.069: the bias operator was at 0.94
     against a truth of 0.59, and the held-out log-likelihood was 4.82 against 3.77. An expert can
-    tell the two fits apart from a few samples they label differently."""
+    tell the two fits apart from a few samples they label differently. Measured (bench/stage1.py,
+    lapses, 20 fleets, the ground truth answering): mean abs α error 0.085 -> 0.081, better on 6
+    fleets and worse on 4, and Stage 1 precision 0.842 -> 0.869 (BENCHMARKS.md, "Lapses: the mixture
+    fit from its flat start as the kept fit's rival")."""
     flat = next(i for i, r in enumerate(restarts) if r.restart == 0)
     if flat == selected or not fits[flat]["accepted"]:
         return None
