@@ -46,12 +46,15 @@ from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.stage1_mixture import heldout_episodes
 
 
-def separability(optimal, dataset, labels, kinds: list[str]) -> list[dict]:
+def optimal_actions(optimal, dataset) -> list[np.ndarray]:
+    """π*(s) for every recorded state, per operator: what every distance here is measured from."""
+    return [np.stack([optimal.act(s) for s in demo.states]) for demo in dataset]
+
+
+def separability(pi_star: list[np.ndarray], dataset, labels, kinds: list[str], half) -> list[dict]:
     """Per operator: its failure kind, realised α and how far its bad steps are from π*(s)."""
-    half = (optimal.action_high - optimal.action_low) / 2
     rows = []
-    for demo, good, kind in zip(dataset, labels, kinds, strict=True):
-        mu = np.stack([optimal.act(s) for s in demo.states])
+    for demo, mu, good, kind in zip(dataset, pi_star, labels, kinds, strict=True):
         dist = np.linalg.norm((demo.actions - mu) / half, axis=1)
         bad = dist[~good]
         rows.append(
@@ -101,16 +104,16 @@ def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int]
     return out
 
 
-def per_operator(fit, optimal, dataset, labels, kinds: list[str], half: np.ndarray) -> list[dict]:
+def per_operator(fit, pi_star: list[np.ndarray], dataset, labels, kinds: list[str], half: np.ndarray) -> list[dict]:
     """What one fit makes of each operator: α̂, its alternative's σ, the posteriors of its good and bad
     steps, and the shared mean's distance from π* in the states of each."""
     policy, rows = fit.policy, []
-    for i, (demo, good, kind) in enumerate(zip(dataset, labels, kinds, strict=True)):
+    for i, (demo, optimal_mu, good, kind) in enumerate(zip(dataset, pi_star, labels, kinds, strict=True)):
         states = torch.as_tensor(demo.states, dtype=torch.float32)
         with torch.no_grad():
             normalised = ((states - policy.s_center) / policy.s_scale).clamp(-10, 10)
             mu = (policy.shared(normalised).float() * policy.a_scale + policy.a_center).numpy()
-        gap = np.linalg.norm((mu - np.stack([optimal.act(s) for s in demo.states])) / half, axis=1)
+        gap = np.linalg.norm((mu - optimal_mu) / half, axis=1)
         post = fit.posteriors[i]
         rows.append(
             {
@@ -126,7 +129,7 @@ def per_operator(fit, optimal, dataset, labels, kinds: list[str], half: np.ndarr
     return rows
 
 
-def objective_check(dataset, labels, true_alpha, config: Stage1Config, optimal, kinds: list[str], half) -> dict:
+def objective_check(dataset, labels, true_alpha, config: Stage1Config, pi_star, kinds: list[str], half) -> dict:
     """The mixture EM from its flat start and from the true labels: α error, held-out log-likelihood and
     what each makes of every operator."""
     heldout = heldout_episodes(dataset, config)
@@ -149,7 +152,7 @@ def objective_check(dataset, labels, true_alpha, config: Stage1Config, optimal, 
             "heldout_loglik": fit.heldout_loglik,
             "persistence": fit.persistence,
             "shared_sigma": float(fit.policy.shared_log_std.detach().clamp_min(MIN_LOG_STD).exp().mean()),
-            "operators": per_operator(fit, optimal, dataset, labels, kinds, half),
+            "operators": per_operator(fit, pi_star, dataset, labels, kinds, half),
         }
         print(
             f"  {name:5s} start: α error {result[name]['mean_abs_error']:.3f}, "
@@ -204,7 +207,8 @@ def main() -> None:
         config = Stage1Config(model="mixture", seed=seed)
         print(f"{env_id} seed {seed}", flush=True)
         kinds = operator_kinds(6, seed, calibration)
-        operators = separability(optimal, dataset, labels, kinds)
+        pi_star = optimal_actions(optimal, dataset)
+        operators = separability(pi_star, dataset, labels, kinds, half)
         for op, a in zip(operators, true_alpha, strict=True):
             print(
                 f"  {op['kind']:10s} α {a:.3f}: bad steps at {op['bad_distance_median']:.3f} "
@@ -223,7 +227,7 @@ def main() -> None:
                 "alpha_true": true_alpha.tolist(),
                 "operators": operators,
                 "shared_precision": precision,
-                "objective": objective_check(dataset, labels, true_alpha, config, optimal, kinds, half),
+                "objective": objective_check(dataset, labels, true_alpha, config, pi_star, kinds, half),
             }
         )
     atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))

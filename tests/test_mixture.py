@@ -2,6 +2,7 @@
 states their own failures led them into."""
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -257,7 +258,7 @@ def test_the_mixture_fit_from_its_flat_start_contests_the_fit_kept_and_the_answe
     np.testing.assert_array_equal(careful.alpha, fit.alpha)
     assert careful.model is fit.model and np.abs(careful.alpha - realised).mean() < 0.03
 
-    flat_fit = type("Flat", (), {"ids": fit.ids, "scores": fit.rival.scores})
+    flat_fit = SimpleNamespace(ids=fit.ids, scores=fit.rival.scores)  # what agreeing_with reads of a fit
     took = replace(fit).aligned(decide(queries, agreeing_with(flat_fit)(queries)), dataset)
     record = took.model_choice["per_operator"]["operators"]
     assert {e["kept"] for e in record.values()} == {"flat-start mixture"}
