@@ -135,11 +135,12 @@ def _score(args: argparse.Namespace) -> int:
         f"selected {result.selected}, alignment: {result.alignment.describe()}, time {result.timing['total_s']:.1f} s "
         f"({resolve_precision(result.config.precision, result.config.device)} training)"
     )
-    if result.model_choice:  # auto: why this model and not another
-        print(f"model choice: {result.model_choice['reason']}")
-        contested = result.model_choice.get("per_operator")  # the expert's answers chose between two fits
-        if contested and contested["reason"] != result.model_choice["reason"]:
-            print(f"per operator: {contested['reason']}")
+    choice = result.model_choice or {}
+    if "reason" in choice:  # auto: why this model and not another
+        print(f"model choice: {choice['reason']}")
+    contested = choice.get("per_operator")  # the expert's answers chose between two fits
+    if contested and contested["reason"] != choice.get("reason"):
+        print(f"per operator: {contested['reason']}")
     print(verdict_line(trust.trusted, trust.reasons, trust.cautions))
     if viewer is not None:
         viewer.on_result(result, trust)

@@ -265,5 +265,5 @@ def test_the_mixture_fit_from_its_flat_start_contests_the_fit_kept_and_the_answe
     for i in range(len(dataset)):
         assert took.alpha[i] == (fit.rival.alpha[i] if apart[i] else fit.alpha[i])
     assert took.config.model == "mixture" and took.model is not fit.model
-    assert took.model_choice["chosen"] == "mixture and flat-start mixture, per operator"
-    assert "chose the flat-start mixture fit for" in took.model_choice["reason"]
+    assert "chosen" not in took.model_choice  # the model stands: the choice is one of its own fits per operator
+    assert "chose the flat-start mixture fit for" in took.model_choice["per_operator"]["reason"]

@@ -184,7 +184,7 @@ def test_contested_samples_are_drawn_where_two_fits_part_and_choose_between_them
     outcome = decide(asked + contested, [True] * len(asked) + [False, False, True, False, False])
     assert outcome.status == "verified" and outcome.votes == (len(asked), len(asked))
     assert outcome.contests() == {op0: (5, 1, 4)}
-    assert "5 contested samples of 1 operators" in outcome.describe()
+    assert "5 contested samples of 1 operator)" in outcome.describe()
     # contested answers alone cannot flip f: all "wrong" there, the orientation's right
     assert decide(asked + contested, [True] * len(asked) + [False] * 5).status == "verified"
 

@@ -150,7 +150,8 @@ class AlignmentOutcome:
             share, n = self.label_precision
             text += f"; label checks: about {share:.0%} of {n} samples called optimal truly are"
         if contests := self.contests():
-            text += f"; {sum(n for n, _, _ in contests.values())} contested samples of {len(contests)} operators"
+            operators = "1 operator" if len(contests) == 1 else f"{len(contests)} operators"
+            text += f"; {sum(n for n, _, _ in contests.values())} contested samples of {operators}"
         return text + ")"
 
     @property
