@@ -22,6 +22,9 @@ For every seed a per-operator lapsing fleet (Table 6 general levels, 6 x 5000, m
    its good and of its bad steps, and how far the shared mean μ*(s) lies from π*(s) in the states of
    its good and of its bad steps (median, / half-range). A shared mean far from π* in an operator's
    bad states is the shared network taking that operator's failure there.
+   Then each of the two again, cross-fitted from its posteriors (core/mixture.py, `folds`), as the
+   cross-fitted rival of a mixture fit is: the shared mean read from the head that judges each
+   operator, one its samples never trained.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ from hetero_il_ros.core.em import Stage1Config
 from hetero_il_ros.core.fleet_sim import LAPSE_LENGTH, operator_kinds, suboptimal_policies, table6_alphas
 from hetero_il_ros.core.mixture import BATCH, LR, MIN_LOG_STD, MixturePolicy, fit_mixture
 from hetero_il_ros.core.operators import load_calibration
-from hetero_il_ros.core.stage1_mixture import heldout_episodes
+from hetero_il_ros.core.stage1_mixture import CROSS_FIT_FOLDS, heldout_episodes
 
 
 def optimal_actions(optimal, dataset) -> list[np.ndarray]:
@@ -112,7 +115,9 @@ def per_operator(fit, pi_star: list[np.ndarray], dataset, labels, kinds: list[st
         states = torch.as_tensor(demo.states, dtype=torch.float32)
         with torch.no_grad():
             normalised = ((states - policy.s_center) / policy.s_scale).clamp(-10, 10)
-            mu = (policy.shared(normalised).float() * policy.a_scale + policy.a_center).numpy()
+            heads = policy.shared(normalised).float().view(len(states), policy.folds, policy.action_dim)
+            judge = int(policy.head(torch.tensor([i]), judge=True))  # the head that judges this operator
+            mu = (heads[:, judge] * policy.a_scale + policy.a_center).numpy()
         gap = np.linalg.norm((mu - optimal_mu) / half, axis=1)
         post = fit.posteriors[i]
         rows.append(
@@ -130,11 +135,17 @@ def per_operator(fit, pi_star: list[np.ndarray], dataset, labels, kinds: list[st
 
 
 def objective_check(dataset, labels, true_alpha, config: Stage1Config, pi_star, kinds: list[str], half) -> dict:
-    """The mixture EM from its flat start and from the true labels: α error, held-out log-likelihood and
-    what each makes of every operator."""
+    """The mixture EM from its flat start and from the true labels, and each cross-fitted from its
+    posteriors: α error, held-out log-likelihood and what each makes of every operator."""
     heldout = heldout_episodes(dataset, config)
-    result = {}
-    for name, start in (("flat", None), ("truth", np.concatenate(labels).astype(np.float64))):
+    result, posteriors = {}, {}
+    starts = {"flat": None, "truth": np.concatenate(labels).astype(np.float64)}
+    fits = [(name, start, 1) for name, start in starts.items()] + [
+        (f"cross-fitted from {n}", n, CROSS_FIT_FOLDS) for n in starts
+    ]
+    for name, start, folds in fits:
+        if isinstance(start, str):  # cross-fitted from that fit's posteriors, as the cross-fitted rival is
+            start = np.concatenate(posteriors[start]).astype(np.float64)
         fit = fit_mixture(
             [d.states for d in dataset],
             [d.actions for d in dataset],
@@ -145,7 +156,9 @@ def objective_check(dataset, labels, true_alpha, config: Stage1Config, pi_star, 
             config.seed,
             start=start,
             precision=config.precision,
+            folds=folds,
         )
+        posteriors[name] = fit.posteriors
         result[name] = {
             "alpha": fit.alpha.tolist(),
             "mean_abs_error": float(np.abs(fit.alpha - true_alpha).mean()),
@@ -155,7 +168,7 @@ def objective_check(dataset, labels, true_alpha, config: Stage1Config, pi_star, 
             "operators": per_operator(fit, pi_star, dataset, labels, kinds, half),
         }
         print(
-            f"  {name:5s} start: α error {result[name]['mean_abs_error']:.3f}, "
+            f"  {name} start: α error {result[name]['mean_abs_error']:.3f}, "
             f"held-out log-likelihood {fit.heldout_loglik:.3f}, shared σ {result[name]['shared_sigma']:.2f}",
             flush=True,
         )

@@ -210,60 +210,66 @@ def test_a_rival_fit_is_chosen_per_operator_by_the_answers_on_the_samples_the_tw
     assert {v["kept"] for v in same.model_choice["per_operator"]["operators"].values()} == {"consensus"}
 
 
-def test_the_flat_start_is_the_rival_only_where_another_fit_was_kept_it_passed_and_they_part():
-    """`_flat_rival` on hand-made fits: the rival is the flat fit's α̂ and posteriors, and there is none
-    when the flat fit is the one kept, failed its checks, or agrees within the gap."""
-    from hetero_il_ros.core.stage1_base import RestartResult
-    from hetero_il_ros.core.stage1_mixture import FIT_NAMES, _flat_rival
+def test_the_cross_fitted_fit_is_the_rival_only_where_it_passed_its_checks_and_they_part():
+    """`_cross_fit_rival` on hand-made fits: the rival is the cross-fitted α̂ and posteriors, and there
+    is none when it agrees within the gap or fails its checks (held-out gain, operators sharing π*)."""
+    from hetero_il_ros.core.stage1_mixture import FIT_NAMES, _cross_fit_rival
 
-    def restart(unit):
-        return RestartResult(unit, unit, [0.5] * 2, [0.5] * 2, [], [], 0.0, True, "", 0.0, 0.1, 5.0, {})
-
-    restarts = [restart(0), restart(1), restart(2)]
+    config = Stage1Config(model="mixture")
     posteriors = [np.array([0.9, 0.1]), np.array([0.2, 0.8, 0.3])]
+    kept = np.array([0.5, 0.4])
 
-    def fits(flat_alpha, accepted=True):
-        flat = {"alpha": np.array(flat_alpha), "accepted": accepted, "posteriors": posteriors}
-        others = [{"alpha": np.array([0.5, 0.4]), "accepted": True, "posteriors": []} for _ in range(2)]
-        return [flat, *others]
+    def cross(alpha, gain=0.5, t=10.0):
+        return {"alpha": np.array(alpha), "posteriors": posteriors, "gain": gain, "t": t}
 
-    rival = _flat_rival(restarts, fits([0.5, 0.4 + 2 * RIVAL_MIN_GAP]), selected=2)
+    rival = _cross_fit_rival(kept, cross([0.5, 0.4 + 2 * RIVAL_MIN_GAP]), config)
     assert rival.names == FIT_NAMES and rival.result is None
     np.testing.assert_array_equal(rival.alpha, [0.5, 0.4 + 2 * RIVAL_MIN_GAP])
     assert all(a is b for a, b in zip(rival.scores, posteriors, strict=True))
-    assert _flat_rival(restarts, fits([0.9, 0.9]), selected=0) is None  # the flat fit is the one kept
-    assert _flat_rival(restarts, fits([0.9, 0.9], accepted=False), selected=1) is None
-    assert _flat_rival(restarts, fits([0.5 + RIVAL_MIN_GAP / 2, 0.4]), selected=1) is None
+    assert _cross_fit_rival(kept, cross([0.5 + RIVAL_MIN_GAP / 2, 0.4]), config) is None  # they agree
+    assert _cross_fit_rival(kept, cross([0.9, 0.9], t=config.min_heldout_t / 2), config) is None
+    assert _cross_fit_rival(kept, cross([0.9, 0.0]), config) is None  # one operator alone shares "π*"
 
 
-def test_the_mixture_fit_from_its_flat_start_contests_the_fit_kept_and_the_answers_choose_per_operator():
-    """A lapsing fleet where the kept fit (the refit, by held-out likelihood) and the flat fit part on
-    one operator: only that operator is contested; the ground truth keeps the fit that is right there,
-    and an expert who calls the flat fit's labels right takes its α̂ and scores for it, f trained anew."""
+def test_a_mixture_fit_an_expert_answers_for_is_cross_fitted_and_its_rival_chosen_per_operator():
+    """The cross-fitted EM runs only where an expert will answer, shown in the progress as its own fit;
+    on a fleet the shared head cannot take any operator's failure it agrees with the fit kept, and
+    there is no rival. A rival of the fit's own model that parts on one operator (here that operator's
+    labels turned over) is contested there alone: the ground truth keeps the fit, and an expert who
+    calls the rival's labels right takes its α̂ and scores for that operator, with f trained anew."""
+    from hetero_il_ros.core.stage1_mixture import FIT_NAMES
+
     dataset, truth = lapsing_fleet([0.2, 0.4, 0.6, 0.8])
     realised = np.array([truth[i].mean() for i in dataset.ids])
-    fit = fit_stage1(dataset, Stage1Config(model="mixture", precision="float32", **FAST))
-    flat = next(r for r in fit.restarts if r.restart == 0)
-    assert fit.restarts[fit.selected].restart != 0 and fit.rival is not None
-    np.testing.assert_array_equal(fit.rival.alpha, flat.alpha)
-    apart = np.abs(fit.alpha - fit.rival.alpha) > RIVAL_MIN_GAP
-    assert apart.sum() == 1  # the flat start called one operator's steps failures that the refit did not
-    contested = {dataset.ids[i] for i in np.flatnonzero(apart)}
+    config = Stage1Config(model="mixture", precision="float32", **{**FAST, "n_queries": 5})
+    seen: dict[str, int] = {}
 
+    def progress(p) -> None:
+        seen[p.model] = seen.get(p.model, 0) + 1
+
+    fit = fit_stage1(dataset, config, progress=progress, expert=True)
+    assert seen[FIT_NAMES[1]] == config.epochs and fit.rival is None and "rival" not in (fit.model_choice or {})
+    assert np.abs(fit.alpha - realised).mean() < 0.03
+    seen.clear()
+    fit_stage1(dataset, config, progress=progress, expert=False)
+    assert FIT_NAMES[1] not in seen
+
+    turned = 1  # the rival's labels of this operator are the wrong ones
+    scores = [1 - s if i == turned else s for i, s in enumerate(fit.scores)]
+    fit.rival = Rival(FIT_NAMES, np.array([float(s.mean()) for s in scores]), scores)
     queries = fit.alignment_queries(dataset, 5)
-    assert {q.demonstrator_id for q in queries if q.contested} == contested
+    assert {q.demonstrator_id for q in queries if q.contested} == {dataset.ids[turned]}
     careful = replace(fit).aligned(decide(queries, GroundTruthOracle(dataset, GroundTruth(truth))(queries)), dataset)
     record = careful.model_choice["per_operator"]["operators"]
-    assert set(record) == contested and {e["kept"] for e in record.values()} == {"mixture"}
+    assert set(record) == {dataset.ids[turned]} and record[dataset.ids[turned]]["kept"] == "mixture"
     np.testing.assert_array_equal(careful.alpha, fit.alpha)
-    assert careful.model is fit.model and np.abs(careful.alpha - realised).mean() < 0.03
+    assert careful.model is fit.model
 
-    flat_fit = SimpleNamespace(ids=fit.ids, scores=fit.rival.scores)  # what agreeing_with reads of a fit
-    took = replace(fit).aligned(decide(queries, agreeing_with(flat_fit)(queries)), dataset)
-    record = took.model_choice["per_operator"]["operators"]
-    assert {e["kept"] for e in record.values()} == {"flat-start mixture"}
+    rival_fit = SimpleNamespace(ids=fit.ids, scores=fit.rival.scores)  # what agreeing_with reads of a fit
+    took = replace(fit).aligned(decide(queries, agreeing_with(rival_fit)(queries)), dataset)
+    assert took.model_choice["per_operator"]["operators"][dataset.ids[turned]]["kept"] == FIT_NAMES[1]
     for i in range(len(dataset)):
-        assert took.alpha[i] == (fit.rival.alpha[i] if apart[i] else fit.alpha[i])
+        assert took.alpha[i] == (fit.rival.alpha[i] if i == turned else fit.alpha[i])
     assert took.config.model == "mixture" and took.model is not fit.model
     assert "chosen" not in took.model_choice  # the model stands: the choice is one of its own fits per operator
-    assert "chose the flat-start mixture fit for" in took.model_choice["per_operator"]["reason"]
+    assert f"chose the {FIT_NAMES[1]} fit for" in took.model_choice["per_operator"]["reason"]

@@ -64,7 +64,7 @@ from hetero_il_ros.core.stage1_base import (
 )
 from hetero_il_ros.core.stage1_config import LAPSE_EVIDENCE, Stage1Config
 from hetero_il_ros.core.stage1_consensus import consensus_plan
-from hetero_il_ros.core.stage1_mixture import mixture_plan
+from hetero_il_ros.core.stage1_mixture import cross_fit_plan, mixture_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
 from hetero_il_ros.core.trust import MAX_RESTART_SPREAD, assess, restart_range
 from hetero_il_ros.core.workers import default_workers, run_jobs
@@ -172,11 +172,13 @@ def _fit(
     rival: bool = False,
 ) -> Stage1Result:
     """Train the configured model (for auto: both, their jobs side by side in one pool) and finish it;
-    `rival`: for auto, a rival fit beside a consensus fit the trust verdict does not trust (`_rival`)."""
+    `rival` (an expert will answer): a rival fit beside a consensus fit the trust verdict does not trust
+    (`_rival`) and beside every mixture fit (`_cross_fit`), for the answers to choose from."""
     if config.model != "auto":
         plan = _plan(dataset, config, cache_dir)
         outputs = _train(dataset, [plan], config, progress, started)[0]
-        return plan.finish(outputs, time.monotonic() - started)
+        result = plan.finish(outputs, time.monotonic() - started)
+        return _cross_fit(dataset, config, result, progress, started) if rival and config.model == "mixture" else result
     plans = [_plan(dataset, replace(config, model=name), cache_dir) for name in ("paper", "consensus")]
     outputs = _train(dataset, plans, config, progress, started)
     train_s = time.monotonic() - started
@@ -190,7 +192,7 @@ def _fit(
     if chosen.config.model != "consensus":
         return chosen
     if chosen.homogeneity is not None and chosen.homogeneity <= -LAPSE_EVIDENCE:
-        return _lapses(dataset, config, chosen, progress, started)
+        return _lapses(dataset, config, chosen, progress, started, rival)
     if rival:
         _rival(dataset, config, chosen, progress, started)
     return chosen
@@ -227,8 +229,10 @@ def _lapses(
     consensus: Stage1Result,
     progress: Callable[[Stage1Progress], None] | None,
     started: float,
+    rival: bool = False,
 ) -> Stage1Result:
-    """auto, when the consensus fit's own evidence says skill switches inside episodes: the mixture model.
+    """auto, when the consensus fit's own evidence says skill switches inside episodes: the mixture model
+    (with its cross-fitted rival where `rival`, `_cross_fit`).
 
     The consensus classifier sees states, and a lapsing operator's good steps lie in states its own
     failures led it into, so there its α̂ fall far short. Measured (bench/stage1.py, lapses, L = 20):
@@ -251,13 +255,29 @@ def _lapses(
     except NotIdentifiableError as err:
         consensus.model_choice = {**choice, "mixture_refused": str(err)}
         return consensus
-    if result.rival is not None:
-        choice["rival"] = (
-            "the mixture fit from its flat start parts from the fit kept: it is that fit's rival, for the "
-            "expert's answers to choose from operator by operator"
-        )
     result.model_choice = {**choice, "chosen": "mixture", "reason": reason}
     result.replaced = consensus
+    return _cross_fit(dataset, config, result, progress, started) if rival else result
+
+
+def _cross_fit(
+    dataset: FleetDataset,
+    config: Stage1Config,
+    result: Stage1Result,
+    progress: Callable[[Stage1Progress], None] | None,
+    started: float,
+) -> Stage1Result:
+    """A mixture fit an expert will answer for: the same EM cross-fitted from its posteriors as its
+    rival where the two part (stage1_mixture.cross_fit_plan), said in its model choice."""
+    plan = cross_fit_plan(dataset, config, result)
+    result = plan.finish(_train(dataset, [plan], config, progress, started)[0], time.monotonic() - started)
+    if result.rival is not None:
+        result.model_choice = {
+            **(result.model_choice or {}),
+            "rival": "the mixture fit cross-fitted (each operator judged by a shared head its samples never "
+            "trained) parts from the fit kept: it is that fit's rival, for the expert's answers to choose from "
+            "operator by operator",
+        }
     return result
 
 

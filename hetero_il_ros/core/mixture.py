@@ -19,6 +19,13 @@ so the shared component keeps the actions the operators have in common. The same
 shared component absorb a failure every operator shares (the paper's construction): that fleet is the
 paper's model's (core/em.py).
 
+Cross-fitting (`folds` > 1): the shared component is several heads, each trained on the samples of
+some operators and judging the others' (core/stage1_mixture.py, `cross_fit_plan`). One shared network
+is free in states only one operator visits, and there it can take that operator's failure for π*
+(a constant bias whose lapses lead the robot away); a head that never saw those samples measures them
+against π* as the other operators show it. It is also worse wherever an operator's good steps lie in
+states nobody else visits, so it gives a rival, not the fit.
+
 The first start is r = 0.5 everywhere, which needs no other model. A start from the consensus
 model's posteriors instead of it was worse on a per-operator low-level fleet of whole episodes (0.12
 against 0.005: it locked an alternative onto π* steps the consensus fit had handed it), so it is
@@ -48,14 +55,17 @@ _CLIP = 30.0
 
 
 class MixturePolicy(nn.Module):
-    """μ*(s), σ* shared; μ_i(s), σ_i for each of `operators` operators; inputs normalised by buffers."""
+    """μ*(s), σ* shared; μ_i(s), σ_i for each of `operators` operators; inputs normalised by buffers.
 
-    def __init__(self, state_dim: int, action_dim: int, operators: int, hidden: tuple[int, ...]):
+    With `folds` > 1 the shared component is that many heads: operator i's samples train head i % folds
+    and are judged by the next head, which never saw them (cross-fitting, see `fit_mixture`)."""
+
+    def __init__(self, state_dim: int, action_dim: int, operators: int, hidden: tuple[int, ...], folds: int = 1):
         super().__init__()
-        self.operators, self.action_dim = operators, action_dim
-        self.shared = _mlp(state_dim, hidden, action_dim)
+        self.operators, self.action_dim, self.folds = operators, action_dim, folds
+        self.shared = _mlp(state_dim, hidden, action_dim * folds)
         self.own = _mlp(state_dim, hidden, action_dim * operators)
-        self.shared_log_std = nn.Parameter(torch.zeros(action_dim))
+        self.shared_log_std = nn.Parameter(torch.zeros(folds, action_dim))
         self.own_log_std = nn.Parameter(torch.zeros(operators, action_dim))
         for name, dim in (("s", state_dim), ("a", action_dim)):
             self.register_buffer(f"{name}_center", torch.zeros(dim))
@@ -67,15 +77,24 @@ class MixturePolicy(nn.Module):
             getattr(self, f"{name}_center").copy_(torch.as_tensor(center, dtype=torch.float32))
             getattr(self, f"{name}_scale").copy_(torch.as_tensor(scale, dtype=torch.float32))
 
-    def log_likelihoods(self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def head(self, z: torch.Tensor, judge: bool) -> torch.Tensor:
+        """Per row, the shared head its operator trains (`judge` False) or is judged by (True)."""
+        return (z + int(judge)) % self.folds if self.folds > 1 else torch.zeros_like(z)
+
+    def log_likelihoods(
+        self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor, judge: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """log N(a; μ*(s), σ*²) and log N(a; μ_z(s), σ_z²) per row (normalised units, constants dropped),
-        in float32 even when the networks computed in bfloat16 (core/precision.py)."""
+        in float32 even when the networks computed in bfloat16 (core/precision.py); μ* from the head
+        that judges each row's operator, or with `judge` False the one it trains."""
         s = ((s - self.s_center) / self.s_scale).clamp(-10, 10)
         a = (a - self.a_center) / self.a_scale
-        mu_own = self.own(s).float().view(-1, self.operators, self.action_dim)[torch.arange(len(z)), z]
-        shared_ls = self.shared_log_std.clamp_min(MIN_LOG_STD)
+        rows, head = torch.arange(len(z)), self.head(z, judge)
+        mu_own = self.own(s).float().view(-1, self.operators, self.action_dim)[rows, z]
+        mu_shared = self.shared(s).float().view(-1, self.folds, self.action_dim)[rows, head]
+        shared_ls = self.shared_log_std[head].clamp_min(MIN_LOG_STD)
         own_ls = self.own_log_std[z].clamp_min(MIN_LOG_STD)
-        shared = (-0.5 * ((a - self.shared(s).float()) / shared_ls.exp()) ** 2 - shared_ls).sum(-1)
+        shared = (-0.5 * ((a - mu_shared) / shared_ls.exp()) ** 2 - shared_ls).sum(-1)
         own = (-0.5 * ((a - mu_own) / own_ls.exp()) ** 2 - own_ls).sum(-1)
         return shared, own
 
@@ -112,6 +131,7 @@ def fit_mixture(
     report: Callable[[int, float, np.ndarray], None] = lambda epoch, loss, alpha: None,
     start: np.ndarray | None = None,
     precision: str = "auto",
+    folds: int = 1,
 ) -> MixtureFit:
     """EM of the module docstring on each operator's (states, actions); `episodes` (None: none recorded)
     for the skill chain; `heldout` (all rows, in operator order) rows the M-step never trains on, for
@@ -127,7 +147,7 @@ def fit_mixture(
     s_all = torch.as_tensor(np.concatenate(states), dtype=torch.float32)
     a_all = torch.as_tensor(np.concatenate(actions), dtype=torch.float32)
     z_all = torch.as_tensor(np.repeat(np.arange(len(sizes)), sizes))
-    policy = MixturePolicy(s_all.shape[1], a_all.shape[1], len(sizes), hidden)
+    policy = MixturePolicy(s_all.shape[1], a_all.shape[1], len(sizes), hidden, folds)
     policy.set_normalisation(s_all[~torch.as_tensor(heldout)].numpy(), a_all[~torch.as_tensor(heldout)].numpy())
     opt = adam(policy.parameters(), LR)
     train = torch.as_tensor(np.flatnonzero(~heldout))
@@ -141,7 +161,7 @@ def fit_mixture(
         total = 0.0
         for idx in train[torch.randperm(len(train), generator=gen)].split(BATCH):
             with training_precision(precision):
-                shared, own = policy.log_likelihoods(s_all[idx], a_all[idx], z_all[idx])
+                shared, own = policy.log_likelihoods(s_all[idx], a_all[idx], z_all[idx], judge=False)
             loss = -(weight[idx] * shared + other[idx] * own).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,11 +1,12 @@
 """A rival fit, and the expert's answers choosing between it and the default fit operator by operator.
 
-Two fits have a rival (stage1_base.Rival). Where auto keeps the consensus fit but cannot trust it, and
-an expert is to answer the alignment query, it also fits the mixture model to the same fleet
-(em._rival). And a mixture fit carries its fit from the flat start when it kept another one and the
-two part (stage1_mixture._flat_rival). The query then adds, for every operator whose α̂ the two fits
-put apart, samples the two label differently (alignment.contested_queries); each operator keeps the
-α̂ and scores of the fit whose labels its answers confirm more often, a tie keeping the fit's own.
+Two fits have a rival (stage1_base.Rival) when an expert is to answer the alignment query. Where auto
+keeps the consensus fit but cannot trust it, it also fits the mixture model to the same fleet
+(em._rival). And a mixture fit is fitted again, cross-fitted, from its own posteriors; that fit is
+its rival where the two part (stage1_mixture.cross_fit_plan). The query then adds, for every
+operator whose α̂ the two fits put apart, samples the two label differently
+(alignment.contested_queries); each operator keeps the α̂ and scores of the fit whose labels its
+answers confirm more often, a tie keeping the fit's own.
 
 Why: on fleets of whole-episode skill and few long episodes the two models fail on different
 operators. Measured (bench/stage1_trust.py --models auto mixture, Hopper identifiable-separate,

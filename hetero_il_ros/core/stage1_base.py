@@ -88,7 +88,7 @@ class RestartResult:
 class Rival:
     """Another fit of the same fleet, for the expert's answers to choose from operator by operator
     (core/rival.py): auto's mixture fit beside a consensus fit it cannot trust, or the mixture model's
-    fit from its flat start beside the fit it kept."""
+    cross-fitted fit beside the fit it kept."""
 
     names: tuple[str, str]  # what the record, the report and the messages call the fit and its rival
     alpha: np.ndarray

@@ -7,9 +7,9 @@ consensus fit's), a third fit from those, in a worker beside the first two. Wher
 failure acts much like π* (a small bias, a short lag), the model can explain its steps either way and
 the fits part; their spread on each operator is what the trust verdict reads as the fit's doubt
 (core/trust.py), so such an α̂ is flagged rather than stated. The fit with the higher held-out
-likelihood is kept. Where that is not the flat fit and the flat fit parts from it on some operator,
-the flat fit is the kept fit's rival (`_flat_rival`, core/rival.py): an expert's answers on samples
-the two label differently choose between them per operator.
+likelihood is kept. Where an expert will answer, the same EM cross-fitted from the kept fit's
+posteriors is its rival where the two part (`cross_fit_plan`, core/rival.py): the expert's answers on
+samples the two label differently choose between them per operator.
 
 Why the third start: which split the EM reaches from the flat start is largely chance (on lapsing
 HalfCheetah fleets the same fleet gave 0.37 or 0.015 mean abs α error with another seed), while the
@@ -52,8 +52,9 @@ from hetero_il_ros.core.optimiser import adam
 from hetero_il_ros.core.scoring_model import ScoringModel
 from hetero_il_ros.core.stage1_config import MIN_SHARED_ALPHA, MIXTURE_FITS, Stage1Config
 
-# what the per-operator record, the report and the messages call the kept fit and its flat-start rival
-FIT_NAMES = ("mixture", "flat-start mixture")
+# what the per-operator record, the report and the messages call the kept fit and its cross-fitted rival
+FIT_NAMES = ("mixture", "cross-fitted mixture")
+CROSS_FIT_FOLDS = 2  # shared heads of the cross-fitted rival (`cross_fit_plan`)
 
 
 def mixture_plan(dataset: FleetDataset, config: Stage1Config, start: list[np.ndarray] | None = None) -> base.Plan:
@@ -76,7 +77,7 @@ def _fit_job(
     with it: one fit from `start` (unit MIXTURE_FITS). `config.epochs` M-step epochs each; then f trained
     on the posteriors of the job's fit with the higher held-out likelihood."""
     heldout = heldout_episodes(dataset, config)
-    episodes = [d.episodes for d in dataset] if dataset.has_episodes and config.pool != "sample" else None
+    episodes = _episodes(dataset, config)
     units = range(MIXTURE_FITS) if start is None else [MIXTURE_FITS]
     fits = []
     sizes = np.cumsum([len(d) for d in dataset])[:-1]
@@ -108,6 +109,11 @@ def _fit_job(
         "best": best,
         "state_dict": {n: v.detach().cpu().clone() for n, v in model.state_dict().items()},
     }
+
+
+def _episodes(dataset: FleetDataset, config: Stage1Config) -> list[np.ndarray] | None:
+    """Each operator's episode ids for the skill chain; None where none were recorded or pooling is off."""
+    return [d.episodes for d in dataset] if dataset.has_episodes and config.pool != "sample" else None
 
 
 def soft_label_f(dataset: FleetDataset, config: Stage1Config, targets: list[np.ndarray]) -> ScoringModel:
@@ -200,31 +206,63 @@ def _finish(dataset: FleetDataset, config: Stage1Config, outputs: list[dict], tr
         chosen["persistence"] > 0,
         None,  # the chain chooses its persistence: there is no pooling choice for the evidence to contradict
     )
-    result.rival = _flat_rival(restarts, fits, selected)
     return result
 
 
-def _flat_rival(restarts: list[base.RestartResult], fits: list[dict], selected: int) -> base.Rival | None:
-    """The fit from the flat start as the kept fit's rival, where another fit was kept, the flat one
-    passed its checks, and the two put some operator's α̂ more than RIVAL_MIN_GAP apart.
+def cross_fit_plan(dataset: FleetDataset, config: Stage1Config, kept: base.Stage1Result) -> base.Plan:
+    """One job: the mixture EM again from the kept fit's posteriors with its shared component
+    cross-fitted (`CROSS_FIT_FOLDS` heads, each operator judged by a head its samples never trained);
+    its finish hands back `kept` with that fit as its rival where the two part (`_cross_fit_rival`)."""
+
+    def finish(outputs: list[dict], train_s: float) -> base.Stage1Result:
+        kept.rival = _cross_fit_rival(kept.alpha, outputs[0], config)
+        kept.timing["train_s"] = train_s
+        return kept
+
+    return base.Plan(FIT_NAMES[1], _cross_fit_job, [(dataset, config, np.concatenate(kept.scores))], finish, 1)
+
+
+def _cross_fit_job(
+    dataset: FleetDataset, config: Stage1Config, start: np.ndarray, report: Callable[[tuple], None]
+) -> dict:
+    """The cross-fitted EM of `cross_fit_plan`: its α̂, posteriors and held-out checks' inputs."""
+    fit = fit_mixture(
+        [d.states for d in dataset],
+        [d.actions for d in dataset],
+        _episodes(dataset, config),
+        heldout_episodes(dataset, config),
+        config.epochs,
+        config.hidden,
+        config.seed + MIXTURE_FITS + 1,
+        lambda epoch, loss, alpha: report((0, epoch, loss, alpha)),
+        start,
+        config.precision,
+        folds=CROSS_FIT_FOLDS,
+    )
+    return {"alpha": fit.alpha, "posteriors": fit.posteriors, "gain": fit.heldout_gain, "t": fit.heldout_t}
+
+
+def _cross_fit_rival(kept_alpha: np.ndarray, cross: dict, config: Stage1Config) -> base.Rival | None:
+    """The cross-fitted fit as the kept fit's rival, where it passed its checks and puts some
+    operator's α̂ more than RIVAL_MIN_GAP from the kept fit's.
 
     Why: the held-out likelihood can prefer a split that is wrong on one operator, most often one whose
     failure is a constant bias. The shared network then takes the biased actions in the states that
-    operator's lapses led it into, and its own alternative goes broad. The flat start sometimes
-    escapes this, and its refit or the consensus start falls back into it. On lapsing HalfCheetah
-    seed 0, the flat fit was off by 0.010 and the kept fit by 0.069: the bias operator was at 0.94
-    against a truth of 0.59, and the held-out log-likelihood was 4.82 against 3.77. An expert can
-    tell the two fits apart from a few samples they label differently. Measured (bench/stage1.py,
-    lapses, 20 fleets, the ground truth answering): mean abs α error 0.085 -> 0.081, better on 6
-    fleets and worse on 4, and Stage 1 precision 0.842 -> 0.869 (BENCHMARKS.md, "Lapses: the mixture
-    fit from its flat start as the kept fit's rival")."""
-    flat = next(i for i, r in enumerate(restarts) if r.restart == 0)
-    if flat == selected or not fits[flat]["accepted"]:
+    operator's lapses led it into, where no other operator's steps hold it to π*, and that operator's
+    own alternative goes broad. On lapsing HalfCheetah seed 0 the fit started at the true labels drifted
+    there (the bias operator from 0.59 to 0.94, held-out log-likelihood 4.52 against the flat fit's
+    3.72, which was right). Judged by a head that never saw its samples, the bias operator's steps in
+    those states are measured against π* as the other operators show it: the same EM cross-fitted from
+    the drifted fit's posteriors put it back at 0.59 (mean abs α error 0.066 -> 0.017). The cross-fitted
+    head is worse where an operator's good steps lie in states nobody else visits, so it is a rival for
+    the expert's answers to choose from operator by operator, not the fit: from a right fit it moved
+    Walker2d's random operator 0.48 -> 0.20, and from another it collapsed Swimmer's (BENCHMARKS.md,
+    "Lapses: a cross-fitted rival")."""
+    accepted, _ = _checks(cross["alpha"], cross["gain"], cross["t"], config)
+    alpha = np.asarray(cross["alpha"], np.float64)
+    if not accepted or np.abs(alpha - kept_alpha).max() <= RIVAL_MIN_GAP:
         return None
-    alpha = np.asarray(fits[flat]["alpha"], np.float64)
-    if np.abs(alpha - fits[selected]["alpha"]).max() <= RIVAL_MIN_GAP:
-        return None
-    return base.Rival(FIT_NAMES, alpha, list(fits[flat]["posteriors"]))
+    return base.Rival(FIT_NAMES, alpha, list(cross["posteriors"]))
 
 
 def _checks(alpha: np.ndarray, gain: float, t_stat: float, config: Stage1Config) -> tuple[bool, str]:
