@@ -64,7 +64,7 @@ def choose_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) 
     whole = len(taken) == len(own.ids)
     base = own if rival.result is None else rival.result  # whose settings and restarts the result carries
     model = rival.result.model if whole and rival.result is not None else soft_label_f(dataset, base.config, scores)
-    if rival.result is None:  # another start of the same model: the model and why it was chosen stand
+    if rival.result is None:  # another fit of the same model: the model and why it was chosen stand
         summary = {}
     else:
         summary = {"chosen": names[1] if whole else f"{names[0]} and {names[1]}, per operator", "reason": reason}

@@ -94,7 +94,7 @@ class Rival:
     alpha: np.ndarray
     scores: list[np.ndarray]
     # the rival as a whole result when it is another model's fit (its f, settings and restarts are then
-    # what a result taking it over carries); None when it is another start of the fit's own model
+    # what a result taking it over carries); None when it is another fit of the fit's own model
     result: Stage1Result | None = None
 
 

@@ -249,15 +249,19 @@ def _cross_fit_rival(kept_alpha: np.ndarray, cross: dict, config: Stage1Config) 
     Why: the held-out likelihood can prefer a split that is wrong on one operator, most often one whose
     failure is a constant bias. The shared network then takes the biased actions in the states that
     operator's lapses led it into, where no other operator's steps hold it to π*, and that operator's
-    own alternative goes broad. On lapsing HalfCheetah seed 0 the fit started at the true labels drifted
-    there (the bias operator from 0.59 to 0.94, held-out log-likelihood 4.52 against the flat fit's
-    3.72, which was right). Judged by a head that never saw its samples, the bias operator's steps in
-    those states are measured against π* as the other operators show it: the same EM cross-fitted from
-    the drifted fit's posteriors put it back at 0.59 (mean abs α error 0.066 -> 0.017). The cross-fitted
-    head is worse where an operator's good steps lie in states nobody else visits, so it is a rival for
-    the expert's answers to choose from operator by operator, not the fit: from a right fit it moved
-    Walker2d's random operator 0.48 -> 0.20, and from another it collapsed Swimmer's (BENCHMARKS.md,
-    "Lapses: a cross-fitted rival")."""
+    own alternative goes broad. On lapsing HalfCheetah seed 0 the fit started at the true labels
+    drifted there (the bias operator from 0.59 to 0.94, held-out log-likelihood 4.52 against the flat
+    fit's 3.72, which was right; bench/lapse_separability.py). Judged by a head that never saw its
+    samples, the bias operator's steps in those states are measured against π* as the other operators
+    show it: the same EM cross-fitted from the drifted fit's posteriors put it back at 0.59 (mean abs
+    α error 0.066 -> 0.017). The cross-fitted head is worse where an operator's good steps lie in
+    states nobody else visits, so it is a rival for the expert's answers to choose from operator by
+    operator, not the fit: from the same Walker2d start it took the bias operator back to 0.60 and the
+    random one (truth 0.48) from 0.39 to 0.20.
+    Measured (bench/stage1.py, lapses, 20 fleets, the ground truth answering): mean abs α error 0.078
+    against 0.081 with the flat-start fit as the rival and 0.085 with none, better than the flat-start
+    rival on 8 fleets and worse on 5; Stage 1 precision 0.886 against 0.869 (BENCHMARKS.md, "Lapses:
+    the mixture fit cross-fitted as the kept fit's rival")."""
     accepted, _ = _checks(cross["alpha"], cross["gain"], cross["t"], config)
     alpha = np.asarray(cross["alpha"], np.float64)
     if not accepted or np.abs(alpha - kept_alpha).max() <= RIVAL_MIN_GAP:
