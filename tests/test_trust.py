@@ -198,7 +198,8 @@ def test_behaviour_only_two_operators_share_is_not_vouched_for_as_pi_star():
 
 
 def test_a_mixture_fit_is_untrusted_for_its_intervals_even_when_it_is_right():
-    """The mixture model's intervals are too narrow on lapsing fleets: a right fit still says so."""
+    """The mixture model's intervals miss the truth more often than they say on lapsing fleets: a right
+    fit still says so, in words that do not contradict a fit whose intervals are also too wide to act on."""
     from test_mixture import FAST, lapsing_fleet
 
     from hetero_il_ros.core.trust import MIXTURE_INTERVALS
@@ -209,7 +210,7 @@ def test_a_mixture_fit_is_untrusted_for_its_intervals_even_when_it_is_right():
     assert np.abs(res.alpha - realised).mean() < 0.05  # right, as test_mixture measures it
     verdict = assess(res, dataset)
     assert not verdict.trusted and MIXTURE_INTERVALS in verdict.reasons
-    assert "about two thirds of operators" in MIXTURE_INTERVALS
+    assert "about two thirds of operators" in MIXTURE_INTERVALS and "narrow" not in MIXTURE_INTERVALS
     consensus = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
     assert MIXTURE_INTERVALS not in assess(consensus, dataset).reasons  # the other models are judged as before
 

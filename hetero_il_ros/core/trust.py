@@ -68,12 +68,15 @@ ALL_OR_NOTHING = 0.01
 # bench's lapsing fleets (4 tasks x 5 seeds, 6 x 5000, L = 20) its 90 % intervals held the truth for
 # 72 of 120 operators, and again 77 of 120 in a later run, whose α̂ were off by 0.085 on average and
 # whose one fit that passed every other check was off by 0.071 with 4 of its 6 intervals missing the
-# truth (bench/results/issue12/contested/). Until its intervals are, every mixture fit is untrusted.
+# truth (bench/results/issue12/contested/); 81 of 120 with the cross-fitted rival chosen by the ground
+# truth (bench/results/issue12/cross_fit/). Until its intervals are, every mixture fit is untrusted.
+# The words say the intervals miss the truth, not that they are narrow: a fit whose restarts part has
+# intervals too wide to act on as well (a second reason), and both hold.
 MIXTURE_INTERVALS = (
-    "the mixture model, which scores skill that switches inside episodes, gives intervals too narrow for "
-    "that skill (on the benchmark's lapsing fleets they held the truth for about two thirds of operators, "
-    "not 90 %), so α̂ may be off by more than its interval shows: read it as approximate, or record "
-    "episodes in which each operator's skill is steady"
+    "the mixture model, which scores skill that switches inside episodes, gives intervals that miss the "
+    "truth more often than they say (on the benchmark's lapsing fleets, 90 % intervals held it for about "
+    "two thirds of operators), so α̂ may be off by more than its interval shows: read it as approximate, "
+    "or record episodes in which each operator's skill is steady"
 )
 
 
