@@ -79,7 +79,7 @@ class MixturePolicy(nn.Module):
 
     def head(self, z: torch.Tensor, judge: bool) -> torch.Tensor:
         """Per row, the shared head its operator trains (`judge` False) or is judged by (True)."""
-        return (z + int(judge)) % self.folds if self.folds > 1 else torch.zeros_like(z)
+        return (z + int(judge)) % self.folds
 
     def log_likelihoods(
         self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor, judge: bool = True
