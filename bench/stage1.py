@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from one_fit import one_fit_error
 from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
@@ -287,6 +288,9 @@ def main() -> None:
                         homogeneity=res.homogeneity,
                         heldout_t=[r.heldout_t for r in res.restarts],
                     )
+                    row.update(one_fit_error(res, true_alpha))
+                    if "alpha_one_fit" in row:
+                        row["one_fit_spearman"] = spearman(np.array(row["alpha_one_fit"]), true_alpha)
                     if aligned:
                         truly = np.abs(res.alpha - true_alpha).mean() < np.abs(1 - res.alpha - true_alpha).mean()
                         row["query_ablation"] = query_ablation(
@@ -365,6 +369,20 @@ def summarise(rows: list[dict]) -> str:
             f"{paper_acc_prec} | {coverage} | {coverage_plain} | {flagged}/{len(sel)} | {flagged_plain} | {counts} | "
             f"{np.mean([r['total_s'] for r in ok]):.1f} |"
         )
+    contested = [r for r in rows if "alpha_one_fit" in r]
+    if contested:
+        lines += [
+            "",
+            "| task | variant | fleets contested | mean abs α error: weighed by the answers / one fit | "
+            "Spearman: weighed / one fit |",
+            "|---|---|---|---|---|",
+        ]
+        for env, variant in sorted({(r["env"], r["variant"]) for r in contested}):
+            sel = [r for r in contested if (r["env"], r["variant"]) == (env, variant)]
+            weighed, one = (np.mean([r[k] for r in sel]) for k in ("mean_abs_error", "one_fit_error"))
+            spear = (np.mean([r[k] for r in sel]) for k in ("spearman", "one_fit_spearman"))
+            spearmen = " / ".join(f"{x:.2f}" for x in spear)
+            lines.append(f"| {env} | {variant} | {len(sel)} | {weighed:.4f} / {one:.4f} | {spearmen} |")
     qa = [r for r in rows if "query_ablation" in r]
     if qa:
         lines += ["", "| queries n | P(orientation right), expert wrong 20% of the time |", "|---|---|"]

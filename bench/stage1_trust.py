@@ -17,7 +17,9 @@ A fit counts as flagged when it is refused (not identifiable) or marked untruste
 "cautioned" counts the fits, trusted or not, whose verdict carries a caution (that the operators'
 order is not supported, say): not a flag, beside it.
 Without --expert nobody answers the alignment queries; with it, the ground truth does (the orientation
-vote and the label checks), wrong on each sample with probability --expert-error.
+vote and the label checks), wrong on each sample with probability --expert-error; where the answers
+weigh a fit and its rival per operator (core/rival.py), the rule of taking one fit per operator is
+recomputed beside it from the same fits and answers (bench/one_fit.py).
 The target: >= 9 in 10 of homogeneous, homogeneous-shared and no-expert flagged, <= 1 in 10 of the
 identifiable kinds.
 """
@@ -35,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from one_fit import one_fit_error
 from run_meta import run_meta
 
 from hetero_il_ros.bag_io.fleet import load_fleet, load_ground_truth
@@ -137,6 +140,7 @@ def _fit_row(kind: str, seed: int, model: str, dataset, labels, truth: np.ndarra
             model_choice=res.model_choice,
             alignment=res.alignment.status,
             label_precision=res.alignment.label_precision,
+            **one_fit_error(res, truth),
         )
     except NotIdentifiableError as err:
         row.update(refused=str(err), flagged=True)
@@ -166,6 +170,13 @@ def _table(rows: list[dict], model: str, kinds: list[str]) -> None:
         print(
             f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
             f"{cautioned}/{len(sel)} | {flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
+        )
+    contested = [r for r in rows if "one_fit_error" in r]
+    if contested:
+        weighed, one = (np.mean([r[k] for r in contested]) for k in ("error", "one_fit_error"))
+        print(
+            f"\n{len(contested)} fits with contested operators: mean abs α error {weighed:.4f} weighed by the "
+            f"answers, {one:.4f} taking one fit per operator"
         )
 
 

@@ -557,7 +557,8 @@ def _alignment_html(data: ReportData) -> str:
 
 
 def _per_operator_html(model_choice: dict | None) -> str:
-    """Which fit each contested operator kept, with the answers behind it (core/rival.py); '' when none."""
+    """What each contested operator's α̂ was taken from, with the answers behind it (core/rival.py); ''
+    when none. A record without the two fits' α̂ shows the answers and the fit taken alone."""
     contested = (model_choice or {}).get("per_operator")
     if not contested:
         return ""
@@ -565,15 +566,24 @@ def _per_operator_html(model_choice: dict | None) -> str:
         return f"<p>{html.escape(contested['reason'])}.</p>"
     first = next(iter(contested["operators"].values()))
     fits = [k.removesuffix("_right") for k in first if k.endswith("_right")]
+    columns = [f + "_right" for f in fits]
     head = "".join(f"<th>{html.escape(f)} labels right</th>" for f in fits)
-    rows = [f"<tr><th>demonstrator</th><th>contested samples</th>{head}<th>fit kept</th></tr>"]
+    if "alpha" in first:
+        columns += [f + "_alpha" for f in fits] + ["alpha"]
+        head += "".join(f"<th>{html.escape(f)} α̂</th>" for f in fits) + "<th>α̂ kept</th>"
+    rows = [f"<tr><th>demonstrator</th><th>contested samples</th>{head}<th>taken from</th></tr>"]
     for demo_id, entry in contested["operators"].items():
-        cells = "".join(f"<td>{entry[f + '_right']}</td>" for f in fits)
+        cells = "".join(f"<td>{_cell(entry[c])}</td>" for c in columns)
         rows.append(
             f"<tr><td>{html.escape(demo_id)}</td><td>{entry['asked']}</td>{cells}"
             f"<td class='text'>{html.escape(entry['kept'])}</td></tr>"
         )
     return f"<p>{html.escape(contested['reason'])}.</p><table>" + "".join(rows) + "</table>"
+
+
+def _cell(value: int | float) -> str:
+    """A count as it is, an α̂ to three places."""
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
 def _learning_curve_figure(curves: dict[str, list[tuple[int, float]]]) -> Figure:

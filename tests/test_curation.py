@@ -386,19 +386,22 @@ def test_report_from_a_stage1_result(tmp_path, fast_config):
     text = (tmp_path / "t.html").read_text()
     assert ("TRUSTED" if trust.trusted else "UNTRUSTED: ") in text and "Trust not assessed" not in text
     assert all(f"<td>{lo:.3f}–{hi:.3f}</td>" in text for lo, hi in zip(trust.low, trust.high, strict=True))
-    assert "fit kept" not in text  # no rival fit: no per-operator choice to show
-    # a run whose expert chose between two fits per operator (core/rival.py) shows which each kept
-    entry = {"asked": 5, "consensus_right": 1, "mixture_right": 4, "kept": "mixture"}
-    choice = {"per_operator": {"operators": {"demo_0": entry}, "reason": "chose the mixture fit for 'demo_0'"}}
+    assert "taken from" not in text  # no rival fit: no per-operator choice to show
+    # a run whose expert weighed two fits per operator (core/rival.py) shows what each α̂ was taken from
+    entry = {"asked": 5, "consensus_right": 1, "mixture_right": 4, "consensus_alpha": 0.9, "mixture_alpha": 0.4}
+    entry |= {"alpha": 0.5, "kept": "1/5 consensus, 4/5 mixture"}
+    choice = {"per_operator": {"operators": {"demo_0": entry}, "reason": "weighed 'demo_0' 1/5 consensus"}}
     write_report(tmp_path / "c.html", replace(data, trust=trust, model_choice=choice))
     text = (tmp_path / "c.html").read_text()
-    assert "<p>chose the mixture fit for &#x27;demo_0&#x27;.</p>" in text
-    assert "<th>consensus labels right</th><th>mixture labels right</th><th>fit kept</th>" in text
-    assert "<tr><td>demo_0</td><td>5</td><td>1</td><td>4</td><td class='text'>mixture</td></tr>" in text
+    assert "<p>weighed &#x27;demo_0&#x27; 1/5 consensus.</p>" in text
+    head = "<th>consensus labels right</th><th>mixture labels right</th><th>consensus α̂</th><th>mixture α̂</th>"
+    assert f"{head}<th>α̂ kept</th><th>taken from</th>" in text
+    row = "<tr><td>demo_0</td><td>5</td><td>1</td><td>4</td><td>0.900</td><td>0.400</td><td>0.500</td>"
+    assert f"{row}<td class='text'>1/5 consensus, 4/5 mixture</td></tr>" in text
     quiet = {"per_operator": {"operators": {}, "reason": "no sample was contested"}}  # a rival that agreed
     write_report(tmp_path / "q.html", replace(data, trust=trust, model_choice=quiet))
     text = (tmp_path / "q.html").read_text()
-    assert "<p>no sample was contested.</p>" in text and "fit kept" not in text
+    assert "<p>no sample was contested.</p>" in text and "taken from" not in text
 
 
 @pytest.mark.parametrize(

@@ -168,7 +168,7 @@ def test_the_expert_keeps_the_mixture_fit_it_verifies_and_brings_back_the_consen
     assert "alignment_s" in again.timing and "total_s" in again.timing
 
 
-def test_a_rival_fit_is_chosen_per_operator_by_the_answers_on_the_samples_the_two_fits_label_differently():
+def test_a_rival_fit_is_weighed_per_operator_by_the_answers_on_the_samples_the_two_fits_label_differently():
     """A consensus fit with the mixture fit as its rival (what auto keeps where it cannot trust the
     consensus fit and an expert will answer): each operator the fits part on keeps the fit its own
     contested answers confirm, and f is trained anew on the scores kept."""
@@ -187,12 +187,16 @@ def test_a_rival_fit_is_chosen_per_operator_by_the_answers_on_the_samples_the_tw
     kept = contested.aligned(decide(queries, careful(queries)), dataset)
     record = kept.model_choice["per_operator"]["operators"]
     for i, demo_id in enumerate(dataset.ids):
-        if apart[i]:  # the fit its answers confirmed, and that fit's α̂
+        if apart[i]:  # the two fits' α̂ weighed by the share of its answers each got right
             entry = record[demo_id]
             n, right, rival_right = entry["asked"], entry["consensus_right"], entry["mixture_right"]
             assert n == CONTESTED_PER_OPERATOR and right + rival_right == n
-            fit = mixture if rival_right > right else consensus
-            assert record[demo_id]["kept"] == fit.config.model and kept.alpha[i] == fit.alpha[i]
+            assert (entry["consensus_alpha"], entry["mixture_alpha"]) == (consensus.alpha[i], mixture.alpha[i])
+            w = right / n
+            assert kept.alpha[i] == pytest.approx(w * consensus.alpha[i] + (1 - w) * mixture.alpha[i])
+            assert entry["alpha"] == kept.alpha[i] and kept.scores[i].mean() == pytest.approx(kept.alpha[i], abs=0.02)
+            split = f"{right}/5 consensus, {rival_right}/5 mixture"
+            assert entry["kept"] == ("consensus" if w == 1 else "mixture" if w == 0 else split)
         else:
             assert demo_id not in record and kept.alpha[i] == consensus.alpha[i]
     assert np.abs(kept.alpha - realised).mean() < 0.5 * np.abs(consensus.alpha - realised).mean()
@@ -272,4 +276,5 @@ def test_a_mixture_fit_an_expert_answers_for_is_cross_fitted_and_its_rival_chose
         assert took.alpha[i] == (fit.rival.alpha[i] if i == turned else fit.alpha[i])
     assert took.config.model == "mixture" and took.model is not fit.model
     assert "chosen" not in took.model_choice  # the model stands: the choice is one of its own fits per operator
-    assert f"chose the {FIT_NAMES[1]} fit for" in took.model_choice["per_operator"]["reason"]
+    taken = f"{dataset.ids[turned]!r} α̂ {fit.rival.alpha[turned]:.3f} ({FIT_NAMES[1]})"
+    assert taken in took.model_choice["per_operator"]["reason"]

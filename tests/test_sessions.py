@@ -276,9 +276,10 @@ def test_a_verdict_that_contradicts_the_mixture_fit_publishes_the_consensus_fit_
     assert saved["model_choice"]["chosen"] == "consensus"
 
 
-def test_an_untrusted_consensus_fit_gets_a_rival_and_the_verdict_chooses_per_operator(tmp_path):
+def test_an_untrusted_consensus_fit_gets_a_rival_and_the_verdict_weighs_it_per_operator(tmp_path):
     """The scorer awaiting a verdict fits the mixture model beside an untrusted consensus fit; the query
-    contests the operators they part on, and the verdict publishes and saves each operator's chosen fit."""
+    contests the operators they part on, and the verdict publishes and saves each operator's α̂
+    weighed between the fits."""
     from test_components import per_operator_fleet
 
     dataset, truth = per_operator_fleet([0.1, 0.3, 0.5, 0.7, 0.9], samples=600, episode_length=100)
@@ -290,6 +291,7 @@ def test_an_untrusted_consensus_fit_gets_a_rival_and_the_verdict_chooses_per_ope
     run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, tick=lambda: session.tick(source))
     fitted = session.result
     assert fitted.config.model == "consensus" and fitted.rival is not None and "rival" in fitted.model_choice
+    rival_alpha = fitted.rival.alpha.copy()
     asked = session.query(0)
     contested = [q for q in asked.queries if q.contested]
     plain = len(asked.queries) - len(contested)
@@ -300,9 +302,14 @@ def test_an_untrusted_consensus_fit_gets_a_rival_and_the_verdict_chooses_per_ope
     kept = published[0].result
     record = kept.model_choice["per_operator"]["operators"]
     assert set(record) == {q.demonstrator_id for q in contested}
-    for i, demo_id in enumerate(kept.ids):  # each operator has the α̂ of the fit its answers confirmed
-        fit = fitted.rival if record.get(demo_id, {}).get("kept") == "mixture" else fitted
-        assert kept.alpha[i] == fit.alpha[i]
+    for i, demo_id in enumerate(kept.ids):  # each contested α̂ weighed between the fits by its answers
+        if demo_id not in record:
+            assert kept.alpha[i] == fitted.alpha[i]
+            continue
+        entry = record[demo_id]
+        w = entry["consensus_right"] / entry["asked"]
+        assert (entry["consensus_alpha"], entry["mixture_alpha"]) == (fitted.alpha[i], rival_alpha[i])
+        assert kept.alpha[i] == pytest.approx(w * fitted.alpha[i] + (1 - w) * rival_alpha[i])
     assert kept.model_choice["per_operator"]["reason"] in session.message
     realised = np.array([truth[i].mean() for i in dataset.ids])
     assert np.abs(kept.alpha - realised).mean() <= np.abs(fitted.alpha - realised).mean()

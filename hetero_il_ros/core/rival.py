@@ -1,12 +1,16 @@
-"""A rival fit, and the expert's answers choosing between it and the default fit operator by operator.
+"""A rival fit, and the expert's answers weighing it against the default fit operator by operator.
 
 Two fits have a rival (stage1_base.Rival) when an expert is to answer the alignment query. Where auto
 keeps the consensus fit but cannot trust it, it also fits the mixture model to the same fleet
 (em._rival). And a mixture fit is fitted again, cross-fitted, from its own posteriors; that fit is
 its rival where the two part (stage1_mixture.cross_fit_plan). The query then adds, for every
 operator whose α̂ the two fits put apart, samples the two label differently
-(alignment.contested_queries); each operator keeps the α̂ and scores of the fit whose labels its
-answers confirm more often, a tie keeping the fit's own.
+(alignment.contested_queries). Each answer there says which of the two fits labels that sample right,
+so the share w of an operator's contested answers that confirm the fit's own labels is how often that
+fit is right where the two differ. The operator's scores become w · the fit's + (1 - w) · the rival's,
+and its α̂ the same mixture of the two α̂: unanimous answers take one fit whole, split answers the
+part of the contested samples they found optimal. Choosing one fit instead (the rule before) puts the
+whole contested part on one side when the answers say it is mixed.
 
 Why: on fleets of whole-episode skill and few long episodes the two models fail on different
 operators. Measured (bench/stage1_trust.py --models auto mixture, Hopper identifiable-separate,
@@ -29,39 +33,54 @@ brings that f.
 
 from __future__ import annotations
 
+import numpy as np
+
 from hetero_il_ros.core.alignment import RIVAL_MIN_GAP
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.stage1_base import Rival, Stage1Result
 from hetero_il_ros.core.stage1_mixture import soft_label_f
 
 
+def answer_weights(contests: dict[str, tuple[int, int, int]]) -> dict[str, float]:
+    """Per contested operator (AlignmentOutcome.contests), the share of its contested answers that
+    confirm the fit's own labels: each such sample is labelled one way by the fit and the other by its
+    rival, so this is how often the fit is right where the two differ, and one minus it the rival's."""
+    return {demo_id: right / n for demo_id, (n, right, _) in contests.items()}
+
+
 def choose_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -> Stage1Result:
-    """`own`, its expert's verdict applied, with each contested operator's α̂ and scores replaced by
-    `rival`'s where the answers on its contested samples confirm the rival's labels more often."""
+    """`own`, its expert's verdict applied, with each contested operator's α̂ and scores weighed
+    between it and `rival` by the share of its contested answers each fit got right (`answer_weights`):
+    w · own + (1 - w) · rival, so unanimous answers take one fit whole."""
     outcome = own.alignment
     contests = outcome.contests()
+    weights = answer_weights(contests)
     names = rival.names
-    rival_wins = {demo_id for demo_id, (_, right, rival_right) in contests.items() if rival_right > right}
-    record = {
-        demo_id: {
+    row = {demo_id: i for i, demo_id in enumerate(own.ids)}
+    alpha, scores = own.alpha.copy(), list(own.scores)
+    record, taken = {}, []
+    for demo_id, (n, right, rival_right) in contests.items():
+        i, w = row[demo_id], weights[demo_id]
+        if w < 1:
+            taken.append(i)
+            alpha[i] = w * own.alpha[i] + (1 - w) * rival.alpha[i]
+            scores[i] = w * np.asarray(own.scores[i]) + (1 - w) * np.asarray(rival.scores[i])
+        record[demo_id] = {
             "asked": n,
             f"{names[0]}_right": right,
             f"{names[1]}_right": rival_right,
-            "kept": names[1] if demo_id in rival_wins else names[0],
+            f"{names[0]}_alpha": float(own.alpha[i]),
+            f"{names[1]}_alpha": float(rival.alpha[i]),
+            "alpha": float(alpha[i]),
+            "kept": _taken_from(names, right, rival_right),
         }
-        for demo_id, (n, right, rival_right) in contests.items()
-    }
-    taken = [i for i, demo_id in enumerate(own.ids) if demo_id in rival_wins]
-    reason = _reason(names, [own.ids[i] for i in taken], len(contests))
+    reason = _reason(names, record)
     choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
     if not taken:
         own.model_choice = choice
         own.rival = None
         return own
-    alpha, scores = own.alpha.copy(), list(own.scores)
-    for i in taken:
-        alpha[i], scores[i] = rival.alpha[i], rival.scores[i]
-    whole = len(taken) == len(own.ids)
+    whole = len(taken) == len(own.ids) and not any(weights[own.ids[i]] for i in taken)
     base = own if rival.result is None else rival.result  # whose settings and restarts the result carries
     model = rival.result.model if whole and rival.result is not None else soft_label_f(dataset, base.config, scores)
     if rival.result is None:  # another fit of the same model: the model and why it was chosen stand
@@ -85,17 +104,27 @@ def choose_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) 
     )
 
 
-def _reason(names: tuple[str, str], taken: list[str], contested: int) -> str:
-    """What the choice was, in words: which operators took the rival fit, how many kept their own."""
-    if not contested:
+def _taken_from(names: tuple[str, str], right: int, rival_right: int) -> str:
+    """Which fit an operator's α̂ came from: one fit's name where the answers were unanimous, else both
+    with the share each got right."""
+    if not rival_right:
+        return names[0]
+    if not right:
+        return names[1]
+    n = right + rival_right
+    return f"{right}/{n} {names[0]}, {rival_right}/{n} {names[1]}"
+
+
+def _reason(names: tuple[str, str], record: dict[str, dict]) -> str:
+    """What the choice was, in words: what each contested operator's α̂ was taken from."""
+    if not record:
         return (
             f"no sample was contested: the {names[0]} and {names[1]} fits put no operator's α̂ more than "
             f"{RIVAL_MIN_GAP:g} apart with labels that differ"
         )
-    kept = f" and kept the {names[0]} fit for {contested - len(taken)} other operator(s) they part on"
+    each = "; ".join(f"{demo_id!r} α̂ {entry['alpha']:.3f} ({entry['kept']})" for demo_id, entry in record.items())
     return (
-        f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently chose the "
-        f"{names[1]} fit for {', '.join(repr(d) for d in taken) if taken else 'no operator'}"
-        + (kept if contested > len(taken) else "")
-        + f"; on the rest the fits agree within {RIVAL_MIN_GAP:g}"
+        f"the expert's answers on samples the {names[0]} and {names[1]} fits label differently weighed each "
+        f"contested operator's α̂ between the two fits by the answers each got right: {each}; on the rest the "
+        f"fits agree within {RIVAL_MIN_GAP:g}"
     )
