@@ -85,8 +85,7 @@ def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int]
     opt = torch.optim.Adam(policy.shared.parameters(), lr=LR)
 
     def predict(rows: np.ndarray) -> torch.Tensor:
-        s = ((states[rows] - policy.s_center) / policy.s_scale).clamp(-10, 10)
-        return policy.shared(s) * policy.a_scale + policy.a_center
+        return policy.shared_mean(states[rows], torch.zeros(len(rows), dtype=torch.long))
 
     half_t = torch.as_tensor(half, dtype=torch.float32)
     out, done = [], 0
@@ -113,11 +112,8 @@ def per_operator(fit, pi_star: list[np.ndarray], dataset, labels, kinds: list[st
     policy, rows = fit.policy, []
     for i, (demo, optimal_mu, good, kind) in enumerate(zip(dataset, pi_star, labels, kinds, strict=True)):
         states = torch.as_tensor(demo.states, dtype=torch.float32)
-        with torch.no_grad():
-            normalised = ((states - policy.s_center) / policy.s_scale).clamp(-10, 10)
-            heads = policy.shared(normalised).float().view(len(states), policy.folds, policy.action_dim)
-            judge = int(policy.head(torch.tensor([i]), judge=True))  # the head that judges this operator
-            mu = (heads[:, judge] * policy.a_scale + policy.a_center).numpy()
+        with torch.no_grad():  # from the head that judges this operator
+            mu = policy.shared_mean(states, torch.full((len(states),), i)).numpy()
         gap = np.linalg.norm((mu - optimal_mu) / half, axis=1)
         post = fit.posteriors[i]
         rows.append(

@@ -53,6 +53,32 @@ def lapsing_fleet(alphas, samples=2000, episode_length=100, run=20, optimal_anyw
     return FleetDataset.from_arrays(arrays, episodes=episodes), truth
 
 
+def test_an_operators_shared_mean_comes_from_the_head_that_judges_it_and_is_what_it_is_scored_by():
+    """With two heads operator 0 trains head 0 and is judged by head 1, operator 1 the other way round;
+    with one head judging and training are the same; the shared log-likelihood is the Gaussian's
+    around that mean (normalised units, constants dropped)."""
+    import torch
+
+    from hetero_il_ros.core.mixture import MixturePolicy
+
+    torch.manual_seed(0)
+    s, a = torch.randn(6, 4), torch.randn(6, 2)
+    zero, one = torch.zeros(6, dtype=torch.long), torch.ones(6, dtype=torch.long)
+    policy = MixturePolicy(4, 2, 3, (8,), folds=2)
+    policy.set_normalisation(3 * np.random.default_rng(0).normal(size=(50, 4)), np.ones((50, 2)) + np.eye(50, 2))
+    with torch.no_grad():
+        policy.shared_log_std.copy_(torch.tensor([[0.1, 0.2], [0.5, -0.3]]))
+        assert torch.equal(policy.shared_mean(s, zero), policy.shared_mean(s, one, judge=False))
+        assert not torch.allclose(policy.shared_mean(s, zero), policy.shared_mean(s, one))
+        shared, _ = policy.log_likelihoods(s, a, zero)
+        mu = (policy.shared_mean(s, zero) - policy.a_center) / policy.a_scale
+        log_std = policy.shared_log_std[1]
+        expected = (-0.5 * (((a - policy.a_center) / policy.a_scale - mu) / log_std.exp()) ** 2 - log_std).sum(-1)
+        torch.testing.assert_close(shared, expected)
+        single = MixturePolicy(4, 2, 3, (8,))
+        assert torch.equal(single.shared_mean(s, zero), single.shared_mean(s, 2 * one, judge=False))
+
+
 def agreeing_with(fit):
     """An expert whose "optimal" is whatever `fit` calls optimal (a QueryCallback)."""
     row = {d: k for k, d in enumerate(fit.ids)}

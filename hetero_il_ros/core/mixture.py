@@ -81,17 +81,29 @@ class MixturePolicy(nn.Module):
         """Per row, the shared head its operator trains (`judge` False) or is judged by (True)."""
         return (z + int(judge)) % self.folds
 
+    def shared_mean(self, s: torch.Tensor, z: torch.Tensor, judge: bool = True) -> torch.Tensor:
+        """μ*(s) per row in action units, from the head that judges the row's operator z (or, with
+        `judge` False, the one it trains): what the fit takes π* to do in that operator's states."""
+        return self._shared_mean(self._normalised(s), self.head(z, judge)) * self.a_scale + self.a_center
+
+    def _normalised(self, s: torch.Tensor) -> torch.Tensor:
+        return ((s - self.s_center) / self.s_scale).clamp(-10, 10)
+
+    def _shared_mean(self, s: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
+        """μ*(s) in normalised units from each row's `head`, s normalised."""
+        return self.shared(s).float().view(-1, self.folds, self.action_dim)[torch.arange(len(head)), head]
+
     def log_likelihoods(
         self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor, judge: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """log N(a; μ*(s), σ*²) and log N(a; μ_z(s), σ_z²) per row (normalised units, constants dropped),
         in float32 even when the networks computed in bfloat16 (core/precision.py); μ* from the head
         that judges each row's operator, or with `judge` False the one it trains."""
-        s = ((s - self.s_center) / self.s_scale).clamp(-10, 10)
+        s = self._normalised(s)
         a = (a - self.a_center) / self.a_scale
-        rows, head = torch.arange(len(z)), self.head(z, judge)
-        mu_own = self.own(s).float().view(-1, self.operators, self.action_dim)[rows, z]
-        mu_shared = self.shared(s).float().view(-1, self.folds, self.action_dim)[rows, head]
+        head = self.head(z, judge)
+        mu_own = self.own(s).float().view(-1, self.operators, self.action_dim)[torch.arange(len(z)), z]
+        mu_shared = self._shared_mean(s, head)
         shared_ls = self.shared_log_std[head].clamp_min(MIN_LOG_STD)
         own_ls = self.own_log_std[z].clamp_min(MIN_LOG_STD)
         shared = (-0.5 * ((a - mu_shared) / shared_ls.exp()) ** 2 - shared_ls).sum(-1)
