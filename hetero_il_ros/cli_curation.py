@@ -13,6 +13,7 @@ import json
 import shlex
 import shutil
 import sys
+import tempfile
 import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -149,6 +150,31 @@ def _input_errors() -> tuple[type[Exception], ...]:
     return (ValueError, OSError, BagReadError)
 
 
+def _staging_folder(out: Path) -> Path:
+    """A new hidden folder beside `out` that no other export shares: two exports to one folder at once
+    each write their own, and neither removes the other's."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
+
+
+def _publish(staging: Path, out: Path) -> None:
+    """Rename the complete export to `out`; InputError, the export discarded, when `out` appeared while
+    it ran (another export to the same folder finished first)."""
+    cause = None
+    if not out.exists():
+        try:
+            staging.rename(out)
+            return
+        except OSError as err:  # a folder with something in it took the name first
+            if not out.exists():
+                raise
+            cause = err
+    raise InputError(
+        f"{out} was written by another process while this export ran: it is left as that process wrote it "
+        "and this export is discarded; choose a new folder"
+    ) from cause
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Curated subset (--top-k or --threshold) and/or scored bags (--scored-bags) of a scored fleet."""
     from hetero_il_ros.bag_io.manifest import inside
@@ -159,7 +185,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     rule = "top_k" if args.top_k is not None else ("threshold" if args.threshold is not None else None)
     parameter = args.top_k if args.top_k is not None else args.threshold
-    staging = out.parent / f".{out.name}.partial"
+    staging = None  # this export's own folder beside `out`, renamed to it when complete
     try:
         if rule is None and not args.scored_bags:
             raise InputError("nothing to export: give --top-k K or --threshold T, and/or --scored-bags")
@@ -175,8 +201,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         demos = scored_demonstrators(dataset, read.recordings, run)
         selection = select([d.scores for d in demos], rule, parameter) if rule else None
         loading = None
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
+        staging = _staging_folder(out)
         if selection is not None:
             provenance = {
                 "fleet": str(Path(args.fleet).resolve()),
@@ -203,12 +228,13 @@ def cmd_export(args: argparse.Namespace) -> int:
                         keys,
                         progress=bar.update,
                     )
-        staging.rename(out)
+        _publish(staging, out)
     except _input_errors() as err:
         print(f"hetero-il export: {err}", file=sys.stderr)
         return EXIT_USAGE
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
     if not run.trust.trusted:
         print(_untrusted_export_warning(run), file=sys.stderr)
     if selection is not None:

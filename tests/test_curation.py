@@ -228,6 +228,38 @@ def test_export_keeps_exactly_the_selected_samples(scored_run, tmp_path):
     assert manifest["thresholds"]["lowest_kept_score"] == pytest.approx(float(arrays["scores"].min()))
 
 
+def test_two_exports_to_one_folder_at_once_leave_one_complete_export_and_say_so(
+    scored_run, tmp_path, capsys, monkeypatch
+):
+    """Each export writes its own staging folder: another export's, still being written, is left alone,
+    and an export whose folder another one finished first is discarded with a clear error."""
+    import hetero_il_ros.curation as curation
+
+    fleet, run = scored_run
+    out = tmp_path / "export"
+    other = tmp_path / ".export.partial"  # what a concurrent export is writing
+    other.mkdir()
+    (other / "curated.npz").write_bytes(b"half written")
+    args = ["export", "--fleet", str(fleet), "--run", str(run), "--out", str(out), "--top-k", "0.25"]
+    assert main(args) == 0 and (out / "manifest.json").is_file()
+    assert (other / "curated.npz").read_bytes() == b"half written"
+
+    first = json.loads((out / "manifest.json").read_text())
+    real = curation.export_curated
+
+    def finished_first(*a, **k):  # the other export renames its folder into place while this one writes
+        real(*a, **k)
+        shutil.copytree(out, tmp_path / "second")
+
+    second = tmp_path / "second"
+    monkeypatch.setattr(curation, "export_curated", finished_first)
+    assert main([*args[:-4], "--out", str(second), "--top-k", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert f"{second} was written by another process while this export ran" in err and "choose a new folder" in err
+    assert json.loads((second / "manifest.json").read_text()) == first  # the other's export, as it wrote it
+    assert sorted(p.name for p in tmp_path.glob(".*partial")) == [other.name]  # this one's staging removed
+
+
 def test_an_export_carries_the_runs_trust_verdict_and_warns_when_it_is_untrusted(scored_run, tmp_path, capsys):
     fleet, run = scored_run
     verdict = json.loads((run / "trust.json").read_text())
