@@ -276,7 +276,7 @@ def decide(queries: Sequence[AlignmentQuery], answers: Sequence[bool] | None) ->
     answers = tuple(bool(a) for a in answers)
     if len(answers) != len(queries):
         raise ValueError(f"{len(answers)} answers for {len(queries)} alignment queries: answer each query once")
-    # contested samples are where two fits disagree, not a fair view of either: they choose between the fits
+    # contested samples are where two fits disagree, not a fair view of either: they weigh the two fits
     pairs = [(q, a) for q, a in zip(queries, answers, strict=True) if not q.contested]
     confident = [(q, a) for q, a in pairs if not q.label_check]
     if _contradicts(confident) and _contradicts(pairs):

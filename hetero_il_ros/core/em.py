@@ -155,7 +155,7 @@ def fit_stage1(
     `cache_dir`, when given, keeps every finished restart so a rerun with the same fleet and
     settings loads it instead of training it again. `expert`: whether someone will answer the
     alignment query (default: when `query` is given); auto then fits a rival to an untrusted
-    consensus fit, for the answers to choose between (core/rival.py).
+    consensus fit, for the answers to weigh against it (core/rival.py).
     """
     started = time.monotonic()
     expert = query is not None if expert is None else expert
@@ -173,7 +173,7 @@ def _fit(
 ) -> Stage1Result:
     """Train the configured model (for auto: both, their jobs side by side in one pool) and finish it;
     `rival` (an expert will answer): a rival fit beside a consensus fit the trust verdict does not trust
-    (`_rival`) and beside every mixture fit (`_cross_fit`), for the answers to choose from."""
+    (`_rival`) and beside every mixture fit (`_cross_fit`), for the answers to weigh against it."""
     if config.model != "auto":
         plan = _plan(dataset, config, cache_dir)
         outputs = _train(dataset, [plan], config, progress, started)[0]
@@ -206,7 +206,7 @@ def _rival(
     started: float,
 ) -> None:
     """auto, when the consensus fit is kept but not trusted and an expert will answer: the mixture
-    model's fit of the fleet as its rival (Stage1Result.rival), for the answers to choose between per
+    model's fit of the fleet as its rival (Stage1Result.rival), for the answers to weigh against it per
     operator (core/rival.py). Its flat start, as the choice was measured; a refusal leaves no rival."""
     verdict = assess(consensus, dataset)
     if verdict.trusted:
@@ -216,7 +216,7 @@ def _rival(
     try:
         mixture = plan.finish(outputs, time.monotonic() - started)
         consensus.rival = Rival(("consensus", "mixture"), mixture.alpha, mixture.scores, mixture)
-        why = "the consensus fit is not trusted: the mixture fit is its rival, for the expert's answers to choose from"
+        why = "the consensus fit is not trusted: the mixture fit is its rival, and the expert's answers weigh the two"
     except NotIdentifiableError as err:
         why = f"the consensus fit is not trusted, and its rival, the mixture fit, refused the fleet: {err}"
     consensus.model_choice = {**(consensus.model_choice or {}), "rival": why}
@@ -275,8 +275,8 @@ def _cross_fit(
         result.model_choice = {
             **(result.model_choice or {}),
             "rival": "the mixture fit cross-fitted (each operator judged by a shared head its samples never "
-            "trained) parts from the fit kept: it is that fit's rival, for the expert's answers to choose from "
-            "operator by operator",
+            "trained) parts from the fit kept: it is that fit's rival, for the expert's answers to weigh against "
+            "it operator by operator",
         }
     return result
 

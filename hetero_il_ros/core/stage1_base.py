@@ -86,7 +86,7 @@ class RestartResult:
 
 @dataclass
 class Rival:
-    """Another fit of the same fleet, for the expert's answers to choose from operator by operator
+    """Another fit of the same fleet, for the expert's answers to weigh against it operator by operator
     (core/rival.py): auto's mixture fit beside a consensus fit it cannot trust, or the mixture model's
     cross-fitted fit beside the fit it kept."""
 
@@ -154,7 +154,7 @@ class Stage1Result:
         """This result with the expert's verdict applied; or the fit it replaced, with the same answers
         read for its labels, when the answers do not verify this one and label more of the asked
         samples right under the other; or, given a rival fit, each contested operator's α̂ and scores
-        taken from the fit its answers confirm (core/rival.py).
+        weighed between the two fits by its answers (core/rival.py).
 
         Measured (bench/stage1.py, lapses, 20 fleets): on 5 of them the mixture fit called failures
         optimal (precision 0.16-0.28), the five answers contradicted it and favoured the consensus

@@ -9,7 +9,7 @@ the fits part; their spread on each operator is what the trust verdict reads as 
 (core/trust.py), so such an α̂ is flagged rather than stated. The fit with the higher held-out
 likelihood is kept. Where an expert will answer, the same EM cross-fitted from the kept fit's
 posteriors is its rival where the two part (`cross_fit_plan`, core/rival.py): the expert's answers on
-samples the two label differently choose between them per operator.
+samples the two label differently weigh them per operator.
 
 Why the third start: which split the EM reaches from the flat start is largely chance (on lapsing
 HalfCheetah fleets the same fleet gave 0.37 or 0.015 mean abs α error with another seed), while the
@@ -255,8 +255,8 @@ def _cross_fit_rival(kept_alpha: np.ndarray, cross: dict, config: Stage1Config) 
     samples, the bias operator's steps in those states are measured against π* as the other operators
     show it: the same EM cross-fitted from the drifted fit's posteriors put it back at 0.59 (mean abs
     α error 0.066 -> 0.017). The cross-fitted head is worse where an operator's good steps lie in
-    states nobody else visits, so it is a rival for the expert's answers to choose from operator by
-    operator, not the fit: from the same Walker2d start it took the bias operator back to 0.60 and the
+    states nobody else visits, so it is a rival for the expert's answers to weigh against it operator
+    by operator, not the fit: from the same Walker2d start it took the bias operator back to 0.60 and the
     random one (truth 0.48) from 0.39 to 0.20.
     Measured (bench/stage1.py, lapses, 20 fleets, the ground truth answering): mean abs α error 0.078
     against 0.081 with the flat-start fit as the rival and 0.085 with none, better than the flat-start
