@@ -9,8 +9,13 @@ operator whose α̂ the two fits put apart, samples the two label differently
 so the share w of an operator's contested answers that confirm the fit's own labels is how often that
 fit is right where the two differ. The operator's scores become w · the fit's + (1 - w) · the rival's,
 and its α̂ the same mixture of the two α̂: unanimous answers take one fit whole, split answers the
-part of the contested samples they found optimal. Choosing one fit instead (the rule before) puts the
-whole contested part on one side when the answers say it is mixed.
+part of the contested samples they found optimal. Choosing one fit instead puts the whole contested
+part on one side when the answers say it is mixed. Measured side by side on the same fits and answers
+(bench/stage1.py and bench/stage1_trust.py with bench/one_fit.py): mean abs α error 0.076 against
+0.078 on 20 lapsing fleets (HalfCheetah 0.016 against 0.031, the other three tasks 0.002-0.003
+worse), 0.014 against 0.021 on 10 Hopper fleets of few long episodes, and 0.036 against 0.049 on 5
+of them with 1 answer in 5 wrong. It loses where both fits miss on the same side: the answers
+weigh the contested samples right, and the error lies in the samples the two label alike.
 
 Why: on fleets of whole-episode skill and few long episodes the two models fail on different
 operators. Measured (bench/stage1_trust.py --models auto mixture, Hopper identifiable-separate,
