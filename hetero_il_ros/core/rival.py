@@ -53,7 +53,7 @@ def answer_weights(contests: dict[str, tuple[int, int, int]]) -> dict[str, float
     return {demo_id: right / n for demo_id, (n, right, _) in contests.items()}
 
 
-def choose_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -> Stage1Result:
+def weigh_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -> Stage1Result:
     """`own`, its expert's verdict applied, with each contested operator's α̂ and scores weighed
     between it and `rival` by the share of its contested answers each fit got right (`answer_weights`):
     w · own + (1 - w) · rival, so unanimous answers take one fit whole."""
@@ -121,7 +121,7 @@ def _taken_from(names: tuple[str, str], right: int, rival_right: int) -> str:
 
 
 def _reason(names: tuple[str, str], record: dict[str, dict]) -> str:
-    """What the choice was, in words: what each contested operator's α̂ was taken from."""
+    """What the answers did, in words: what each contested operator's α̂ was taken from."""
     if not record:
         return (
             f"no sample was contested: the {names[0]} and {names[1]} fits put no operator's α̂ more than "

@@ -178,9 +178,9 @@ class Stage1Result:
                 return other
         self.apply_alignment(outcome)
         if self.rival is not None and outcome.answered:
-            from hetero_il_ros.core.rival import choose_per_operator  # it builds results of this module
+            from hetero_il_ros.core.rival import weigh_per_operator  # it builds results of this module
 
-            return choose_per_operator(self, self.rival, dataset)
+            return weigh_per_operator(self, self.rival, dataset)
         return self
 
     def pooling_advice(self) -> str | None:
