@@ -39,11 +39,12 @@ def trust_document(result: Stage1Result, trust: Trust) -> dict:
 
 def read_trust(path: Path, ids: list[str]) -> tuple[Trust, float]:
     """trust.json as a Trust aligned with `ids`, and its interval level; ValueError/KeyError when malformed.
-    A run written before cautions existed has none."""
+    A run written before cautions or margins existed has none."""
     doc = json.loads(path.read_text())
     bounds = np.array([doc["intervals"][i] for i in ids], dtype=np.float64).reshape(len(ids), 2)
     cautions = tuple(map(str, doc.get("cautions", [])))
-    trust = Trust(bool(doc["trusted"]), tuple(map(str, doc["reasons"])), bounds[:, 0], bounds[:, 1], cautions)
+    margin = float(doc.get("margin", 0.0))
+    trust = Trust(bool(doc["trusted"]), tuple(map(str, doc["reasons"])), bounds[:, 0], bounds[:, 1], cautions, margin)
     return trust, float(doc["level"])
 
 

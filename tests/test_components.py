@@ -1,6 +1,8 @@
 """Stage 1's models for operators who each fail their own way (core/consensus.py, core/components.py),
 and restarts in worker processes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -178,6 +180,25 @@ def test_auto_does_not_keep_the_papers_model_when_its_restarts_disagree():
     chosen = _choose({"paper": paper, "consensus": consensus})
     assert chosen.config.model == "consensus"
     assert "the paper's restarts disagree by up to 0.50" in chosen.model_choice["reason"]
+
+
+def test_auto_does_not_keep_the_papers_model_when_it_puts_every_operator_at_0_or_1_and_the_classifier_does_not():
+    """As the paper's model did on a lapsing Swimmer fleet (α̂ 0, 0, 1, 1, 1, 1 against 0.10-0.89) while
+    its held-out gain passed: it found who recorded what. Where the consensus fit is all-or-nothing too,
+    the fleet may be so, and the gains decide as before."""
+    from hetero_il_ros.core.em import _choose
+
+    shared, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=1, episode_length=50)
+    paper = fit_stage1(shared, Stage1Config(model="paper", **FAST))
+    consensus = fit_stage1(shared, Stage1Config(model="consensus", **FAST))
+    assert _choose({"paper": paper, "consensus": consensus}).config.model == "paper"
+    split = dataclasses.replace(paper, alpha=np.array([0.0, 1.0, 1.0]))
+    chosen = _choose({"paper": split, "consensus": consensus})
+    assert chosen.config.model == "consensus"
+    reason = chosen.model_choice["reason"]
+    assert "the paper's model puts every operator at 0 or 1 where the classifier does not" in reason
+    both = dataclasses.replace(consensus, alpha=np.array([0.003, 0.0, 1.0]))
+    assert _choose({"paper": split, "consensus": both}).config.model == "paper"
 
 
 def _running(pid: int) -> bool:

@@ -1,6 +1,7 @@
 """Intervals and the trust verdict of a Stage 1 result (core/trust.py)."""
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -197,12 +198,15 @@ def test_behaviour_only_two_operators_share_is_not_vouched_for_as_pi_star():
     assert not any("share the behaviour called optimal" in r for r in assess(fit, three).reasons)
 
 
-def test_a_mixture_fit_is_untrusted_for_its_intervals_even_when_it_is_right():
-    """The mixture model's intervals miss the truth more often than they say on lapsing fleets: a right
-    fit still says so, in words that do not contradict a fit whose intervals are also too wide to act on."""
+def test_a_mixture_fit_is_untrusted_even_when_it_is_right_and_its_intervals_widen_for_the_models_error(tmp_path):
+    """The mixture model errs on lapsing fleets in a way its resampling does not show: a right fit still
+    says so, in words that do not contradict a fit whose intervals are also too wide to act on, and its
+    intervals are those of the three sources widened by MIXTURE_MARGIN on each side (clipped to [0, 1]),
+    recorded in trust.json; the other models' are not widened."""
     from test_mixture import FAST, lapsing_fleet
 
-    from hetero_il_ros.core.trust import MIXTURE_INTERVALS
+    from hetero_il_ros.core.trust import MIXTURE_INTERVALS, MIXTURE_MARGIN
+    from hetero_il_ros.run_output import read_trust, trust_document
 
     dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
     res = fit_stage1(dataset, Stage1Config(model="mixture", **FAST))
@@ -210,9 +214,18 @@ def test_a_mixture_fit_is_untrusted_for_its_intervals_even_when_it_is_right():
     assert np.abs(res.alpha - realised).mean() < 0.05  # right, as test_mixture measures it
     verdict = assess(res, dataset)
     assert not verdict.trusted and MIXTURE_INTERVALS in verdict.reasons
-    assert "about two thirds of operators" in MIXTURE_INTERVALS and "narrow" not in MIXTURE_INTERVALS
+    assert f"widened by {MIXTURE_MARGIN:g} on each side" in MIXTURE_INTERVALS and "narrow" not in MIXTURE_INTERVALS
+    unwidened = assess(dataclasses.replace(res, config=dataclasses.replace(res.config, model="components")), dataset)
+    assert unwidened.margin == 0.0 and verdict.margin == MIXTURE_MARGIN == 0.05
+    np.testing.assert_allclose(verdict.low, np.clip(unwidened.low - MIXTURE_MARGIN, 0, 1))
+    np.testing.assert_allclose(verdict.high, np.clip(unwidened.high + MIXTURE_MARGIN, 0, 1))
+    assert np.all(verdict.low <= realised) and np.all(realised <= verdict.high)
+    path = tmp_path / "trust.json"
+    path.write_text(json.dumps(trust_document(res, verdict)))
+    assert read_trust(path, res.ids)[0].margin == MIXTURE_MARGIN
     consensus = fit_stage1(dataset, Stage1Config(model="consensus", **FAST))
-    assert MIXTURE_INTERVALS not in assess(consensus, dataset).reasons  # the other models are judged as before
+    judged = assess(consensus, dataset)
+    assert MIXTURE_INTERVALS not in judged.reasons and judged.margin == 0.0  # the other models as before
 
 
 def test_equally_skilled_operators_get_their_alpha_with_a_caution_that_their_order_is_not_supported():

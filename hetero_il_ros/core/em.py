@@ -66,7 +66,7 @@ from hetero_il_ros.core.stage1_config import LAPSE_EVIDENCE, Stage1Config
 from hetero_il_ros.core.stage1_consensus import consensus_plan
 from hetero_il_ros.core.stage1_mixture import cross_fit_plan, mixture_plan
 from hetero_il_ros.core.transition import log_transition, surrogate_loss
-from hetero_il_ros.core.trust import MAX_RESTART_SPREAD, assess, restart_range
+from hetero_il_ros.core.trust import MAX_RESTART_SPREAD, all_or_nothing, assess, restart_range
 from hetero_il_ros.core.workers import default_workers, run_jobs
 
 # auto keeps the paper's model when its held-out gain is at least this share of the consensus
@@ -333,8 +333,11 @@ def _choose(fits: dict[str, Stage1Result | NotIdentifiableError]) -> Stage1Resul
     adequate when its accepted restarts disagree (on some operator by more than the trust verdict's
     MAX_RESTART_SPREAD): on per-operator fleets of whole-episode skill its gain passed the first test
     while its restarts parted by 0.4-1.0 and its α̂ were off by 0.16-0.51, where the consensus model
-    was off by 0.04 (Hopper, bench/stage1_trust.py identifiable-separate). A model that refuses the
-    fleet (not identifiable) is out; both refusing is a refusal.
+    was off by 0.04 (Hopper, bench/stage1_trust.py identifiable-separate). Nor when it puts every
+    operator at 0 or 1 (trust.all_or_nothing) and the consensus fit does not: a one-dimensional
+    model that found only who recorded what, as on a lapsing Swimmer fleet where its α̂ 0, 0, 1, 1, 1, 1
+    stood against 0.10-0.89 while its gain passed. A model that refuses the fleet (not identifiable)
+    is out; both refusing is a refusal.
     """
     usable = {k: v for k, v in fits.items() if isinstance(v, Stage1Result)}
     if not usable:
@@ -347,12 +350,14 @@ def _choose(fits: dict[str, Stage1Result | NotIdentifiableError]) -> Stage1Resul
         low, high = restart_range(usable["paper"])
         spread = float((high - low).max())
         agrees = spread <= MAX_RESTART_SPREAD
-        adequate = gains["paper"] >= ADEQUACY * gains["consensus"] and agrees
+        splits = all_or_nothing(usable["paper"].alpha) and not all_or_nothing(usable["consensus"].alpha)
+        adequate = gains["paper"] >= ADEQUACY * gains["consensus"] and agrees and not splits
         chosen = "paper" if adequate else "consensus"
         reason = (
             f"the paper's model gains {gains['paper']:.4f} nats/sample on held-out samples, the unconstrained "
             f"classifier {gains['consensus']:.4f}"
             + ("" if agrees else f", and the paper's restarts disagree by up to {spread:.2f}")
+            + (", and the paper's model puts every operator at 0 or 1 where the classifier does not" if splits else "")
             + ": "
             + ("one shared suboptimal behaviour explains the fleet" if adequate else "operators fail in their own ways")
         )

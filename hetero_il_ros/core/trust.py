@@ -13,6 +13,8 @@ Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound 
   - the labelling: the fraction of samples labelled optimal (f > 0.5) and the mean posterior that
     a sample is optimal are both consistent estimates of α when f is right; where f is unsure, they
     part, and the truth has so far lain between or near them (a bias the bootstrap cannot see).
+A mixture fit's interval then widens by MIXTURE_MARGIN on each side, for an error of that model
+none of the three shows, measured on the benchmark's lapsing fleets.
 A result is untrusted when any check in `assess` fails, and a fit of the mixture model always is
 (MIXTURE_INTERVALS); the reasons say which, in words a user can act on. Untrusted results are still
 written and published, marked so everywhere.
@@ -64,19 +66,23 @@ MIN_SHARERS = 3
 # paper's-model fit had α̂ 0, 0, 1, 1, 1, 1 against 0.10-0.89, was trusted once its expert's random
 # queries happened to agree with it
 ALL_OR_NOTHING = 0.01
-# the mixture model (skill that switches inside episodes) does not give calibrated intervals: on the
-# bench's lapsing fleets (4 tasks x 5 seeds, 6 x 5000, L = 20) its 90 % intervals held the truth for
-# 72 of 120 operators, and again 77 of 120 in a later run, whose α̂ were off by 0.085 on average and
-# whose one fit that passed every other check was off by 0.071 with 4 of its 6 intervals missing the
-# truth (bench/results/issue12/contested/); 81 of 120 with the cross-fitted rival chosen by the ground
-# truth (bench/results/issue12/cross_fit/). Until its intervals are, every mixture fit is untrusted.
-# The words say the intervals miss the truth, not that they are narrow: a fit whose restarts part has
-# intervals too wide to act on as well (a second reason), and both hold.
+# the mixture model (skill that switches inside episodes) errs in a way no resampling and neither of its
+# two fits show: on the bench's lapsing fleets (4 tasks x 5 seeds, 6 x 5000, L = 20) the three sources'
+# 90 % intervals held the truth for 83 of 114 operators, and for most they missed, the truth lay just
+# outside (23 of the 31 by at most 0.05). So a mixture fit's intervals are widened by MIXTURE_MARGIN
+# on each side, the model's own error: 106 of 114 then (bench/mixture_margin.py). Calibrated on three
+# tasks and tried on the fourth, the margin that held 90 % of the three was 0.027-0.047 and held 80-100 %
+# of the fourth; MIXTURE_MARGIN is the largest of those, rounded up.
+MIXTURE_MARGIN = 0.05
+# Its α̂ are still off by 0.066 on average there, so every mixture fit stays untrusted. The words say
+# the α̂ may be off, not that the intervals are narrow: a fit whose restarts part has intervals too wide
+# to act on as well (a second reason), and both hold.
 MIXTURE_INTERVALS = (
-    "the mixture model, which scores skill that switches inside episodes, gives intervals that miss the "
-    "truth more often than they say (on the benchmark's lapsing fleets, 90 % intervals held it for about "
-    "two thirds of operators), so α̂ may be off by more than its interval shows: read it as approximate, "
-    "or record episodes in which each operator's skill is steady"
+    "the mixture model, which scores skill that switches inside episodes, is off by about 0.07 on average "
+    f"on the benchmark's lapsing fleets, and its intervals are widened by {MIXTURE_MARGIN:g} on each side for "
+    "that error, which made 90 % intervals hold the truth for 93 % of operators there; on a task it was not "
+    "measured on they may hold it less often: read α̂ as approximate, or record episodes in which each "
+    "operator's skill is steady"
 )
 
 
@@ -87,6 +93,7 @@ class Trust:
     low: np.ndarray  # per operator, the interval's bounds
     high: np.ndarray
     cautions: tuple[str, ...] = ()  # what the result does not support though it stands (module docstring)
+    margin: float = 0.0  # added to each side of every interval for the model's own error (MIXTURE_MARGIN)
 
     def summary(self) -> dict:
         return {
@@ -94,6 +101,7 @@ class Trust:
             "reasons": list(self.reasons),
             "cautions": list(self.cautions),
             "level": LEVEL,
+            "margin": self.margin,
             "low": self.low.tolist(),
             "high": self.high.tolist(),
         }
@@ -249,6 +257,11 @@ def restart_range(result: Stage1Result) -> tuple[np.ndarray, np.ndarray]:
     return stacked.min(axis=0), stacked.max(axis=0)
 
 
+def all_or_nothing(alpha: np.ndarray) -> bool:
+    """Every α̂ within ALL_OR_NOTHING of 0 or 1: labels that split the fleet by operator."""
+    return bool(np.all(np.minimum(alpha, 1.0 - alpha) <= ALL_OR_NOTHING))
+
+
 def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -> Trust:
     """The intervals and the verdict (module docstring) for `result` on the fleet it was fitted to;
     `expanded=False` takes the bootstrap's plain percentiles (bench/stage1.py compares the two)."""
@@ -257,8 +270,9 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
     boot_low, boot_high = bootstrap_intervals(values, groups, seed=result.config.seed, expanded=expanded)
     fit_low, fit_high = restart_range(result)
     label_low, label_high = labelling_range(result)
-    low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]), 0.0, 1.0)
-    high = np.clip(np.maximum.reduce([boot_high, fit_high, label_high]), 0.0, 1.0)
+    margin = MIXTURE_MARGIN if result.config.model == "mixture" else 0.0  # the model's error (MIXTURE_MARGIN)
+    low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]) - margin, 0.0, 1.0)
+    high = np.clip(np.maximum.reduce([boot_high, fit_high, label_high]) + margin, 0.0, 1.0)
     reasons = []
     if result.alignment.status == AlignmentStatus.INCONSISTENT:
         reasons.append("the expert's answers contradict the labels: which samples are optimal is in doubt")
@@ -300,7 +314,7 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
             "operators share (the same early checkpoint, say) looks the same to it; record known-good "
             "demonstrations or ask more alignment queries"
         )
-    if np.all(np.minimum(result.alpha, 1.0 - result.alpha) <= ALL_OR_NOTHING):
+    if all_or_nothing(result.alpha):
         reasons.append(
             f"every operator's α̂ is 0 or 1 (within {ALL_OR_NOTHING:g}): the labels split the fleet by operator, "
             "not by behaviour inside each operator's recordings, which is also what a fit that learned who "
@@ -319,4 +333,4 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -
     for i in np.flatnonzero(dataset.sizes < MIN_SAMPLES):
         reasons.append(f"{result.ids[i]!r} has only {dataset.sizes[i]} samples (fewer than {MIN_SAMPLES})")
     cautions = tuple(c for c in [order_caution(low, high)] if c)
-    return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high, cautions)
+    return Trust(not reasons, tuple(dict.fromkeys(reasons)), low, high, cautions, margin)
