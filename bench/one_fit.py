@@ -11,12 +11,12 @@ def one_fit_alpha(res) -> list[float] | None:
     """α̂ had each contested operator taken the one fit its answers confirm more often, a tie keeping the
     fit's own, where core/rival.py weighs the two by those answers: the two rules on the same fits and
     answers. None without a contest."""
-    record = ((res.model_choice or {}).get("per_operator") or {}).get("operators")
-    if not record:
+    contested = (res.model_choice or {}).get("per_operator") or {}
+    if not contested.get("operators"):
         return None
     alpha = res.alpha.tolist()
-    for demo_id, entry in record.items():
-        own, rival = (k.removesuffix("_right") for k in entry if k.endswith("_right"))
+    own, rival = contested["fits"]
+    for demo_id, entry in contested["operators"].items():
         taken = rival if entry[f"{rival}_right"] > entry[f"{own}_right"] else own
         alpha[res.ids.index(demo_id)] = entry[f"{taken}_alpha"]
     return alpha

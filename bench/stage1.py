@@ -135,6 +135,18 @@ def confusion(scores: list[np.ndarray], labels: list[np.ndarray]) -> dict[str, f
     }
 
 
+def operator_confusion(scores: list[np.ndarray], labels: list[np.ndarray]) -> list[list[int]]:
+    """Per operator, [TP, FP, FN, TN] of its labels (f > 0.5 called optimal) against the truth: what a
+    check of its samples would find (bench/operator_checks.py)."""
+    out = []
+    for s, true in zip(scores, labels, strict=True):
+        pred, true = np.asarray(s) > 0.5, np.asarray(true, dtype=bool)
+        out.append(
+            [int(np.sum(pred & true)), int(np.sum(pred & ~true)), int(np.sum(~pred & true)), int(np.sum(~pred & ~true))]
+        )
+    return out
+
+
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
     """Rank correlation of the estimated and the true expertise over the operators (ties by order)."""
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
@@ -269,6 +281,7 @@ def main() -> None:
                     aligned = res.alignment.answered
                     trust = assess(res, dataset)
                     plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
+                    unwidened = assess(res, dataset, widen=False)  # without the model's margin, beside
                     row.update(
                         alpha_hat=res.alpha.tolist(),
                         mean_abs_error=float(err.mean()),
@@ -276,12 +289,14 @@ def main() -> None:
                         trust=trust.summary(),
                         covered=((trust.low <= true_alpha) & (true_alpha <= trust.high)).tolist(),
                         covered_plain=((plain.low <= true_alpha) & (true_alpha <= plain.high)).tolist(),
+                        covered_unwidened=((unwidened.low <= true_alpha) & (true_alpha <= unwidened.high)).tolist(),
                         trusted_plain=plain.trusted,
                         alignment=res.alignment.status,
                         label_precision=res.alignment.label_precision,
                         model=res.config.model,
                         model_choice=res.model_choice,
                         **confusion(res.scores, labels),
+                        operator_confusion=operator_confusion(res.scores, labels),
                         restart_s=res.timing["restart_s"],
                         total_s=res.timing["total_s"],
                         restarts_accepted=sum(r.accepted for r in res.restarts),
@@ -323,7 +338,8 @@ def merge(paths: list[Path], out: Path) -> None:
     print(summarise(rows))
 
 
-COVERAGE = ("covered", "covered_plain")  # per operator: the interval holds the truth (expanded, plain percentiles)
+# per operator: the interval holds the truth (as given; the bootstrap's plain percentiles; no model margin)
+COVERAGE = ("covered", "covered_plain", "covered_unwidened")
 
 
 def _share(hits: list[bool]) -> str:
@@ -333,9 +349,9 @@ def _share(hits: list[bool]) -> str:
 def summarise(rows: list[dict]) -> str:
     lines = [
         "| task | test | π_sub | m | variant | seeds | mean abs α error (mean ± std over seeds) | paper | "
-        "Spearman (mean) | accuracy / precision | paper | 90 % interval coverage | plain percentiles | untrusted | "
-        "plain percentiles | TP / TN / FP / FN (mean) | Stage 1 s (total) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Spearman (mean) | accuracy / precision | paper | 90 % interval coverage | plain percentiles | no margin | "
+        "untrusted | plain percentiles | TP / TN / FP / FN (mean) | Stage 1 s (total) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def key(r: dict) -> tuple:
@@ -351,12 +367,12 @@ def summarise(rows: list[dict]) -> str:
         if not ok:
             lines.append(
                 f"{head} {len(sel)} | refused ({len(sel)}/{len(sel)}) | {paper_error} | | | {paper_acc_prec} | "
-                f"| | {len(sel)}/{len(sel)} (refused) | | | |"
+                f"| | | {len(sel)}/{len(sel)} (refused) | | | |"
             )
             continue
         e = np.array([r["mean_abs_error"] for r in ok])
         counts = " / ".join(f"{np.mean([r[c] for r in ok]):.0f}" for c in ("TP", "TN", "FP", "FN"))
-        coverage, coverage_plain = (_share([c for r in ok for c in r.get(name, [])]) for name in COVERAGE)
+        coverage, coverage_plain, coverage_unwidened = (_share([c for r in ok for c in r.get(n, [])]) for n in COVERAGE)
         flagged = sum(1 for r in sel if "refused" in r or not r.get("trust", {}).get("trusted", True))
         plain = [r for r in ok if "trusted_plain" in r]
         flagged_plain = f"{sum(not r['trusted_plain'] for r in plain)}/{len(plain)}" if plain else "-"
@@ -366,7 +382,8 @@ def summarise(rows: list[dict]) -> str:
             f"{f' ({len(sel) - len(ok)} refused)' if len(ok) < len(sel) else ''} | {paper_error} | "
             f"{np.mean(spear) if spear else float('nan'):.2f} | "
             f"{np.mean([r['accuracy'] for r in ok]):.4f} / {np.mean([r['precision'] for r in ok]):.4f} | "
-            f"{paper_acc_prec} | {coverage} | {coverage_plain} | {flagged}/{len(sel)} | {flagged_plain} | {counts} | "
+            f"{paper_acc_prec} | {coverage} | {coverage_plain} | {coverage_unwidened} | {flagged}/{len(sel)} | "
+            f"{flagged_plain} | {counts} | "
             f"{np.mean([r['total_s'] for r in ok]):.1f} |"
         )
     contested = [r for r in rows if "alpha_one_fit" in r]

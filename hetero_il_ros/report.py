@@ -558,14 +558,15 @@ def _alignment_html(data: ReportData) -> str:
 
 def _per_operator_html(model_choice: dict | None) -> str:
     """What each contested operator's α̂ was taken from, with the answers behind it (core/rival.py); ''
-    when none. A record without the two fits' α̂ shows the answers and the fit taken alone."""
+    when none. A record without the two fits' α̂ shows the answers and the fit taken alone; one without
+    the fits' names (written before they were recorded) has them in its keys."""
     contested = (model_choice or {}).get("per_operator")
     if not contested:
         return ""
     if not contested["operators"]:
         return f"<p>{html.escape(contested['reason'])}.</p>"
     first = next(iter(contested["operators"].values()))
-    fits = [k.removesuffix("_right") for k in first if k.endswith("_right")]
+    fits = contested.get("fits") or [k.removesuffix("_right") for k in first if k.endswith("_right")]
     columns = [f + "_right" for f in fits]
     head = "".join(f"<th>{html.escape(f)} labels right</th>" for f in fits)
     if "alpha" in first:

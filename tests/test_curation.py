@@ -422,7 +422,8 @@ def test_report_from_a_stage1_result(tmp_path, fast_config):
     # a run whose expert weighed two fits per operator (core/rival.py) shows what each α̂ was taken from
     entry = {"asked": 5, "consensus_right": 1, "mixture_right": 4, "consensus_alpha": 0.9, "mixture_alpha": 0.4}
     entry |= {"alpha": 0.5, "kept": "1/5 consensus, 4/5 mixture"}
-    choice = {"per_operator": {"operators": {"demo_0": entry}, "reason": "weighed 'demo_0' 1/5 consensus"}}
+    contested = {"fits": ["consensus", "mixture"], "operators": {"demo_0": entry}}
+    choice = {"per_operator": {**contested, "reason": "weighed 'demo_0' 1/5 consensus"}}
     write_report(tmp_path / "c.html", replace(data, trust=trust, model_choice=choice))
     text = (tmp_path / "c.html").read_text()
     assert "<p>weighed &#x27;demo_0&#x27; 1/5 consensus.</p>" in text

@@ -211,6 +211,7 @@ def test_a_rival_fit_is_weighed_per_operator_by_the_answers_on_the_samples_the_t
     asked = {q.demonstrator_id for q in queries if q.contested}
     assert asked == {dataset.ids[i] for i in np.flatnonzero(apart)}
     kept = contested.aligned(decide(queries, careful(queries)), dataset)
+    assert kept.model_choice["per_operator"]["fits"] == ["consensus", "mixture"]
     record = kept.model_choice["per_operator"]["operators"]
     for i, demo_id in enumerate(dataset.ids):
         if apart[i]:  # the two fits' α̂ weighed by the share of its answers each got right

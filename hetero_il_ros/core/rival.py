@@ -80,7 +80,8 @@ def weigh_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -
             "kept": _taken_from(names, right, rival_right),
         }
     reason = _reason(names, record)
-    choice = {**(own.model_choice or {}), "per_operator": {"operators": record, "reason": reason}}
+    per_operator = {"fits": list(names), "operators": record, "reason": reason}
+    choice = {**(own.model_choice or {}), "per_operator": per_operator}
     if not taken:
         own.model_choice = choice
         own.rival = None

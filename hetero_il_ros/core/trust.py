@@ -262,15 +262,16 @@ def all_or_nothing(alpha: np.ndarray) -> bool:
     return bool(np.all(np.minimum(alpha, 1.0 - alpha) <= ALL_OR_NOTHING))
 
 
-def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True) -> Trust:
+def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True, widen: bool = True) -> Trust:
     """The intervals and the verdict (module docstring) for `result` on the fleet it was fitted to;
-    `expanded=False` takes the bootstrap's plain percentiles (bench/stage1.py compares the two)."""
+    `expanded=False` takes the bootstrap's plain percentiles and `widen=False` leaves out a mixture fit's
+    MIXTURE_MARGIN (bench/stage1.py compares each with the default)."""
     values = per_sample_expertise(result)
     groups = [d.episodes for d in dataset]
     boot_low, boot_high = bootstrap_intervals(values, groups, seed=result.config.seed, expanded=expanded)
     fit_low, fit_high = restart_range(result)
     label_low, label_high = labelling_range(result)
-    margin = MIXTURE_MARGIN if result.config.model == "mixture" else 0.0  # the model's error (MIXTURE_MARGIN)
+    margin = MIXTURE_MARGIN if widen and result.config.model == "mixture" else 0.0  # the model's error (MIXTURE_MARGIN)
     low = np.clip(np.minimum.reduce([boot_low, fit_low, label_low]) - margin, 0.0, 1.0)
     high = np.clip(np.maximum.reduce([boot_high, fit_high, label_high]) + margin, 0.0, 1.0)
     reasons = []
