@@ -8,7 +8,7 @@ measure the fleet's precision, not any operator's; and where both fits of a laps
 operator's failures optimal alike, no answer reaches them (core/rival.py weighs only where the two
 part). Drawn per operator instead, k from the samples its fit calls optimal and k from those it
 calls suboptimal, the answers estimate that operator's own share of truly optimal samples in each
-label, p and q, and so its α directly:
+label, p and q, and so its α directly (a stratified estimate, the fit's labels the strata):
 
     α = c · p + (1 - c) · q,   c = the share of its samples called optimal.
 
@@ -19,9 +19,9 @@ and the expected error of any rule follows exactly, summed over every outcome. A
 probability e confirms with probability p(1 - e) + (1 - p)e (--expert-error). Rules, per operator:
 
 - fit: α̂ as stored (no checks);
-- checks: c · p̂ + (1 - c) · q̂ from the answers alone;
-- shrunk: the fit's α̂ and the checks' estimate weighed a0 : k, a prior of a0 answers' worth (--prior)
-  on the fit.
+- checks: K answers per operator (--answers), split equally between its two labels or in proportion
+  to their sizes, and α̃ = c · p̂ + (1 - c) · q̂ from the answers, weighed against the fit's α̂ as a
+  prior of a0 answers' worth (--prior; 0: the answers alone).
 """
 
 from __future__ import annotations
@@ -39,11 +39,24 @@ def binomial(k: int, p: float) -> np.ndarray:
     return np.array([comb(k, j) * p**j * (1 - p) ** (k - j) for j in range(k + 1)])
 
 
-def expected_errors(
-    cells: list[int], alpha_hat: float, k: int, prior: float, expert_error: float
-) -> tuple[float, float, float]:
-    """One operator's expected |α̃ - α| for the fit, the checks alone and the shrunk estimate, with k
-    checks of each label; `cells` is its [TP, FP, FN, TN]."""
+def allocate(cells: list[int], answers: int, split: str) -> tuple[int, int]:
+    """How many of an operator's `answers` check the samples its fit calls optimal and how many those
+    called suboptimal: `equal` halves them, `proportional` follows the two labels' shares (at least
+    one each where both labels have samples)."""
+    tp, fp, fn, tn = cells
+    called, rest = tp + fp, fn + tn
+    if not called or not rest:
+        return (answers, 0) if called else (0, answers)
+    if split == "equal":
+        return answers // 2, answers - answers // 2
+    k = min(max(1, round(answers * called / (called + rest))), answers - 1)
+    return k, answers - k
+
+
+def expected_errors(cells: list[int], alpha_hat: float, kp: int, kq: int, prior: float, expert_error: float) -> float:
+    """One operator's expected |α̃ - α|, with kp checks of the samples its fit calls optimal and kq of
+    the rest, α̃ the fit's α̂ and the checks' estimate weighed prior : kp + kq; `cells` is its
+    [TP, FP, FN, TN]."""
     tp, fp, fn, tn = cells
     n = tp + fp + fn + tn
     truth, called = (tp + fn) / n, (tp + fp) / n
@@ -51,22 +64,20 @@ def expected_errors(
     q = fn / (fn + tn) if fn + tn else 0.0
     seen_p = p * (1 - expert_error) + (1 - p) * expert_error
     seen_q = q * (1 - expert_error) + (1 - q) * expert_error
-    kp, kq = (k if tp + fp else 0), (k if fn + tn else 0)  # a label nobody has is not checked
-    checks = shrunk = 0.0
+    error = 0.0
     for x, px in enumerate(binomial(kp, seen_p)):
         for y, py in enumerate(binomial(kq, seen_q)):
-            estimate = called * (x / kp if kp else 0.0) + (1 - called) * (y / kq if kq else 0.0)
-            both = (prior * alpha_hat + k * estimate) / (prior + k)
-            checks += px * py * abs(estimate - truth)
-            shrunk += px * py * abs(both - truth)
-    return abs(alpha_hat - truth), checks, shrunk
+            # a label with no check keeps the fit's reading of it: all optimal, or none
+            estimate = called * (x / kp if kp else 1.0) + (1 - called) * (y / kq if kq else 0.0)
+            error += px * py * abs((prior * alpha_hat + (kp + kq) * estimate) / (prior + kp + kq) - truth)
+    return error
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", type=Path, nargs="+", help="bench/stage1.py result files with operator_confusion")
-    parser.add_argument("--k", type=int, nargs="+", default=[3, 5, 10], help="checks of each label per operator")
-    parser.add_argument("--prior", type=float, nargs="+", default=[5.0, 10.0], help="answers' worth of the fit")
+    parser.add_argument("--answers", type=int, nargs="+", default=[4, 6, 10], help="checks per operator")
+    parser.add_argument("--prior", type=float, nargs="+", default=[0.0, 5.0, 10.0], help="answers' worth of the fit")
     parser.add_argument("--expert-error", type=float, default=0.0, help="P(the expert answers wrongly)")
     args = parser.parse_args()
     rows = [
@@ -84,18 +95,19 @@ def main() -> None:
         fit[r["env"]].extend(abs(a - b) for a, b in zip(r["alpha_hat"], r["alpha_true"], strict=True))
     cells = [f"{np.mean(fit[t]):.3f}" for t in tasks]
     print("| fit | 0 | " + " | ".join(cells) + f" | {np.mean([e for t in tasks for e in fit[t]]):.3f} |")
-    for k in args.k:
-        for prior in [0.0, *args.prior]:
-            errors = {t: [] for t in tasks}
-            for r in rows:
-                for cell, hat in zip(r["operator_confusion"], r["alpha_hat"], strict=True):
-                    _, alone, shrunk = expected_errors(cell, hat, k, prior, args.expert_error)
-                    errors[r["env"]].append(alone if prior == 0 else shrunk)
-            name = f"checks, k = {k}" if prior == 0 else f"shrunk, k = {k}, prior {prior:g}"
-            answers = 2 * k * len(rows[0]["alpha_true"])
-            every = np.mean([e for t in tasks for e in errors[t]])
-            cells = [f"{np.mean(errors[t]):.3f}" for t in tasks]
-            print(f"| {name} | {answers} | " + " | ".join(cells) + f" | {every:.3f} |")
+    for answers in args.answers:
+        for split in ("equal", "proportional"):
+            for prior in args.prior:
+                errors = {t: [] for t in tasks}
+                for r in rows:
+                    for cell, hat in zip(r["operator_confusion"], r["alpha_hat"], strict=True):
+                        kp, kq = allocate(cell, answers, split)
+                        errors[r["env"]].append(expected_errors(cell, hat, kp, kq, prior, args.expert_error))
+                name = f"{answers} per operator, {split}, prior {prior:g}"
+                per_fleet = answers * len(rows[0]["alpha_true"])
+                every = np.mean([e for t in tasks for e in errors[t]])
+                cells = [f"{np.mean(errors[t]):.3f}" for t in tasks]
+                print(f"| {name} | {per_fleet} | " + " | ".join(cells) + f" | {every:.3f} |")
 
 
 if __name__ == "__main__":
