@@ -65,6 +65,8 @@ def main() -> None:
         cells = [f"{covered(by_task[t], m):.3f}" for t in tasks]
         held = sum(gap <= m - stored + 1e-12 for gap, stored in every)
         print(f"| {m:g} | " + " | ".join(cells) + f" | {covered(every, m):.3f} ({held}/{len(every)}) |")
+    if len(tasks) < 2:
+        return
     print(f"\nleft out | margin holding {LEVEL:.0%} of the other tasks | coverage of the task left out")
     for t in tasks:
         rest = [e for u in tasks if u != t for e in by_task[u]]

@@ -73,17 +73,18 @@ ALL_OR_NOTHING = 0.01
 # outside (23 of the 31 by at most 0.05). So a mixture fit's intervals are widened by MIXTURE_MARGIN
 # on each side, the model's own error: 106 of 114 then (bench/mixture_margin.py). Calibrated on three
 # tasks and tried on the fourth, the margin that held 90 % of the three was 0.027-0.047 and held 80-100 %
-# of the fourth; MIXTURE_MARGIN is the largest of those, rounded up.
+# of the fourth; MIXTURE_MARGIN is the largest of those, rounded up. On 8 fleets it was not chosen on
+# (seeds 5 and 6 of every task) it took the intervals from 30 to 42 of 48 operators.
 MIXTURE_MARGIN = 0.05
-# Its α̂ are still off by 0.066 on average there, so every mixture fit stays untrusted. The words say
-# the α̂ may be off, not that the intervals are narrow: a fit whose restarts part has intervals too wide
-# to act on as well (a second reason), and both hold.
+# Its α̂ are still off by 0.066 on average there and 0.104 on those 8 (0.347 on one), so every
+# mixture fit stays untrusted. The words say the α̂ may be off, not that the intervals are narrow: a
+# fit whose restarts part has intervals too wide to act on as well (a second reason), and both hold.
 MIXTURE_INTERVALS = (
-    "the mixture model, which scores skill that switches inside episodes, is off by about 0.07 on average "
-    f"on the benchmark's lapsing fleets, and its intervals are widened by {MIXTURE_MARGIN:g} on each side for "
-    "that error, which made 90 % intervals hold the truth for 93 % of operators there; on a task it was not "
-    "measured on they may hold it less often: read α̂ as approximate, or record episodes in which each "
-    "operator's skill is steady"
+    "the mixture model, which scores skill that switches inside episodes, was off by 0.07-0.10 on average on "
+    "the benchmark's lapsing fleets (by 0.35 on one), and its intervals are widened by "
+    f"{MIXTURE_MARGIN:g} on each side for that error, with which 90 % intervals held the truth for 88-93 % "
+    "of operators there; on other fleets they may hold it less often: read α̂ as approximate, or record "
+    "episodes in which each operator's skill is steady"
 )
 
 
