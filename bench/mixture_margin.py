@@ -39,8 +39,9 @@ def misses(paths: list[Path]) -> dict[str, list[tuple[float, float]]]:
 
 
 def covered(entries: list[tuple[float, float]], margin: float) -> float:
-    """Share of operators held by intervals widened to `margin` (NaN where some already hold more)."""
-    if any(stored > margin for _, stored in entries):
+    """Share of operators held by intervals widened to `margin` (NaN where some already hold more: a
+    bench/stage1.py row keeps their coverage without it as `covered_unwidened`)."""
+    if any(stored > margin + 1e-12 for _, stored in entries):
         return float("nan")
     return float(np.mean([gap <= margin - stored + 1e-12 for gap, stored in entries]))
 
@@ -62,6 +63,9 @@ def main() -> None:
     print("| margin | " + " | ".join(tasks) + " | all |")
     print("|---" * (len(tasks) + 2) + "|")
     for m in args.margins:
+        if np.isnan(covered(every, m)):  # some intervals already hold a wider margin than m
+            print(f"| {m:g} | " + " | ".join("–" for _ in tasks) + " | – (below a stored margin) |")
+            continue
         cells = [f"{covered(by_task[t], m):.3f}" for t in tasks]
         held = sum(gap <= m - stored + 1e-12 for gap, stored in every)
         print(f"| {m:g} | " + " | ".join(cells) + f" | {covered(every, m):.3f} ({held}/{len(every)}) |")
