@@ -67,7 +67,9 @@ def test_stage1_learns_the_same_expertise_in_both_precisions(fast_config):
     }
     for alpha in alphas.values():
         assert np.abs(alpha - true_alpha).mean() < 0.02
-    assert np.abs(alphas["float32"] - alphas["bfloat16"]).max() < 0.01  # measured: 0.001
+    # measured: 0.001 on the Intel Xeon (AVX-512); 0.015 on an AMD EPYC with AVX512-BF16, where the two
+    # runs part early and bfloat16 ends the nearer to the truth (mean abs error 0.010 against 0.012)
+    assert np.abs(alphas["float32"] - alphas["bfloat16"]).max() < 0.025
 
 
 def test_refinement_moves_f_the_same_way_in_both_precisions():

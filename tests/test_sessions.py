@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ from hetero_il_ros.app.training import POLICY, Expertise, Report, TrainerSetting
 from hetero_il_ros.core.alignment import AlignmentStatus, GroundTruthOracle
 from hetero_il_ros.core.dataset import FleetDataset, GroundTruth
 from hetero_il_ros.core.samples import Samples
+from hetero_il_ros.core.stage1_base import Stage1Result
 from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
@@ -89,6 +91,56 @@ def test_scoring_collects_fits_awaits_the_verdict_publishes_and_saves_the_exchan
     assert meta["alignment_answers"] == list(answers) and meta["alignment_answered_by"] == ANSWERED_BY
     part = session.scores("demo_1", 10, 20)
     np.testing.assert_array_equal(part.scores, published[0].result.scores[1][10:20])
+    session.close()
+
+
+def test_while_a_verdict_is_applied_the_services_answer_from_the_result_published_before(
+    tmp_path, fleet, fast_config, monkeypatch
+):
+    """Applying a verdict (which can train f anew) holds nothing the other services need: scores and
+    queries answer meanwhile, a second verdict and the verdict timeout are held off, and the verdict
+    then publishes as it would have. The real `aligned` runs, gated so the test sees the middle."""
+    dataset, truth, _ = fleet
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3, verdict_timeout_s=1.0)
+    session = ScoringSession(settings, fast_config, LOG, published.append)
+    source = assembled(dataset)
+    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, tick=lambda: session.tick(source))
+    before = [s.copy() for s in session.result.scores]
+    asked, other = session.query(0), session.query(0)
+    answers = GroundTruthOracle(session.dataset, truth)(asked.queries)
+    gate, entered = threading.Event(), threading.Event()
+    aligned = Stage1Result.aligned
+
+    def gated(result, outcome, data):
+        entered.set()
+        assert gate.wait(60)
+        return aligned(result, outcome, data)
+
+    monkeypatch.setattr(Stage1Result, "aligned", gated)
+    took = []
+    applying = threading.Thread(target=lambda: took.append(session.verdict(asked.query_id, answers, False)))
+    applying.start()
+    assert entered.wait(30)
+    t0 = time.monotonic()
+    part = session.scores("demo_1", 0, 20)
+    assert part.ok and np.array_equal(part.scores, before[1][:20])
+    assert session.query(0).ok
+    second = session.verdict(other.query_id, answers, False)
+    assert not second.ok and "another verdict is being applied" in second.message
+    assert time.monotonic() - t0 < 5.0  # answered at once, not after the verdict
+    assert session.training() and session.message == "applying the expert's verdict"
+    time.sleep(1.0)  # the verdict timeout passes while the verdict is applied: it must not publish
+    session.tick(source)
+    assert not published and session.phase == ScorerPhase.AWAITING_VERDICT
+    gate.set()
+    applying.join(60)
+    assert took[0].ok and took[0].message.startswith("expert verdict: ")
+    assert len(published) == 1 and published[0].run_id.endswith("-r1")
+    assert published[0].result.alignment.status in ("verified", "flipped")
+    assert session.phase == ScorerPhase.DONE and not session.training()
+    late = session.verdict(other.query_id, answers, True)  # asked before r1: stale
+    assert not late.ok and "was asked before the result now published" in late.message
     session.close()
 
 

@@ -12,7 +12,9 @@ The scorer node feeds it the reassembled fleet and drives `tick` from a timer; i
 - await verdict: one verdict per fit; a later one must set `override` (logged as a warning). A
   query asks for at most MAX_QUERY_SAMPLES samples, expires after `query_ttl_s`, and at most
   `max_open_queries` are kept (the oldest is dropped first); an answered, expired or dropped id is
-  told so. No verdict within `verdict_timeout_s`: published with alignment `timeout`.
+  told so. No verdict within `verdict_timeout_s`: published with alignment `timeout`. Applying a
+  verdict (it can train f anew) runs outside the session's lock on a copy of the result: the other
+  services answer from the published result meanwhile, and a second verdict is refused until it is done.
 - publish: results go to `output_dir` (model/, scores.npz, expertise.json, trust.json), with the
   alignment queries asked and the answers given, so a report shows them as they were.
 - live view: with `viewer` set (viewer.py), the fit's progress and every published result also go
@@ -21,6 +23,7 @@ The scorer node feeds it the reassembled fleet and drives `tick` from a timer; i
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import time
@@ -34,7 +37,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from hetero_il_ros.app.contracts import ALIGNMENT_QUERY, ALIGNMENT_VERDICT, Log, ScorerPhase
+from hetero_il_ros.app.contracts import ALIGNMENT_QUERY, ALIGNMENT_VERDICT, SCORER_EXPERTISE, Log, ScorerPhase
 from hetero_il_ros.app.output_folder import take_output_folder
 from hetero_il_ros.app.settings import ScorerSettings, ViewerSettings
 from hetero_il_ros.core.alignment import MAX_QUERY_SAMPLES, AlignmentOutcome, AlignmentQuery, AlignmentStatus, decide
@@ -125,6 +128,8 @@ class ScoringSession:
         self._verdict: str | None = None  # the verdict this fit has had, as told to the user
         self._deadline = math.inf
         self._lock = threading.Lock()
+        self._idle = threading.Event()  # cleared while a verdict is being applied
+        self._idle.set()
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -229,11 +234,12 @@ class ScoringSession:
             raise _Stopped
 
     def close(self) -> None:
-        """Stop the fit at its next epoch and wait for the thread, so that the caller never shuts down
-        under a running torch thread (that aborted with SIGABRT)."""
+        """Stop the fit at its next epoch and wait for the thread, and for a verdict being applied, so
+        that the caller never shuts down under a running torch thread (that aborted with SIGABRT)."""
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=STOP_JOIN_S)
+        self._idle.wait(timeout=STOP_JOIN_S)
         if self.viewer is not None:
             self.viewer.close(self.message if self.phase == ScorerPhase.FAILED else "")
             if self.viewer.stream_error:
@@ -242,7 +248,8 @@ class ScoringSession:
             self._folder.release()
 
     def training(self) -> bool:
-        return self._worker is not None and self._worker.is_alive()
+        """Whether f is being trained: by the fit, or by a verdict being applied."""
+        return (self._worker is not None and self._worker.is_alive()) or not self._idle.is_set()
 
     # -- publish -----------------------------------------------------------------------------------
     def _run_record(self) -> dict:
@@ -297,43 +304,41 @@ class ScoringSession:
             self._closed.popitem(last=False)
 
     def verdict(self, query_id: str, answers: Sequence[bool], override: bool) -> Answer:
-        """The expert's answers to query `query_id`: flip or keep f, save, publish; a refusal changes nothing."""
+        """The expert's answers to query `query_id`: flip or keep f, save, publish; a refusal changes nothing.
+
+        Applying them can train f anew (a rival fit weighed per operator, core/rival.py: tens of seconds
+        on a large fleet), so that runs on a copy of the result outside the session's lock: `query` and
+        `scores` answer from the result published until then, and a second verdict meanwhile is refused.
+        """
+        answers = list(answers)
         with self._lock:
-            self._expire_queries()
-            entry = self._queries.get(query_id)
-            if entry is None:
-                why = self._closed.get(query_id)
-                if why:
-                    return Answer(False, f"query_id {query_id!r} {why}; call {ALIGNMENT_QUERY.used} for a new one")
-                return Answer(
-                    False, f"unknown query_id {query_id!r}: call {ALIGNMENT_QUERY.used} first and quote its id"
-                )
-            if entry.revision != self.revision:
-                return Answer(
-                    False,
-                    f"query_id {query_id!r} was asked before the result now published ({self.run_id}-r{self.revision}, "
-                    f"after a verdict or a timeout): its predicted labels may be stale; call {ALIGNMENT_QUERY.used} "
-                    "for a new one",
-                )
-            answers = list(answers)
-            if len(answers) != len(entry.queries):
-                return Answer(
-                    False, f"{len(answers)} answers for {len(entry.queries)} samples: answer every sample once"
-                )
-            if self._verdict is not None and not override:
-                return Answer(
-                    False,
-                    f"this model already has its verdict, {self._verdict}; to replace it, submit again with "
-                    "override: true",
-                )
-            replaced, fitted = self._verdict, self.result.config.model
-            self.result = kept = self.result.aligned(decide(entry.queries, answers), self.dataset)
-            outcome = kept.alignment  # as applied, to the fit kept
+            entry, refusal = self._verdict_entry(query_id, answers, override)
+            if refusal is not None:
+                return refusal
             del self._queries[query_id]
             self._close(query_id, "is already answered")
+            fitted, replaced, candidate = self.result.config.model, self._verdict, copy.deepcopy(self.result)
+            deadline, message = self._deadline, self.message
+            self._deadline, self.message = math.inf, "applying the expert's verdict"
+            self._idle.clear()
+        try:
+            kept = candidate.aligned(decide(entry.queries, answers), self.dataset)
+        except Exception as err:  # the caller's thread must not take the session's state down with it
+            self.log.error(f"applying the verdict on query {query_id!r} failed:\n{traceback.format_exc()}")
+            with self._lock:
+                self._deadline, self.message = deadline, message
+            self._idle.set()
+            return Answer(
+                False,
+                f"applying the verdict failed ({type(err).__name__}: {err}); the result published before stands: "
+                f"call {ALIGNMENT_QUERY.used} for a new query to answer",
+            )
+        with self._lock:
+            self.result, outcome = kept, kept.alignment  # as applied, to the fit kept
             self._publish_results()
             self._verdict = outcome.describe()
-        self.phase = ScorerPhase.DONE
+            self.phase = ScorerPhase.DONE
+        self._idle.set()
         self.message = f"expert verdict: {outcome.describe()}"
         contested = (kept.model_choice or {}).get("per_operator")
         if kept.config.model != fitted:
@@ -347,6 +352,44 @@ class ScoringSession:
         if outcome.advice:
             self.log.warning(outcome.advice)
         return Answer(True, self.message, flipped=outcome.flipped)
+
+    def _verdict_entry(
+        self, query_id: str, answers: Sequence[bool], override: bool
+    ) -> tuple[_OpenQuery | None, Answer | None]:
+        """The open query these answers are for, or the refusal that says why they cannot be taken
+        (caller holds the lock)."""
+        if not self._idle.is_set():
+            return None, Answer(
+                False,
+                f"another verdict is being applied: its result comes on {SCORER_EXPERTISE.used}; to replace it, "
+                "submit again after that with override: true",
+            )
+        self._expire_queries()
+        entry = self._queries.get(query_id)
+        if entry is None:
+            why = self._closed.get(query_id)
+            if why:
+                return None, Answer(False, f"query_id {query_id!r} {why}; call {ALIGNMENT_QUERY.used} for a new one")
+            return None, Answer(
+                False, f"unknown query_id {query_id!r}: call {ALIGNMENT_QUERY.used} first and quote its id"
+            )
+        if entry.revision != self.revision:
+            return None, Answer(
+                False,
+                f"query_id {query_id!r} was asked before the result now published ({self.run_id}-r{self.revision}, "
+                f"after a verdict or a timeout): its predicted labels may be stale; call {ALIGNMENT_QUERY.used} "
+                "for a new one",
+            )
+        if len(answers) != len(entry.queries):
+            return None, Answer(
+                False, f"{len(answers)} answers for {len(entry.queries)} samples: answer every sample once"
+            )
+        if self._verdict is not None and not override:
+            return None, Answer(
+                False,
+                f"this model already has its verdict, {self._verdict}; to replace it, submit again with override: true",
+            )
+        return entry, None
 
     def scores(self, demonstrator_id: str, start: int, stop: int) -> Answer:
         """Scores start..stop (stop 0: to the end) of one demonstrator."""

@@ -10,7 +10,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import rclpy
@@ -18,6 +18,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from hetero_il_ros.app.contracts import EXIT_FAILED
 from hetero_il_ros.app.output_folder import OutputFolderError
@@ -130,6 +131,22 @@ def chunk_from_msg(msg) -> Chunk:
         last=msg.last,
         total_samples=msg.total_samples,
     )
+
+
+async def off_the_executor(work: Callable[..., Any], *args: Any) -> Any:
+    """`work(*args)` in a thread of its own, awaited: a service callback that awaits this (an `async def`
+    in a callback group of its own) lets the node's one executor thread go on serving the other
+    callbacks (status timer, other services, a stop) while the work runs."""
+    done = Future()
+
+    def target() -> None:
+        try:
+            done.set_result(work(*args))
+        except BaseException as err:  # handed to the awaiting callback, which rclpy reports
+            done.set_exception(err)
+
+    threading.Thread(target=target, name=getattr(work, "__name__", "work"), daemon=True).start()
+    return await done
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> int:

@@ -15,6 +15,7 @@ import time
 import torch
 from hetero_il_msgs.msg import FleetExpertise, ScoreChunk, ScorerStatus
 from hetero_il_msgs.srv import GetAlignmentQuery, GetScores, SubmitAlignmentVerdict
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
 from hetero_il_ros.app import contracts as names
@@ -22,7 +23,15 @@ from hetero_il_ros.app.contracts import ScorerPhase
 from hetero_il_ros.app.scoring import Results, ScoringSession
 from hetero_il_ros.app.settings import ScorerSettings, Stage1Settings, ViewerSettings
 from hetero_il_ros.bag_io.fleet_options import declare_fleet_parameters
-from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, STATUS, f32, run_then_leave_if_busy
+from hetero_il_ros.nodes.common import (
+    FAILED_EXIT_S,
+    LATCHED,
+    REPLAYED_STREAM,
+    STATUS,
+    f32,
+    off_the_executor,
+    run_then_leave_if_busy,
+)
 from hetero_il_ros.nodes.fleet_input import fleet_source
 from hetero_il_ros.nodes.parameters import declare_settings
 from hetero_il_ros.nodes.scorer_messages import alignment_samples, expertise_msg, score_chunks, status_msg
@@ -51,7 +60,14 @@ class ScorerNode(Node):
         self._expertise = self.create_publisher(FleetExpertise, names.SCORER_EXPERTISE.provided, LATCHED)
         self._scores = self.create_publisher(ScoreChunk, names.SCORER_SCORES.provided, REPLAYED_STREAM)
         self.create_service(GetAlignmentQuery, names.ALIGNMENT_QUERY.provided, self._on_query)
-        self.create_service(SubmitAlignmentVerdict, names.ALIGNMENT_VERDICT.provided, self._on_verdict)
+        # applying a verdict can train f for tens of seconds: its callback awaits that off the executor,
+        # in a group of its own (a second verdict meanwhile is answered at once, with a refusal)
+        self.create_service(
+            SubmitAlignmentVerdict,
+            names.ALIGNMENT_VERDICT.provided,
+            self._on_verdict,
+            callback_group=ReentrantCallbackGroup(),
+        )
         self.create_service(GetScores, names.GET_SCORES.provided, self._on_get_scores)
         self.create_timer(0.5, self._tick)
         self.get_logger().info(
@@ -81,8 +97,9 @@ class ScorerNode(Node):
         response.samples = alignment_samples(a.queries)
         return response
 
-    def _on_verdict(self, request: SubmitAlignmentVerdict.Request, response: SubmitAlignmentVerdict.Response):
-        a = self.session.verdict(request.query_id, request.label_correct, request.override)
+    async def _on_verdict(self, request: SubmitAlignmentVerdict.Request, response: SubmitAlignmentVerdict.Response):
+        answers = list(request.label_correct)
+        a = await off_the_executor(self.session.verdict, request.query_id, answers, request.override)
         response.accepted, response.flipped, response.message = a.ok, a.flipped, a.message
         return response
 
