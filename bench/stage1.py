@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from interval_coverage import COVERAGE, assessed
 from one_fit import one_fit_error
 from run_meta import run_meta
 
@@ -43,7 +44,6 @@ from hetero_il_ros.core.fleet_sim import (
     table6_alphas,
 )
 from hetero_il_ros.core.operators import load_calibration
-from hetero_il_ros.core.trust import assess
 
 VARIANTS = {  # the paper's model unless a variant names another
     "paper": Stage1Config(model="paper", e_step="hard", pool="sample"),  # Table 13 as written
@@ -279,17 +279,13 @@ def main() -> None:
                         continue
                     err = np.abs(res.alpha - true_alpha)
                     aligned = res.alignment.answered
-                    trust = assess(res, dataset)
-                    plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
-                    unwidened = assess(res, dataset, widen=False)  # without the model's margin, beside
+                    trust, plain, covered = assessed(res, dataset, true_alpha)
                     row.update(
                         alpha_hat=res.alpha.tolist(),
                         mean_abs_error=float(err.mean()),
                         spearman=spearman(res.alpha, true_alpha),
                         trust=trust.summary(),
-                        covered=((trust.low <= true_alpha) & (true_alpha <= trust.high)).tolist(),
-                        covered_plain=((plain.low <= true_alpha) & (true_alpha <= plain.high)).tolist(),
-                        covered_unwidened=((unwidened.low <= true_alpha) & (true_alpha <= unwidened.high)).tolist(),
+                        **covered,
                         trusted_plain=plain.trusted,
                         alignment=res.alignment.status,
                         label_precision=res.alignment.label_precision,
@@ -336,10 +332,6 @@ def merge(paths: list[Path], out: Path) -> None:
     meta = {"merged_from": [str(p) for p in paths], "commands": commands, "date": date.today().isoformat()}
     atomic_write_text(out, json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(summarise(rows))
-
-
-# per operator: the interval holds the truth (as given; the bootstrap's plain percentiles; no model margin)
-COVERAGE = ("covered", "covered_plain", "covered_unwidened")
 
 
 def _share(hits: list[bool]) -> str:

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from interval_coverage import COVERAGE, assessed
 from one_fit import one_fit_error
 from run_meta import run_meta
 
@@ -50,7 +51,6 @@ from hetero_il_ros.core.errors import NotIdentifiableError
 from hetero_il_ros.core.fleet_sim import suboptimal_policies, table6_alphas
 from hetero_il_ros.core.operators import load_calibration
 from hetero_il_ros.core.stage1_config import MODELS
-from hetero_il_ros.core.trust import assess
 
 
 @dataclass(frozen=True)
@@ -125,8 +125,7 @@ def _fit_row(kind: str, seed: int, model: str, dataset, labels, truth: np.ndarra
             arrays = {"scores": np.concatenate(res.scores), "optimal": np.concatenate(labels.aligned(dataset))}
             arrays.update(sizes=dataset.sizes, alpha_hat=res.alpha, alpha_true=truth)
             atomic_savez(args.scores / f"{kind}_s{seed}_{model}.npz", arrays)
-        verdict = assess(res, dataset)
-        plain = assess(res, dataset, expanded=False)  # the bootstrap's plain percentiles, beside
+        verdict, plain, covered = assessed(res, dataset, truth)
         row.update(
             alpha_hat=res.alpha.tolist(),
             error=float(np.abs(res.alpha - truth).mean()),
@@ -134,8 +133,7 @@ def _fit_row(kind: str, seed: int, model: str, dataset, labels, truth: np.ndarra
             flagged=not verdict.trusted,
             cautioned=bool(verdict.cautions),
             flagged_plain=not plain.trusted,
-            covered=((verdict.low <= truth) & (truth <= verdict.high)).tolist(),
-            covered_plain=((plain.low <= truth) & (truth <= plain.high)).tolist(),
+            **covered,
             model=res.config.model,
             model_choice=res.model_choice,
             alignment=res.alignment.status,
@@ -156,7 +154,7 @@ def _table(rows: list[dict], model: str, kinds: list[str]) -> None:
     print(f"\nmodel {model}")
     print(
         "| fleet | seeds | refused | untrusted | flagged | cautioned | flagged, plain percentiles | "
-        "interval coverage | plain percentiles |\n|---|---|---|---|---|---|---|---|---|"
+        "interval coverage | plain percentiles | no margin |\n|---|---|---|---|---|---|---|---|---|---|"
     )
     for kind in kinds:
         sel = [r for r in rows if r["kind"] == kind]
@@ -164,12 +162,10 @@ def _table(rows: list[dict], model: str, kinds: list[str]) -> None:
         flagged = sum(r["flagged"] for r in sel)
         flagged_plain = sum(r.get("flagged_plain", True) for r in sel)
         cautioned = sum(r.get("cautioned", False) for r in sel)
-        coverage = [
-            np.mean([c for r in sel for c in r.get(name, [])] or [np.nan]) for name in ("covered", "covered_plain")
-        ]
+        coverage = [np.mean([c for r in sel for c in r.get(name, [])] or [np.nan]) for name in COVERAGE]
         print(
             f"| {kind} | {len(sel)} | {refused} | {flagged - refused} | {flagged}/{len(sel)} | "
-            f"{cautioned}/{len(sel)} | {flagged_plain}/{len(sel)} | {coverage[0]:.2f} | {coverage[1]:.2f} |"
+            f"{cautioned}/{len(sel)} | {flagged_plain}/{len(sel)} | " + " | ".join(f"{c:.2f}" for c in coverage) + " |"
         )
     contested = [r for r in rows if "one_fit_error" in r]
     if contested:
