@@ -144,6 +144,41 @@ def test_while_a_verdict_is_applied_the_services_answer_from_the_result_publishe
     session.close()
 
 
+def test_a_verdict_that_fails_to_apply_changes_nothing_and_a_new_query_can_be_answered(
+    tmp_path, fleet, fast_config, monkeypatch
+):
+    """A fault while the answers are applied (here: raised from inside `aligned`) is the caller's
+    refusal with its reason: nothing published, the saved run byte-identical, the session still
+    awaiting a verdict, that query closed with why, and a new query answered as usual."""
+    dataset, truth, _ = fleet
+    published = []
+    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3)
+    session = ScoringSession(settings, fast_config, LOG, published.append)
+    source = assembled(dataset)
+    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, tick=lambda: session.tick(source))
+    saved = {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file()}
+    asked = session.query(0)
+    answers = GroundTruthOracle(session.dataset, truth)(asked.queries)
+    aligned = Stage1Result.aligned
+
+    def failing(result, outcome, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Stage1Result, "aligned", failing)
+    failed = session.verdict(asked.query_id, answers, False)
+    assert not failed.ok and "applying the verdict failed (OSError" in failed.message
+    assert "No space left on device" in failed.message and "nothing changed" in failed.message
+    assert not published and session.phase == ScorerPhase.AWAITING_VERDICT and not session.training()
+    assert {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file()} == saved
+    again = session.verdict(asked.query_id, answers, False)
+    assert not again.ok and "applying that verdict failed" in again.message
+    monkeypatch.setattr(Stage1Result, "aligned", aligned)
+    fresh = session.query(0)
+    took = session.verdict(fresh.query_id, GroundTruthOracle(session.dataset, truth)(fresh.queries), False)
+    assert took.ok and len(published) == 1 and session.phase == ScorerPhase.DONE
+    session.close()
+
+
 def test_without_a_verdict_in_time_the_result_is_published_as_timeout(tmp_path, fleet, fast_config):
     dataset, _, _ = fleet
     published = []

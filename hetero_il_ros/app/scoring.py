@@ -306,9 +306,10 @@ class ScoringSession:
     def verdict(self, query_id: str, answers: Sequence[bool], override: bool) -> Answer:
         """The expert's answers to query `query_id`: flip or keep f, save, publish; a refusal changes nothing.
 
-        Applying them can train f anew (a rival fit weighed per operator, core/rival.py: tens of seconds
-        on a large fleet), so that runs on a copy of the result outside the session's lock: `query` and
-        `scores` answer from the result published until then, and a second verdict meanwhile is refused.
+        Applying them can train f anew (a rival fit weighed per operator, core/rival.py: 4.5 s on 6 × 5000
+        samples with bfloat16, longer on a larger fleet), so that runs on a copy of the result outside the
+        session's lock: `query` and `scores` answer from the result as it stands, and a second verdict
+        meanwhile is refused. If applying fails, the session is as it was and the query is closed.
         """
         answers = list(answers)
         with self._lock:
@@ -322,23 +323,25 @@ class ScoringSession:
             self._deadline, self.message = math.inf, "applying the expert's verdict"
             self._idle.clear()
         try:
-            kept = candidate.aligned(decide(entry.queries, answers), self.dataset)
-        except Exception as err:  # the caller's thread must not take the session's state down with it
-            self.log.error(f"applying the verdict on query {query_id!r} failed:\n{traceback.format_exc()}")
+            try:
+                kept = candidate.aligned(decide(entry.queries, answers), self.dataset)
+            except Exception as err:  # the caller's thread must not take the session's state down with it
+                self.log.error(f"applying the verdict on query {query_id!r} failed:\n{traceback.format_exc()}")
+                with self._lock:
+                    self._deadline, self.message = deadline, message
+                    self._close(query_id, "was answered, but applying that verdict failed")
+                return Answer(
+                    False,
+                    f"applying the verdict failed ({type(err).__name__}: {err}); nothing changed: call "
+                    f"{ALIGNMENT_QUERY.used} for a new query to answer",
+                )
             with self._lock:
-                self._deadline, self.message = deadline, message
+                self.result, outcome = kept, kept.alignment  # as applied, to the fit kept
+                self._publish_results()
+                self._verdict = outcome.describe()
+                self.phase = ScorerPhase.DONE
+        finally:
             self._idle.set()
-            return Answer(
-                False,
-                f"applying the verdict failed ({type(err).__name__}: {err}); the result published before stands: "
-                f"call {ALIGNMENT_QUERY.used} for a new query to answer",
-            )
-        with self._lock:
-            self.result, outcome = kept, kept.alignment  # as applied, to the fit kept
-            self._publish_results()
-            self._verdict = outcome.describe()
-            self.phase = ScorerPhase.DONE
-        self._idle.set()
         self.message = f"expert verdict: {outcome.describe()}"
         contested = (kept.model_choice or {}).get("per_operator")
         if kept.config.model != fitted:
