@@ -60,8 +60,8 @@ class ScorerNode(Node):
         self._expertise = self.create_publisher(FleetExpertise, names.SCORER_EXPERTISE.provided, LATCHED)
         self._scores = self.create_publisher(ScoreChunk, names.SCORER_SCORES.provided, REPLAYED_STREAM)
         self.create_service(GetAlignmentQuery, names.ALIGNMENT_QUERY.provided, self._on_query)
-        # applying a verdict can train f for tens of seconds: its callback awaits that off the executor,
-        # in a group of its own (a second verdict meanwhile is answered at once, with a refusal)
+        # applying a verdict can train f for seconds (bench/verdict_latency.py): its callback awaits that
+        # off the executor, in a group of its own (a second verdict meanwhile is answered at once, refused)
         self.create_service(
             SubmitAlignmentVerdict,
             names.ALIGNMENT_VERDICT.provided,
