@@ -55,6 +55,16 @@ def run_until(condition, timeout: float = 120.0, tick=None) -> None:
         time.sleep(0.05)
 
 
+def run_session(tmp_path, dataset, config, until: ScorerPhase, **settings):
+    """A session on `dataset` ticked until phase `until`: the session, what it published, its fleet."""
+    published = []
+    given = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=len(dataset), **settings)
+    session = ScoringSession(given, config, LOG, published.append)
+    source = assembled(dataset)
+    run_until(lambda: session.phase == until, tick=lambda: session.tick(source))
+    return session, published, source
+
+
 @pytest.fixture
 def fleet():
     return synthetic_fleet([0.15, 0.5, 0.85], samples=800, separation=6.0, seed=0, episode_length=50)
@@ -101,11 +111,9 @@ def test_while_a_verdict_is_applied_the_services_answer_from_the_result_publishe
     queries answer meanwhile, a second verdict and the verdict timeout are held off, and the verdict
     then publishes as it would have. The real `aligned` runs, gated so the test sees the middle."""
     dataset, truth, _ = fleet
-    published = []
-    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3, verdict_timeout_s=1.0)
-    session = ScoringSession(settings, fast_config, LOG, published.append)
-    source = assembled(dataset)
-    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, tick=lambda: session.tick(source))
+    session, published, source = run_session(
+        tmp_path, dataset, fast_config, ScorerPhase.AWAITING_VERDICT, verdict_timeout_s=1.0
+    )
     before = [s.copy() for s in session.result.scores]
     asked, other = session.query(0), session.query(0)
     answers = GroundTruthOracle(session.dataset, truth)(asked.queries)
@@ -151,11 +159,7 @@ def test_a_verdict_that_fails_to_apply_changes_nothing_and_a_new_query_can_be_an
     refusal with its reason: nothing published, the saved run byte-identical, the session still
     awaiting a verdict, that query closed with why, and a new query answered as usual."""
     dataset, truth, _ = fleet
-    published = []
-    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3)
-    session = ScoringSession(settings, fast_config, LOG, published.append)
-    source = assembled(dataset)
-    run_until(lambda: session.phase == ScorerPhase.AWAITING_VERDICT, tick=lambda: session.tick(source))
+    session, published, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.AWAITING_VERDICT)
     saved = {p: p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file()}
     asked = session.query(0)
     answers = GroundTruthOracle(session.dataset, truth)(asked.queries)
@@ -181,11 +185,7 @@ def test_a_verdict_that_fails_to_apply_changes_nothing_and_a_new_query_can_be_an
 
 def test_without_a_verdict_in_time_the_result_is_published_as_timeout(tmp_path, fleet, fast_config):
     dataset, _, _ = fleet
-    published = []
-    settings = ScorerSettings(output_dir=str(tmp_path / "out"), expected_demonstrators=3, verdict_timeout_s=0.0)
-    session = ScoringSession(settings, fast_config, LOG, published.append)
-    source = assembled(dataset)
-    run_until(lambda: session.phase == ScorerPhase.DONE, tick=lambda: session.tick(source))
+    session, published, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.DONE, verdict_timeout_s=0.0)
     assert published[0].result.alignment.status == AlignmentStatus.TIMEOUT
     assert session.message == "no verdict before the timeout: orientation unverified"
     session.close()
