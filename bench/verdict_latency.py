@@ -27,6 +27,8 @@ from pathlib import Path
 
 from run_meta import run_meta
 
+from hetero_il_ros.app import contracts as names
+from hetero_il_ros.app.contracts import ScorerPhase
 from hetero_il_ros.core.atomic import atomic_write_text
 
 POLL_S = 0.5  # between get_scores calls
@@ -89,9 +91,12 @@ def watch(timeout: float) -> list[list]:
     def at() -> float:
         return time.monotonic() - t0
 
-    node.create_subscription(ScorerStatus, "/scorer/status", lambda m: events.append(["status", at(), m.phase]), STATUS)
-    node.create_subscription(FleetExpertise, "/scorer/expertise", lambda m: events.append(["expertise", at()]), LATCHED)
-    client = node.create_client(GetScores, "/scorer/get_scores")
+    def heard(kind: str):
+        return lambda m: events.append([kind, at(), getattr(m, "phase", "")])
+
+    node.create_subscription(ScorerStatus, names.SCORER_STATUS.used, heard("status"), STATUS)
+    node.create_subscription(FleetExpertise, names.SCORER_EXPERTISE.used, heard("expertise"), LATCHED)
+    client = node.create_client(GetScores, names.GET_SCORES.used)
     pending, sent = None, -POLL_S
     try:
         while at() < timeout and not any(e[0] == "expertise" for e in events):
@@ -112,7 +117,7 @@ def watch(timeout: float) -> list[list]:
 
 def summarise(events: list[list]) -> dict:
     """The verdict's window: from the first status awaiting a verdict to the expertise."""
-    start = next(e[1] for e in events if e[0] == "status" and e[2] == "awaiting_verdict")
+    start = next(e[1] for e in events if e[0] == "status" and e[2] == ScorerPhase.AWAITING_VERDICT)
     end = next(e[1] for e in events if e[0] == "expertise")
     heard = sorted([start, end] + [e[1] for e in events if e[0] == "status" and start < e[1] < end])
     answers = [e for e in events if e[0] == "get_scores" and start <= e[1] and e[1] + e[2] <= end]
