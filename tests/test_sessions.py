@@ -183,6 +183,33 @@ def test_a_verdict_that_fails_to_apply_changes_nothing_and_a_new_query_can_be_an
     session.close()
 
 
+@pytest.mark.parametrize("saves_before_full", [0, 1], ids=["at the fit's end", "at the verdict timeout"])
+def test_a_result_that_cannot_be_saved_fails_the_session_naming_the_folder(
+    tmp_path, fleet, fast_config, monkeypatch, saves_before_full
+):
+    """A full disk when the result is saved is the session's failure with where and why, not a
+    thread that dies with the phase left at `training`, or a timer that raises; nothing published."""
+    import hetero_il_ros.app.scoring as scoring
+
+    saves = []
+
+    def filling(*args, **kwargs):
+        if len(saves) == saves_before_full:
+            raise OSError(28, "No space left on device")
+        saves.append(save_run(*args, **kwargs))
+        return saves[-1]
+
+    save_run = scoring.save_run
+    monkeypatch.setattr(scoring, "save_run", filling)
+    dataset, _, _ = fleet
+    session, published, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.FAILED, verdict_timeout_s=0.0)
+    assert len(saves) == saves_before_full
+    assert session.message.startswith(f"saving the result into {tmp_path / 'out'} failed (")
+    assert "No space left on device" in session.message and "run again" in session.message
+    assert not published and not session.training()
+    session.close()
+
+
 def test_without_a_verdict_in_time_the_result_is_published_as_timeout(tmp_path, fleet, fast_config):
     dataset, _, _ = fleet
     session, published, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.DONE, verdict_timeout_s=0.0)

@@ -146,9 +146,13 @@ class ScoringSession:
             elif self._ready(fleet):
                 self._start(asm)
         if self.phase == ScorerPhase.AWAITING_VERDICT and time.monotonic() > self._deadline:
-            with self._lock:
-                self.result.apply_alignment(AlignmentOutcome(AlignmentStatus.TIMEOUT))
-                self._publish_results()
+            try:
+                with self._lock:
+                    self.result.apply_alignment(AlignmentOutcome(AlignmentStatus.TIMEOUT))
+                    self._publish_results()
+            except OSError as err:
+                self._unsaved(err)
+                return
             self.phase, self.message = ScorerPhase.DONE, "no verdict before the timeout: orientation unverified"
             self.log.warning(self.message)
 
@@ -200,24 +204,37 @@ class ScoringSession:
             known = isinstance(err, (NotIdentifiableError, FleetError, ValueError))  # their messages say it all
             self.fail(str(err) if known else f"{type(err).__name__}: {err}")
             return
+        try:
+            self._settle(result)
+        except OSError as err:  # the fit is lost with the thread unless this says where it could not go
+            self._unsaved(err)
+        self.log.info(f"Stage 1 finished in {result.timing['total_s']:.1f} s: {self.message}")
+        if result.model_choice:
+            self.log.info(f"model {result.config.model}: {result.model_choice['reason']}")
+        if advice := result.pooling_advice():
+            self.log.warning(advice)
+
+    def _settle(self, result: Stage1Result) -> None:
+        """Save the finished fit, then enter the phase that follows it: a phase that a watcher reads
+        (status, `awaiting_verdict`) means that the run on disk is the one it names."""
         with self._lock:
             self.result = result
             if self.settings.wait_for_verdict and self.config.n_queries > 0:
+                self._save(self._run_record())
                 self._deadline = time.monotonic() + self.settings.verdict_timeout_s
                 self.phase = ScorerPhase.AWAITING_VERDICT
                 self.message = (
                     f"call {ALIGNMENT_QUERY.used} and answer on {ALIGNMENT_VERDICT.used} "
                     f"within {self.settings.verdict_timeout_s:g} s"
                 )
-                self._save(self._run_record())
             else:
                 self._publish_results()
                 self.phase, self.message = ScorerPhase.DONE, "orientation not verified by an expert"
-        self.log.info(f"Stage 1 finished in {result.timing['total_s']:.1f} s: {self.message}")
-        if result.model_choice:
-            self.log.info(f"model {result.config.model}: {result.model_choice['reason']}")
-        if advice := result.pooling_advice():
-            self.log.warning(advice)
+
+    def _unsaved(self, err: OSError) -> None:
+        """A result that could not be written: the session fails naming the folder, nothing published."""
+        self.log.error(f"saving the result failed:\n{traceback.format_exc()}")
+        self.fail(f"saving the result into {self.output_dir} failed ({err}): free space or fix it, then run again")
 
     def fail(self, reason: str) -> None:
         """Phase `failed` with the reason, logged; the node publishes it and exits."""
