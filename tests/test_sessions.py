@@ -23,6 +23,7 @@ from hetero_il_ros.core.stage1_base import Stage1Result
 from hetero_il_ros.core.stage1_config import Stage1Config
 from hetero_il_ros.core.synthetic import synthetic_fleet
 from hetero_il_ros.fleet_transport import FleetAssembler, make_chunks
+from hetero_il_ros.run_output import EXPERTISE_JSON, TRUST_JSON
 
 LOG = logging.getLogger("test_sessions")
 
@@ -180,6 +181,25 @@ def test_a_verdict_that_fails_to_apply_changes_nothing_and_a_new_query_can_be_an
     fresh = session.query(0)
     took = session.verdict(fresh.query_id, GroundTruthOracle(session.dataset, truth)(fresh.queries), False)
     assert took.ok and len(published) == 1 and session.phase == ScorerPhase.DONE
+    session.close()
+
+
+def test_the_phase_says_awaiting_verdict_only_once_the_run_is_on_disk(tmp_path, fleet, fast_config, monkeypatch):
+    """A watcher that sees `awaiting_verdict` (on the status topic, or here) and reads the output folder
+    finds the whole run there, however slow the disk: the save comes before the phase, not after."""
+    import hetero_il_ros.app.scoring as scoring
+
+    save_run = scoring.save_run
+
+    def slow(*args, **kwargs):
+        time.sleep(1.0)
+        return save_run(*args, **kwargs)
+
+    monkeypatch.setattr(scoring, "save_run", slow)
+    dataset, _, _ = fleet
+    session, _, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.AWAITING_VERDICT)
+    saved = {p.name for p in (tmp_path / "out").rglob("*") if p.is_file()}
+    assert {EXPERTISE_JSON, TRUST_JSON, "scores.npz"} <= saved, saved
     session.close()
 
 
