@@ -192,6 +192,8 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
     assert any(not r.ok and "no model yet" in r.message for r in early)  # it says so at once
     assert latencies and sorted(latencies)[len(latencies) // 2] < 0.1, latencies  # answers while EM trains
     client.spin_until(lambda: status.last.phase == "awaiting_verdict", what="awaiting_verdict")
+    held = status.last  # the fit held, not the last unit trained (with auto, that can be a rival fit)
+    assert (held.model, held.epoch, held.eta_s) == ("paper", 0, 0.0) and held.dispersion > 0
     query = probe()
     n = len(query.samples)
     assert query.ok and n == 5 + 2 * 5  # the orientation's 5 and 5 label checks of each label

@@ -23,11 +23,13 @@ def status_msg(session: ScoringSession) -> ScorerStatus:
         epochs_total=session.config.epochs,
         eta_s=math.nan,
     )
-    if (p := session.progress) is not None:
+    if session.phase == ScorerPhase.TRAINING and (p := session.progress) is not None:
         # unit k of R of the model the event names: auto trains the paper's restarts and the consensus folds
         msg.model, msg.restart, msg.restarts_total = p.model, p.restart, p.restarts
-        msg.epoch, msg.epochs_total, msg.dispersion = p.epoch, p.epochs, p.dispersion
-        msg.eta_s = p.eta_s if session.phase == ScorerPhase.TRAINING else 0.0
+        msg.epoch, msg.epochs_total, msg.dispersion, msg.eta_s = p.epoch, p.epochs, p.dispersion, p.eta_s
+    elif (res := session.result) is not None:
+        # the fit held, not the last unit trained: that may have been a rival the verdict weighs it against
+        msg.model, msg.dispersion, msg.eta_s = res.config.model, float(np.var(res.alpha)), 0.0
     return msg
 
 
