@@ -203,15 +203,17 @@ def test_the_phase_says_awaiting_verdict_only_once_the_run_is_on_disk(tmp_path, 
     session.close()
 
 
-@pytest.mark.parametrize("saves_before_full", [0, 1], ids=["at the fit's end", "at the verdict timeout"])
+@pytest.mark.parametrize("when", ["the fit's end", "the verdict timeout", "the verdict"])
 def test_a_result_that_cannot_be_saved_fails_the_session_naming_the_folder(
-    tmp_path, fleet, fast_config, monkeypatch, saves_before_full
+    tmp_path, fleet, fast_config, monkeypatch, when
 ):
     """A full disk when the result is saved is the session's failure with where and why, not a
-    thread that dies with the phase left at `training`, or a timer that raises; nothing published."""
+    thread that dies with the phase left at `training`, a timer that raises or a verdict call that
+    does; nothing is published."""
     import hetero_il_ros.app.scoring as scoring
 
-    saves = []
+    saves, save_run = [], scoring.save_run
+    saves_before_full = 0 if when == "the fit's end" else 1
 
     def filling(*args, **kwargs):
         if len(saves) == saves_before_full:
@@ -219,10 +221,16 @@ def test_a_result_that_cannot_be_saved_fails_the_session_naming_the_folder(
         saves.append(save_run(*args, **kwargs))
         return saves[-1]
 
-    save_run = scoring.save_run
     monkeypatch.setattr(scoring, "save_run", filling)
-    dataset, _, _ = fleet
-    session, published, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.FAILED, verdict_timeout_s=0.0)
+    dataset, truth, _ = fleet
+    timeout = 0.0 if when == "the verdict timeout" else 300.0
+    until = ScorerPhase.AWAITING_VERDICT if when == "the verdict" else ScorerPhase.FAILED
+    session, published, _ = run_session(tmp_path, dataset, fast_config, until, verdict_timeout_s=timeout)
+    if when == "the verdict":
+        asked = session.query(0)
+        answer = session.verdict(asked.query_id, GroundTruthOracle(session.dataset, truth)(asked.queries), False)
+        assert not answer.ok and answer.message.startswith("the verdict was applied but could not be saved: ")
+        assert session.phase == ScorerPhase.FAILED
     assert len(saves) == saves_before_full
     assert session.message.startswith(f"saving the result into {tmp_path / 'out'} failed (")
     assert "No space left on device" in session.message and "run again" in session.message

@@ -336,7 +336,7 @@ class ScoringSession:
             del self._queries[query_id]
             self._close(query_id, "is already answered")
             fitted, replaced, candidate = self.result.config.model, self._verdict, copy.deepcopy(self.result)
-            deadline, message = self._deadline, self.message
+            was_deadline, was_message = self._deadline, self.message
             self._deadline, self.message = math.inf, "applying the expert's verdict"
             self._idle.clear()
         try:
@@ -345,26 +345,31 @@ class ScoringSession:
             except Exception as err:  # the caller's thread must not take the session's state down with it
                 self.log.error(f"applying the verdict on query {query_id!r} failed:\n{traceback.format_exc()}")
                 with self._lock:
-                    self._deadline, self.message = deadline, message
+                    self._deadline, self.message = was_deadline, was_message
                     self._close(query_id, "was answered, but applying that verdict failed")
                 return Answer(
                     False,
                     f"applying the verdict failed ({type(err).__name__}: {err}); nothing changed: call "
                     f"{ALIGNMENT_QUERY.used} for a new query to answer",
                 )
-            with self._lock:
-                self.result, outcome = kept, kept.alignment  # as applied, to the fit kept
-                self._publish_results()
+            outcome = kept.alignment  # as applied, to the fit kept
+            message = f"expert verdict: {outcome.describe()}"
+            contested = (kept.model_choice or {}).get("per_operator")
+            if kept.config.model != fitted:
+                message += f"; the {kept.config.model} fit is kept: {kept.model_choice['reason']}"
+            elif contested:
+                message += f"; {contested['reason']}"
+            with self._lock:  # phase and message change together: `done` never shows "applying ..."
+                self.result = kept
+                try:
+                    self._publish_results()
+                except OSError as err:  # as at the fit's end: the session fails naming the folder
+                    self._unsaved(err)
+                    return Answer(False, f"the verdict was applied but could not be saved: {self.message}")
                 self._verdict = outcome.describe()
-                self.phase = ScorerPhase.DONE
+                self.phase, self.message = ScorerPhase.DONE, message
         finally:
             self._idle.set()
-        self.message = f"expert verdict: {outcome.describe()}"
-        contested = (kept.model_choice or {}).get("per_operator")
-        if kept.config.model != fitted:
-            self.message += f"; the {kept.config.model} fit is kept: {kept.model_choice['reason']}"
-        elif contested:
-            self.message += f"; {contested['reason']}"
         if replaced is not None:
             self.log.warning(f"verdict override: {self.message} replaces the earlier verdict, {replaced}")
         else:
