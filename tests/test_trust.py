@@ -14,6 +14,7 @@ from hetero_il_ros.core.trust import (
     ALL_OR_NOTHING,
     MAX_WIDTH,
     MIN_SAMPLES,
+    NONE_FAILS,
     assess,
     bootstrap_intervals,
     common_range,
@@ -88,6 +89,22 @@ def test_a_fit_that_calls_every_operator_all_or_nothing_is_untrusted():
         assert [r for r in verdict.reasons if r.startswith(f"every operator's α̂ is 0 or 1 (within {ALL_OR_NOTHING})")]
     nearly = assess(dataclasses.replace(res, alpha=np.array([0.0, 0.95, 1.0])), dataset)
     assert not [r for r in nearly.reasons if r.startswith("every operator's α̂ is 0 or 1")]
+
+
+def test_a_fit_that_calls_next_to_nothing_a_failure_is_untrusted():
+    """Every α̂ at least NONE_FAILS, as the consensus model gave a small whole-episode Walker2d fleet
+    whose truth was 0.10-0.90 (trusted then, by 4 lucky label checks of 5): the clear fleet's fit with
+    those α̂ is untrusted, once; all at 1 is the all-or-nothing reason alone; one at 0.9 is neither."""
+    dataset, _, _ = synthetic_fleet([0.2, 0.5, 0.8], samples=1500, seed=2, separation=3.0)
+    res = fit_stage1(dataset, Stage1Config(lr=1e-3, epochs=20, restarts=3, n_queries=0, pool="sample"))
+    none = f"every operator's α̂ is at least {NONE_FAILS:g}: next to nothing in the fleet is called a failure"
+    verdict = assess(dataclasses.replace(res, alpha=np.array([1.0, 0.976, 1.0])), dataset)
+    assert not verdict.trusted and [r for r in verdict.reasons if r.startswith(none)], verdict.reasons
+    ones = assess(dataclasses.replace(res, alpha=np.ones(3)), dataset)
+    assert not [r for r in ones.reasons if r.startswith(none)]
+    assert [r for r in ones.reasons if r.startswith("every operator's α̂ is 0 or 1")]
+    high = assess(dataclasses.replace(res, alpha=np.array([0.9, 0.97, 1.0])), dataset)
+    assert not [r for r in high.reasons if r.startswith(("every operator's α̂ is at least", "every operator's α̂ is 0"))]
 
 
 def test_an_expert_who_rejects_most_samples_drawn_from_those_called_optimal_makes_the_fit_untrusted():

@@ -67,6 +67,13 @@ MIN_SHARERS = 3
 # queries happened to agree with it; auto no longer keeps such a fit of the paper's model where the
 # consensus fit is not so (em._choose)
 ALL_OR_NOTHING = 0.01
+# every α̂ at least this: the fit calls next to nothing in the fleet a failure, which is also what a
+# classifier that cannot tell the operators apart gives (the consensus model then finds everything
+# shared). Of 1506 fits stored under bench/results none was so (the highest lowest α̂ of a right fit:
+# below 0.8); on a small fleet of whole episodes (Walker2d, 6 x 1500, seed 1) the consensus fit put
+# every operator at 0.98-1.00 against 0.10-0.90, and its expert's 5 label checks, 4 of them right by
+# chance, trusted it (bench/results/issue12/small_separate/)
+NONE_FAILS = 0.95
 # the mixture model (skill that switches inside episodes) errs in a way no resampling and neither of its
 # two fits show: on the bench's lapsing fleets (4 tasks x 5 seeds, 6 x 5000, L = 20) the three sources'
 # 90 % intervals held the truth for 83 of 114 operators, and for most they missed, the truth lay just
@@ -324,6 +331,13 @@ def assess(result: Stage1Result, dataset: FleetDataset, expanded: bool = True, w
             "recorded each sample gives; imperfect operators are rarely all-or-nothing: check a few episodes of "
             "each, or score with --model consensus (operators who fail each their own way) or --model mixture "
             "(skill that lapses inside episodes)"
+        )
+    elif np.all(result.alpha >= NONE_FAILS):
+        reasons.append(
+            f"every operator's α̂ is at least {NONE_FAILS:g}: next to nothing in the fleet is called a failure, "
+            "which is also what a fit that cannot tell the operators apart gives; if the operators are all "
+            "experts there is little to curate, and if not, check a few episodes of each, record more "
+            "episodes, or score with another --model"
         )
     if result.config.model == "mixture":
         reasons.append(MIXTURE_INTERVALS)
