@@ -50,6 +50,27 @@ def test_with_few_episodes_the_expanded_percentiles_hold_the_nominal_rate_the_pl
     assert hits[True] / trials >= 0.84 and hits[False] / trials <= 0.82  # nominal 0.9
 
 
+def test_episodes_all_at_one_end_get_the_exact_binomial_interval_not_a_point():
+    """5 episodes all scored π*'s: every resample is all-good, so the percentiles would close onto 1;
+    the interval is Clopper-Pearson's for 5 of 5 instead, and holds a skill of 0.6 whenever its 5
+    episodes all came out good by chance, which the point [1, 1] never does."""
+    episodes = np.repeat(np.arange(5), 300)
+    (low,), (high,) = bootstrap_intervals([np.ones(1500)], [episodes])
+    assert (low, high) == (pytest.approx(0.05**0.2), 1.0)
+    (low,), (high,) = bootstrap_intervals([np.zeros(1500)], [episodes])
+    assert (low, high) == (0.0, pytest.approx(1 - 0.05**0.2))
+    (low,), _ = bootstrap_intervals([np.ones(1000)], [None])  # single samples: next to a point
+    assert low == pytest.approx(0.05**0.001)
+    rng = np.random.default_rng(3)
+    held = []
+    for _ in range(2000):  # an operator good in 60 % of its episodes, and 5 of 5 good by chance
+        good = rng.random(5) < 0.6
+        if good.all():
+            (low,), (high,) = bootstrap_intervals([np.repeat(good, 300).astype(float)], [episodes])
+            held.append(low <= 0.6 <= high)
+    assert len(held) > 100 and np.mean(held) == 1.0
+
+
 def test_the_expanded_level_is_student_s_t_widened_and_nominal_for_many_groups():
     assert t_central(2.1318, 4) == pytest.approx(0.9, abs=1e-4)  # t_{0.95} with 4 and 9 degrees of freedom
     assert t_central(1.8331, 9) == pytest.approx(0.9, abs=1e-4)

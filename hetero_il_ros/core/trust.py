@@ -49,6 +49,7 @@ LEVEL = 0.9  # nominal coverage of the intervals
 BOOTSTRAPS = 400
 NORMAL_GROUPS = 1000  # expanded_level: more groups than this take the normal quantile for t's
 MAX_WIDTH = 0.3  # an interval wider than this says the data do not pin α down
+END_TOLERANCE = 0.005  # an episode scored within this of 1 (or 0) is wholly π*'s (or not) to the bootstrap
 MAX_RESTART_SPREAD = 0.15  # accepted restarts further apart than this on one operator disagree
 MIN_SAMPLES = 200  # fewer samples from one operator than this cannot support an α̂
 # a fleet with a smaller share of its samples called optimal may hold nobody's π*: fleets where no
@@ -181,17 +182,37 @@ def bootstrap_intervals(
     expanded: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Percentile intervals of each operator's mean of `values`, resampling its groups (episodes)
-    whole; at the expanded level for its number of groups (`expanded_level`), else at `level`."""
+    whole; at the expanded level for its number of groups (`expanded_level`), else at `level`.
+
+    Where every group lies at one end (every episode scored π*'s, or none), every resample does too
+    and the percentiles close onto that end, as if n episodes all good proved the operator never
+    fails. There the interval is the exact binomial one for n of n (Clopper-Pearson: the share
+    tail^(1/n) is the least that makes n good episodes in n at least that likely), n the effective
+    number of episodes: 5 good ones leave the skill at [0.55, 1], 1000 single samples at [0.997, 1].
+    """
     rng = np.random.default_rng(seed)
     low, high = np.empty(len(values)), np.empty(len(values))
     for i, (v, g) in enumerate(zip(values, groups, strict=True)):
         _, group = np.unique(np.arange(len(v)) if g is None else g, return_inverse=True)
         sums, counts = np.bincount(group, weights=v), np.bincount(group).astype(np.float64)
+        ends = _at_one_end(sums / counts)
+        if ends is not None:
+            bound = ((1 - level) / 2) ** ((counts**2).sum() / counts.sum() ** 2)  # tail^(1/n), Kish's n
+            low[i], high[i] = (bound, 1.0) if ends == 1 else (0.0, 1.0 - bound)
+            continue
         draws = rng.integers(0, len(sums), size=(BOOTSTRAPS, len(sums)))
         means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
         tail = (1 - (expanded_level(len(sums), level) if expanded else level)) / 2
         low[i], high[i] = np.quantile(means, [tail, 1 - tail])
     return low, high
+
+
+def _at_one_end(group_means: np.ndarray) -> int | None:
+    """1 or 0 when every group's mean lies at that end (within END_TOLERANCE), else None."""
+    for end in (1, 0):
+        if np.all(np.abs(group_means - end) <= END_TOLERANCE):
+            return end
+    return None
 
 
 def episode_note(episodes: np.ndarray | None, bootstrap_width: float) -> str:
