@@ -6,7 +6,8 @@ Intervals (nominal `LEVEL`) join three sources of doubt, taking the wider bound 
     Its percentiles are taken at the expanded level of Hesterberg (2015), which corrects the plain
     percentile interval's shortfall when there are few groups to resample: an operator of 5
     episodes (a HalfCheetah operator of 5000 samples) has a plain 90 % interval that held its
-    mean in 0.80 of 400 simulated operators, the expanded one in 0.87 (tests/test_trust.py);
+    mean in 0.80 of 400 simulated operators, the expanded one in 0.87 (tests/test_trust.py). Where
+    every episode lies at one end (all π*'s, or none), it is the exact binomial interval instead;
   - the fit: the range of the α̂ that every accepted restart reached, each read in the selected
     restart's orientation — restarts that agree on a wrong answer do not widen it, but restarts
     that disagree show that the data do not settle the answer;
