@@ -208,6 +208,7 @@ class ScoringSession:
             self._settle(result)
         except OSError as err:  # the fit is lost with the thread unless this says where it could not go
             self._unsaved(err)
+            return
         self.log.info(f"Stage 1 finished in {result.timing['total_s']:.1f} s: {self.message}")
         if result.model_choice:
             self.log.info(f"model {result.config.model}: {result.model_choice['reason']}")

@@ -71,8 +71,8 @@ MIN_SHARERS = 3
 ALL_OR_NOTHING = 0.01
 # every α̂ at least this: the fit calls next to nothing in the fleet a failure, which is also what a
 # classifier that cannot tell the operators apart gives (the consensus model then finds everything
-# shared). Of 1506 fits stored under bench/results none was so (the highest lowest α̂ of a right fit:
-# below 0.8); on a small fleet of whole episodes (Walker2d, 6 x 1500, seed 1) the consensus fit put
+# shared). Of 1506 fits stored under bench/results none was so (6 had every α̂ >= 0.8, all wrong by
+# 0.84-0.86); on a small fleet of whole episodes (Walker2d, 6 x 1500, seed 1) the consensus fit put
 # every operator at 0.98-1.00 against 0.10-0.90, and its expert's 5 label checks, 4 of them right by
 # chance, trusted it (bench/results/issue12/small_separate/)
 NONE_FAILS = 0.95
