@@ -198,7 +198,7 @@ def bootstrap_intervals(
         sums, counts = np.bincount(group, weights=v), np.bincount(group).astype(np.float64)
         ends = _at_one_end(sums / counts)
         if ends is not None:
-            bound = ((1 - level) / 2) ** ((counts**2).sum() / counts.sum() ** 2)  # tail^(1/n), Kish's n
+            bound = ((1 - level) / 2) ** (1 / effective_episodes(counts))  # tail^(1/n)
             low[i], high[i] = (bound, 1.0) if ends == 1 else (0.0, 1.0 - bound)
             continue
         draws = rng.integers(0, len(sums), size=(BOOTSTRAPS, len(sums)))
@@ -206,6 +206,12 @@ def bootstrap_intervals(
         tail = (1 - (expanded_level(len(sums), level) if expanded else level)) / 2
         low[i], high[i] = np.quantile(means, [tail, 1 - tail])
     return low, high
+
+
+def effective_episodes(lengths: np.ndarray) -> float:
+    """Kish's effective number of episodes, (Σ n_e)² / Σ n_e²: episodes count by their samples, so an
+    operator of many short failed episodes and a few long good ones is decided by the long ones."""
+    return float(lengths.sum() ** 2 / (lengths**2).sum())
 
 
 def _at_one_end(group_means: np.ndarray) -> int | None:
@@ -220,14 +226,12 @@ def episode_note(episodes: np.ndarray | None, bootstrap_width: float) -> str:
     """Why an interval is wide when the bootstrap over episodes alone makes it so: how many episodes
     the operator recorded (its skill is known only as well as its episodes sample it); else "".
 
-    Episodes count by their samples: an operator of many short failed episodes and a few long good
-    ones has its α decided by the long ones, so the note gives their effective number (Kish's,
-    (Σ n_e)² / Σ n_e²) when it is well below the count.
+    The note gives their effective number (`effective_episodes`) when it is well below the count.
     """
     if episodes is None or bootstrap_width <= MAX_WIDTH:
         return ""
     lengths = np.unique(episodes, return_counts=True)[1].astype(np.float64)
-    n, effective = len(lengths), float(lengths.sum() ** 2 / (lengths**2).sum())
+    n, effective = len(lengths), effective_episodes(lengths)
     if effective < 0.8 * n:
         return f"{n} episodes, about {effective:.0f} episodes' worth of samples"
     return f"{n} episodes"
