@@ -66,6 +66,22 @@ def run_session(tmp_path, dataset, config, until: ScorerPhase, **settings):
     return session, published, source
 
 
+def before_each_save(monkeypatch, hook) -> list:
+    """Run `hook(saved)` before each save of the session's run (it may sleep or raise); returns the
+    list of the saves that went through (their model folders)."""
+    import hetero_il_ros.app.scoring as scoring
+
+    saved, save_run = [], scoring.save_run
+
+    def hooked(*args, **kwargs):
+        hook(saved)
+        saved.append(save_run(*args, **kwargs))
+        return saved[-1]
+
+    monkeypatch.setattr(scoring, "save_run", hooked)
+    return saved
+
+
 @pytest.fixture
 def fleet():
     return synthetic_fleet([0.15, 0.5, 0.85], samples=800, separation=6.0, seed=0, episode_length=50)
@@ -187,15 +203,7 @@ def test_a_verdict_that_fails_to_apply_changes_nothing_and_a_new_query_can_be_an
 def test_the_phase_says_awaiting_verdict_only_once_the_run_is_on_disk(tmp_path, fleet, fast_config, monkeypatch):
     """A watcher that sees `awaiting_verdict` (on the status topic, or here) and reads the output folder
     finds the whole run there, however slow the disk: the save comes before the phase, not after."""
-    import hetero_il_ros.app.scoring as scoring
-
-    save_run = scoring.save_run
-
-    def slow(*args, **kwargs):
-        time.sleep(1.0)
-        return save_run(*args, **kwargs)
-
-    monkeypatch.setattr(scoring, "save_run", slow)
+    before_each_save(monkeypatch, lambda saved: time.sleep(1.0))
     dataset, _, _ = fleet
     session, _, _ = run_session(tmp_path, dataset, fast_config, ScorerPhase.AWAITING_VERDICT)
     saved = {p.name for p in (tmp_path / "out").rglob("*") if p.is_file()}
@@ -210,18 +218,13 @@ def test_a_result_that_cannot_be_saved_fails_the_session_naming_the_folder(
     """A full disk when the result is saved is the session's failure with where and why, not a
     thread that dies with the phase left at `training`, a timer that raises or a verdict call that
     does; nothing is published."""
-    import hetero_il_ros.app.scoring as scoring
-
-    saves, save_run = [], scoring.save_run
     saves_before_full = 0 if when == "the fit's end" else 1
 
-    def filling(*args, **kwargs):
-        if len(saves) == saves_before_full:
+    def filling(saved: list) -> None:
+        if len(saved) == saves_before_full:
             raise OSError(28, "No space left on device")
-        saves.append(save_run(*args, **kwargs))
-        return saves[-1]
 
-    monkeypatch.setattr(scoring, "save_run", filling)
+    saves = before_each_save(monkeypatch, filling)
     dataset, truth, _ = fleet
     timeout = 0.0 if when == "the verdict timeout" else 300.0
     until = ScorerPhase.AWAITING_VERDICT if when == "the verdict" else ScorerPhase.FAILED
