@@ -169,8 +169,10 @@ def test_late_scorer_gets_every_sample_once_and_the_oracle_aligns_it(tmp_path, p
 def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client):
     write_fleet(tmp_path / "fleet", seed=1)
     procs("ingest", {"fleet": tmp_path / "fleet"})
-    # 60 epochs: training must outlast discovery (up to ~2.5 s here) so the probes below see it
-    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "epochs": 60, "verdict_timeout_s": 300.0})
+    # training must outlast discovery (up to ~2.5 s here) so the probes below see it: 60 epochs took
+    # 1.0 s with bfloat16 on an AVX512-BF16 EPYC, and the test once saw no `training` status at all
+    epochs = 300
+    scorer = procs("scorer", {"output_dir": tmp_path / "out", **FAST, "epochs": epochs, "verdict_timeout_s": 300.0})
     status = Watch(client, ScorerStatus, "/scorer/status", STATUS)
     latencies = []
 
@@ -186,9 +188,9 @@ def test_expert_inverts_and_bad_verdicts_change_nothing(tmp_path, procs, client)
         early.append(probe())
         seen.append(status.last)
         client.executor.spin_once(timeout_sec=0.05)
-    # each status names the model and its unit: restart k of the paper's 2, epoch e of 60
+    # each status names the model and its unit: restart k of the paper's 2, epoch e of `epochs`
     units = {(m.model, m.restart, m.restarts_total, m.epochs_total) for m in seen if m.epoch > 0}
-    assert units and units <= {("paper", 0, 2, 60), ("paper", 1, 2, 60)}, units
+    assert units and units <= {("paper", 0, 2, epochs), ("paper", 1, 2, epochs)}, units
     assert any(not r.ok and "no model yet" in r.message for r in early)  # it says so at once
     assert latencies and sorted(latencies)[len(latencies) // 2] < 0.1, latencies  # answers while EM trains
     client.spin_until(lambda: status.last.phase == "awaiting_verdict", what="awaiting_verdict")
