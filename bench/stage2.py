@@ -86,6 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="Stage2Config changes for every method, e.g. standardise_states=false bc_steps=500",
     )
+    parser.add_argument(
+        "--sac",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="SACConfig changes for every method and plain SAC, e.g. train_freq=1 gradient_steps=2",
+    )
     parser.add_argument("--checkpoints", type=Path, help="checkpoint every iteration here; resume what is there")
     parser.add_argument("--out", type=Path, default=Path("bench/results/stage2"))
     parser.add_argument("--relabel-cost", action="store_true", help="measure relabelling costs and exit")
@@ -102,12 +109,15 @@ def run(args: argparse.Namespace) -> None:
         return
 
     args.out.mkdir(parents=True, exist_ok=True)
+    sac_changes = parse_overrides(args.sac, SACConfig)
+    if "buffer_size" in sac_changes:
+        raise SystemExit("--sac buffer_size: the buffer holds every env step of the run; it is not a setting here")
     buffer = min(SACConfig().buffer_size, SACConfig().learning_starts + args.iterations * args.env_steps)
     budget = {
         "env_steps": args.env_steps,
         "f_steps": args.f_steps,
         "eval_episodes": args.eval_episodes,
-        "sac": dataclasses.replace(SACConfig(), buffer_size=buffer),  # nothing is ever evicted either way
+        "sac": dataclasses.replace(SACConfig(), **sac_changes, buffer_size=buffer),  # nothing is ever evicted
     }
     changes = parse_overrides(args.set, Stage2Config)
     if taken := sorted(set(changes) & {*budget, "seed", "shift_reward"}):
