@@ -241,6 +241,49 @@ def test_a_rival_fit_is_weighed_per_operator_by_the_answers_on_the_samples_the_t
     assert {v["kept"] for v in same.model_choice["per_operator"]["operators"].values()} == {"consensus"}
 
 
+def test_an_untrusted_paper_fit_gets_the_mixture_fit_as_rival_and_a_flip_leaves_nothing_to_weigh():
+    """auto keeps the paper's fit where the consensus model refuses the fleet or gains too little; where
+    that fit is not trusted and an expert will answer, the mixture fit is its rival (em._rival), weighed
+    per operator like a consensus fit's. A verdict that flips the paper's fit turns its contested labels
+    into the rival's: nothing is weighed and the flipped fit stands, saying why."""
+    import time
+
+    from hetero_il_ros.core.em import _rival
+    from hetero_il_ros.core.trust import assess
+
+    dataset, truth = lapsing_fleet([0.2, 0.4, 0.6])
+    paper = fit_stage1(dataset, Stage1Config(model="paper", restarts=2, **FAST))
+    assert not assess(paper, dataset).trusted  # the paper's one shared failure does not explain this fleet
+    _rival(dataset, Stage1Config(model="auto", **FAST), paper, None, time.monotonic())
+    assert paper.rival.names == ("paper", "mixture") and paper.rival.result.config.model == "mixture"
+    assert "the paper fit is not trusted: the mixture fit is its rival" in paper.model_choice["rival"]
+    apart = np.abs(paper.alpha - paper.rival.alpha) > RIVAL_MIN_GAP
+    assert apart.any()
+
+    careful = GroundTruthOracle(dataset, GroundTruth(truth))
+    queries = replace(paper).alignment_queries(dataset, 5)
+    assert {q.demonstrator_id for q in queries if q.contested} == {dataset.ids[i] for i in np.flatnonzero(apart)}
+    kept = replace(paper).aligned(decide(queries, careful(queries)), dataset)
+    assert kept.alignment.status != AlignmentStatus.FLIPPED
+    record = kept.model_choice["per_operator"]["operators"]
+    assert kept.model_choice["per_operator"]["fits"] == ["paper", "mixture"]
+    for i in np.flatnonzero(apart):
+        entry = record[dataset.ids[i]]
+        w = entry["paper_right"] / entry["asked"]
+        assert kept.alpha[i] == pytest.approx(w * paper.alpha[i] + (1 - w) * paper.rival.alpha[i])
+    realised = np.array([truth[i].mean() for i in dataset.ids])
+    assert np.abs(kept.alpha - realised).mean() < np.abs(paper.alpha - realised).mean()
+
+    # every answer contradicting the paper's labels: its verdict flips it, and the contests are void
+    contrary = replace(paper)
+    queries = contrary.alignment_queries(dataset, 5)
+    flipped = contrary.aligned(decide(queries, [False] * len(queries)), dataset)
+    assert flipped is contrary and flipped.alignment.status == AlignmentStatus.FLIPPED and flipped.rival is None
+    np.testing.assert_allclose(flipped.alpha, 1 - paper.alpha)
+    per_operator = flipped.model_choice["per_operator"]
+    assert per_operator["operators"] == {} and "flipped the paper fit" in per_operator["reason"]
+
+
 def test_the_cross_fitted_fit_is_the_rival_only_where_it_passed_its_checks_and_they_part():
     """`_cross_fit_rival` on hand-made fits: the rival is the cross-fitted α̂ and posteriors, and there
     is none when it agrees within the gap or fails its checks (held-out gain, operators sharing π*)."""

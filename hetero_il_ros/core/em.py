@@ -155,7 +155,7 @@ def fit_stage1(
     `cache_dir`, when given, keeps every finished restart so a rerun with the same fleet and
     settings loads it instead of training it again. `expert`: whether someone will answer the
     alignment query (default: when `query` is given); auto then fits a rival to an untrusted
-    consensus fit, for the answers to weigh against it (core/rival.py).
+    consensus or paper fit, for the answers to weigh against it (core/rival.py).
     """
     started = time.monotonic()
     expert = query is not None if expert is None else expert
@@ -172,8 +172,8 @@ def _fit(
     rival: bool = False,
 ) -> Stage1Result:
     """Train the configured model (for auto: both, their jobs side by side in one pool) and finish it;
-    `rival` (an expert will answer): a rival fit beside a consensus fit the trust verdict does not trust
-    (`_rival`) and beside every mixture fit (`_cross_fit`), for the answers to weigh against it."""
+    `rival` (an expert will answer): a rival fit beside a consensus or paper fit the trust verdict does
+    not trust (`_rival`) and beside every mixture fit (`_cross_fit`), for the answers to weigh against it."""
     if config.model != "auto":
         plan = _plan(dataset, config, cache_dir)
         outputs = _train(dataset, [plan], config, progress, started)[0]
@@ -189,9 +189,8 @@ def _fit(
         except NotIdentifiableError as err:
             fits[plan.name] = err
     chosen = _choose(fits)
-    if chosen.config.model != "consensus":
-        return chosen
-    if chosen.homogeneity is not None and chosen.homogeneity <= -LAPSE_EVIDENCE:
+    lapsing = chosen.homogeneity is not None and chosen.homogeneity <= -LAPSE_EVIDENCE
+    if chosen.config.model == "consensus" and lapsing:
         return _lapses(dataset, config, chosen, progress, started, rival)
     if rival:
         _rival(dataset, config, chosen, progress, started)
@@ -201,26 +200,36 @@ def _fit(
 def _rival(
     dataset: FleetDataset,
     config: Stage1Config,
-    consensus: Stage1Result,
+    kept: Stage1Result,
     progress: Callable[[Stage1Progress], None] | None,
     started: float,
 ) -> None:
-    """auto, when the consensus fit is kept but not trusted and an expert will answer: the mixture
-    model's fit of the fleet as its rival (Stage1Result.rival), for the answers to weigh against it per
-    operator (core/rival.py). Its flat start, as the choice was measured; a refusal leaves no rival."""
-    verdict = assess(consensus, dataset)
+    """auto, when the fit it keeps (the consensus model's or the paper's) is not trusted and an expert
+    will answer: the mixture model's fit of the fleet as its rival (Stage1Result.rival), for the answers
+    to weigh against it per operator (core/rival.py). Its flat start, as the choice was measured; a
+    refusal leaves no rival.
+
+    The paper's fit too: on small fleets of whole episodes (Walker2d, 6 x 1500, identifiable-separate)
+    auto kept it on 3 of 10, where the consensus model refused the fleet or its classifier gained next
+    to nothing on held-out episodes, with α̂ 1.00 on operators of 0.10-0.90 (error 0.27-0.36), while the
+    mixture model's fit of the same fleets was off by 0.03-0.10 (BENCHMARKS.md, "Small fleets of whole
+    episodes"). A trusted fit is left alone: on the paper's own construction, where its fits are right,
+    the trust verdict seldom doubts them.
+    """
+    verdict = assess(kept, dataset)
     if verdict.trusted:
         return
+    name = kept.config.model
     plan = mixture_plan(dataset, replace(config, model="mixture"))
     outputs = _train(dataset, [plan], config, progress, started)[0]
     try:
         mixture = plan.finish(outputs, time.monotonic() - started)
-        consensus.rival = Rival(("consensus", "mixture"), mixture.alpha, mixture.scores, mixture)
-        why = "the consensus fit is not trusted: the mixture fit is its rival, and the expert's answers weigh the two"
+        kept.rival = Rival((name, "mixture"), mixture.alpha, mixture.scores, mixture)
+        why = f"the {name} fit is not trusted: the mixture fit is its rival, and the expert's answers weigh the two"
     except NotIdentifiableError as err:
-        why = f"the consensus fit is not trusted, and its rival, the mixture fit, refused the fleet: {err}"
-    consensus.model_choice = {**(consensus.model_choice or {}), "rival": why}
-    consensus.timing["train_s"] = time.monotonic() - started
+        why = f"the {name} fit is not trusted, and its rival, the mixture fit, refused the fleet: {err}"
+    kept.model_choice = {**(kept.model_choice or {}), "rival": why}
+    kept.timing["train_s"] = time.monotonic() - started
 
 
 def _lapses(

@@ -1,8 +1,8 @@
 """A rival fit, and the expert's answers weighing it against the default fit operator by operator.
 
 Two fits have a rival (stage1_base.Rival) when an expert is to answer the alignment query. Where auto
-keeps the consensus fit but cannot trust it, it also fits the mixture model to the same fleet
-(em._rival). And a mixture fit is fitted again, cross-fitted, from its own posteriors; that fit is
+keeps the consensus fit or the paper's but cannot trust it, it also fits the mixture model to the
+same fleet (em._rival). And a mixture fit is fitted again, cross-fitted, from its own posteriors; that fit is
 its rival where the two part (stage1_mixture.cross_fit_plan). The query then adds, for every
 operator whose α̂ the two fits put apart, samples the two label differently
 (alignment.contested_queries). Each answer there says which of the two fits labels that sample right,
@@ -58,6 +58,20 @@ def weigh_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -
     between it and `rival` by the share of its contested answers each fit got right (`answer_weights`):
     w · own + (1 - w) · rival, so unanimous answers take one fit whole."""
     outcome = own.alignment
+    if outcome.flipped:  # only the paper's fit flips; its contested labels are now the rival's
+        own.model_choice = {
+            **(own.model_choice or {}),
+            "per_operator": {
+                "fits": list(rival.names),
+                "operators": {},
+                "reason": (
+                    f"the expert's verdict flipped the {rival.names[0]} fit, so on the samples it and the "
+                    f"{rival.names[1]} fit labelled differently the two now agree: nothing left to weigh"
+                ),
+            },
+        }
+        own.rival = None
+        return own
     contests = outcome.contests()
     weights = answer_weights(contests)
     names = rival.names

@@ -87,7 +87,7 @@ class RestartResult:
 @dataclass
 class Rival:
     """Another fit of the same fleet, for the expert's answers to weigh against it operator by operator
-    (core/rival.py): auto's mixture fit beside a consensus fit it cannot trust, or the mixture model's
+    (core/rival.py): auto's mixture fit beside a consensus or paper fit it cannot trust, or the mixture model's
     cross-fitted fit beside the fit it kept."""
 
     names: tuple[str, str]  # what the record, the report and the messages call the fit and its rival
