@@ -46,3 +46,38 @@ def test_cloning_pulls_the_deterministic_action_to_its_targets_and_logs_its_mse(
 def test_an_update_it_does_not_implement_is_refused(change):
     with pytest.raises(ValueError, match="ent_coef='auto', target_update_interval=1"):
         Stage2SAC("MlpPolicy", gym.make("Hopper-v5"), device="cpu", **change)
+
+
+def test_an_ensemble_of_critics_takes_the_min_of_a_random_pair_as_target_and_its_mean_for_the_actor():
+    """n_critics > 2 (REDQ): each critic regresses on the min of a random pair of target critics, drawn
+    per update, and the actor follows the ensemble's mean Q; twin critics keep SAC's min of both."""
+    settings = {**SETTINGS, "policy_kwargs": {"net_arch": [32, 32], "n_critics": 5}}
+    model = Stage2SAC("MlpPolicy", gym.make("Hopper-v5"), seed=3, device="cpu", verbose=0, **settings)
+    model.learn(300, progress_bar=False)
+    assert len(model.critic.q_networks) == len(model.critic_target.q_networks) == 5
+    data = model.replay_buffer.sample(64)
+    ent_coef = torch.exp(model.log_ent_coef.detach())
+
+    torch.manual_seed(7)
+    with torch.no_grad():
+        next_actions, next_log_prob = model.actor.action_log_prob(data.next_observations)
+        pair = torch.randperm(5)[:2]
+        next_q = torch.cat(model.critic_target(data.next_observations, next_actions), dim=1)[:, pair]
+        target = data.rewards + (1 - data.dones) * model.gamma * (
+            next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
+        )
+        expected = 0.5 * sum(
+            torch.nn.functional.mse_loss(q, target) for q in model.critic(data.observations, data.actions)
+        )
+    torch.manual_seed(7)
+    with torch.no_grad():
+        torch.testing.assert_close(model._critic_loss(data, ent_coef), expected)
+    assert len(set(tuple(torch.randperm(5)[:2].tolist()) for _ in range(20))) > 1  # the pair is drawn anew
+
+    with torch.no_grad():
+        actions, log_prob = model.actor.action_log_prob(data.observations)
+        loss, _ = model._actor_loss(
+            data.observations, actions, log_prob.reshape(-1, 1), ent_coef, actions[:0], actions[:0], 0.0
+        )
+        mean_q = torch.cat(model.critic(data.observations, actions), dim=1).mean(dim=1, keepdim=True)
+        torch.testing.assert_close(loss, (ent_coef * log_prob.reshape(-1, 1) - mean_q).mean())

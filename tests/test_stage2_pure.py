@@ -145,6 +145,13 @@ def test_oracle_methods_are_named_so_and_configs_round_trip():
             dataclasses.replace(Stage2Config(), **bad)
     with pytest.raises(ValueError):
         SACConfig(net_arch=(64, 64, 64))
+    with pytest.raises(ValueError, match="n_critics must be at least 2"):
+        SACConfig(n_critics=1)
+    assert SACConfig(n_critics=5).kwargs()["policy_kwargs"] == {"net_arch": [256, 256], "n_critics": 5}
+    assert (
+        Stage2Config.from_dict(dataclasses.replace(Stage2Config(), sac=SACConfig(n_critics=5)).to_dict()).sac.n_critics
+        == 5
+    )
 
 
 def test_a_failed_checkpoint_leaves_the_previous_one_in_place(tmp_path):

@@ -43,15 +43,21 @@ class SACConfig:
     gradient_steps: int = 1
     gamma: float = 0.99
     net_arch: tuple[int, int] = (256, 256)  # two layers: the snapshot format of core.demonstrators
+    # Q networks. 2: SAC's twin critics, the min of both everywhere. More: REDQ's ensemble (Chen et al.
+    # 2021), the target the min of a random pair per update and the actor's objective the ensemble mean
+    # (learner.Stage2SAC), which lets more updates per env step fit without the twin min's growing bias.
+    n_critics: int = 2
 
     def __post_init__(self) -> None:
         if len(self.net_arch) != 2:
             raise ValueError(f"net_arch must have two hidden layers (DemonstratorPolicy's layout), got {self.net_arch}")
+        if self.n_critics < 2:
+            raise ValueError(f"n_critics must be at least 2 (SAC's twin critics), got {self.n_critics}")
 
     def kwargs(self) -> dict:
         """Keyword arguments for `stable_baselines3.SAC`."""
         d = asdict(self)
-        d["policy_kwargs"] = {"net_arch": list(d.pop("net_arch"))}
+        d["policy_kwargs"] = {"net_arch": list(d.pop("net_arch")), "n_critics": d.pop("n_critics")}
         return d
 
 

@@ -13,6 +13,8 @@ The objective is TD3+BC's (Fujimoto & Gu 2021) on SAC's actor loss:
 
     actor loss = mean(ent_coef · log π(ã|s) - min Q(s, ã))  +  w · mean|min Q(s, ã)| · MSE(tanh(μ(s_+)), a_+)
 
+(min Q: the mean Q where SACConfig.n_critics makes an ensemble of more than two, REDQ's objective)
+
 with ã ~ π(·|s) over SAC's minibatch, (s_+, a_+) the cloning rows, the mean |Q| detached (it only
 puts the two terms on one scale). The rest is SB3's update in SB3's order — entropy coefficient,
 critic, actor, target — with fused Adam (one kernel per network), the target update as one foreach
@@ -89,10 +91,13 @@ class Stage2SAC(SAC):
         return torch.tanh(mean), actions_pi, log_prob.reshape(-1, 1)
 
     def _critic_loss(self, data: ReplayBufferSamples, ent_coef: torch.Tensor) -> torch.Tensor:
-        """SAC's soft Bellman error of both critics against the min of the target critics."""
+        """SAC's soft Bellman error of every critic against the min of the target critics (of a random
+        pair of them when there are more than two: REDQ's target)."""
         with torch.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
             next_q = torch.cat(self.critic_target(data.next_observations, next_actions), dim=1)
+            if next_q.shape[1] > 2:
+                next_q = next_q[:, torch.randperm(next_q.shape[1])[:2]]
             next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
             target_q = data.rewards + (1 - data.dones) * self.gamma * next_q
         return 0.5 * sum(F.mse_loss(q, target_q) for q in self.critic(data.observations, data.actions))
@@ -107,13 +112,16 @@ class Stage2SAC(SAC):
         targets: torch.Tensor,
         weight: float,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """SAC's actor loss + weight · mean|Q| · MSE(cloned, targets) (an empty clone adds nothing); and the MSE."""
-        min_q = torch.cat(self.critic(obs, actions_pi), dim=1).min(dim=1, keepdim=True).values
-        loss = (ent_coef * log_prob - min_q).mean()
+        """SAC's actor loss + weight · mean|Q| · MSE(cloned, targets) (an empty clone adds nothing); and the MSE.
+
+        Q is the min of the twin critics, or the mean of a larger ensemble (REDQ's actor objective)."""
+        qs = torch.cat(self.critic(obs, actions_pi), dim=1)
+        q = qs.min(dim=1, keepdim=True).values if qs.shape[1] == 2 else qs.mean(dim=1, keepdim=True)
+        loss = (ent_coef * log_prob - q).mean()
         if not len(targets):
             return loss, torch.zeros(())
         mse = F.mse_loss(cloned, targets)
-        return loss + weight * min_q.detach().abs().mean() * mse, mse
+        return loss + weight * q.detach().abs().mean() * mse, mse
 
     def _cloning_batch(self, data: ReplayBufferSamples, demo_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The extra states the actor pass takes (maybe none), and the clone's target actions (maybe none)."""
