@@ -117,7 +117,8 @@ def run(args: argparse.Namespace) -> None:
         "env_steps": args.env_steps,
         "f_steps": args.f_steps,
         "eval_episodes": args.eval_episodes,
-        "sac": dataclasses.replace(SACConfig(), **sac_changes, buffer_size=buffer),  # nothing is ever evicted
+        # plain SAC's (methods keep SAC settings of their own, below); nothing is ever evicted
+        "sac": dataclasses.replace(SACConfig(), **sac_changes, buffer_size=buffer),
     }
     changes = parse_overrides(args.set, Stage2Config)
     if taken := sorted(set(changes) & {*budget, "seed", "shift_reward"}):
@@ -134,8 +135,10 @@ def run(args: argparse.Namespace) -> None:
         for test in args.tests:
             dataset, truth, fit = fleet_and_stage1(optimal, sub, test, seed, args)
             for method in args.methods:
+                base = METHODS[method]  # its own SAC settings stand, but for --sac and the buffer's size
+                sac = dataclasses.replace(base.sac, **sac_changes, buffer_size=buffer)
                 config = dataclasses.replace(
-                    METHODS[method], **budget, seed=seed, shift_reward=not args.no_shift_reward
+                    base, **{**budget, "sac": sac}, seed=seed, shift_reward=not args.no_shift_reward
                 )
                 where = None if args.checkpoints is None else args.checkpoints / env_id / test / str(seed) / method
                 rows.append(run_method(env_id, dataset, truth, fit, method, config, args.iterations, where))

@@ -4,7 +4,7 @@
   ros__parameters:
     # gymnasium MuJoCo task the policy is trained in
     env_id: "Hopper-v5"
-    # Stage 2 method (one of scoring | scoring_no_relabel | scoring_no_early_stop | scoring_per_sample | gail | wgail | bc | bc_d_opt | scoring_bc_init | scoring_bc | scoring_rlpd | scoring_rlpd_bc_init | scoring_rlpd_bc)
+    # Stage 2 method (one of scoring | scoring_no_relabel | scoring_no_early_stop | scoring_per_sample | gail | wgail | bc | bc_d_opt | scoring_bc_init | scoring_bc | scoring_rlpd | scoring_rlpd_bc_init | scoring_rlpd_bc | scoring_rlpd_bc_utd1)
     method: "scoring_rlpd_bc"
     # checkpoints and final policy; resumed when it has one
     checkpoint_dir: "trainer_output"

@@ -217,4 +217,8 @@ METHODS: dict[str, Stage2Config] = {
     "scoring_rlpd_bc_init": Stage2Config(demo_ratio=0.5, critic_layer_norm=True, bc_init_steps=5000),
     # and D_opt cloned inside the actor loss at the weight of mean|Q| (TD3+BC's 0.4 let the return fall back)
     "scoring_rlpd_bc": Stage2Config(demo_ratio=0.5, critic_layer_norm=True, bc_init_steps=5000, bc_weight=1.0),
+    # and one SAC update per env step, not one per two: twice the updates, about 1.9x the wall time
+    "scoring_rlpd_bc_utd1": Stage2Config(
+        demo_ratio=0.5, critic_layer_norm=True, bc_init_steps=5000, bc_weight=1.0, sac=SACConfig(train_freq=1)
+    ),
 }
