@@ -29,6 +29,8 @@ Learners:
                 torch._foreach_lerp_, losses read back once per train() call
   sb3_compiled  sb3_fused with its actor pass and both losses under torch.compile (inductor, CPU)
   sbx           sbx.SAC (SB3's API on JAX/flax)
+  sb3_fused_redqN  sb3_fused with an ensemble of N critics (SACConfig.n_critics, N = 5 or 10): REDQ's
+                target (the min of a random pair) and actor objective (the ensemble's mean)
 
 `--profile-steps` gradient steps of plain SB3 are run under cProfile first and summarised by phase.
 `--return-steps S` (0: skipped) then trains each learner from scratch for S env steps with
@@ -94,6 +96,8 @@ def make(name: str, env_id: str, seed: int, learning_starts: int) -> Any:
         return SbxSAC("MlpPolicy", gym.make(env_id), **kwargs)
     if name == "sb3":
         return SAC("MlpPolicy", gym.make(env_id), device="cpu", **kwargs)
+    if name.startswith("sb3_fused_redq"):
+        kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], "n_critics": int(name.removeprefix("sb3_fused_redq"))}
     learner = CompiledSAC if name == "sb3_compiled" else Stage2SAC
     return learner("MlpPolicy", gym.make(env_id), device="cpu", **kwargs)
 
@@ -200,6 +204,8 @@ NOTES = {
     "sb3_fused": "same maths: fused Adam, foreach-lerp target update, one read-back per train()",
     "sb3_compiled": "sb3_fused with sampling and losses under torch.compile",
     "sbx": "sbx.SAC on JAX; train(N) is one jitted loop over N steps",
+    "sb3_fused_redq5": "sb3_fused with 5 critics (REDQ's target and actor objective)",
+    "sb3_fused_redq10": "sb3_fused with 10 critics (REDQ's target and actor objective)",
 }
 
 
