@@ -224,7 +224,9 @@ def test_score_writes_the_recording_of_a_bag_fleet_beside_the_run(tmp_path, caps
     expertise = json.loads((out / "expertise.json").read_text())["alpha"]
     intervals = json.loads((out / "trust.json").read_text())["intervals"]
     saved = np.load(out / "scores.npz")
-    model = json.loads((out / "model" / "model.json").read_text())["model"]
+    meta = json.loads((out / "model" / "model.json").read_text())
+    model = meta["model"]
+    rival = "the mixture fit is its rival" in (meta["model_choice"] or {}).get("rival", "")
     for demo_id, alpha in expertise.items():
         assert series(rows[f"/expertise/{demo_id}/alpha"], "revision")[1] == [alpha]
         assert [series(rows[f"/expertise/{demo_id}/{b}"], "revision")[1][0] for b in ("low", "high")] == (
@@ -237,12 +239,15 @@ def test_score_writes_the_recording_of_a_bag_fleet_beside_the_run(tmp_path, caps
         )
         assert [r["stamp"] for r in logged] == bag.stamps_ns[finite].tolist()
         assert [r["Scalars:scalars"][0] for r in logged] == saved[f"scores/{demo_id}"].astype(np.float64).tolist()
-    # auto fits the paper's restarts and the consensus folds: each on its own entities, folds with no α̂
-    assert {k.split("/")[3] for k in rows if k.startswith("/stage1/log_likelihood/")} == {"paper", "consensus"}
-    assert {k.split("/")[3] for k in rows if k.startswith("/stage1/alpha/")} == {"paper"} and model in (
-        "paper",
-        "consensus",
-    )
+    # auto fits the paper's restarts and the consensus folds, each on its own entities, folds with no α̂;
+    # and the mixture model where the fit it keeps is untrusted and an expert answers (its rival)
+    mixture = {"mixture"} if rival else set()
+    entities = {
+        prefix: {k.split("/")[3] for k in rows if k.startswith(f"/stage1/{prefix}/")}
+        for prefix in ("log_likelihood", "alpha")
+    }
+    assert entities == {"log_likelihood": {"paper", "consensus"} | mixture, "alpha": {"paper"} | mixture}
+    assert model in ("paper", "consensus") + (("mixture",) if rival else ())
 
 
 def test_score_refuses_to_write_the_recording_over_an_input(tmp_path, capsys):
