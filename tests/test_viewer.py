@@ -226,7 +226,7 @@ def test_score_writes_the_recording_of_a_bag_fleet_beside_the_run(tmp_path, caps
     saved = np.load(out / "scores.npz")
     meta = json.loads((out / "model" / "model.json").read_text())
     model = meta["model"]
-    rival = "the mixture fit is its rival" in (meta["model_choice"] or {}).get("rival", "")
+    rival = "rival" in (meta["model_choice"] or {})  # the choice says why a rival was trained
     for demo_id, alpha in expertise.items():
         assert series(rows[f"/expertise/{demo_id}/alpha"], "revision")[1] == [alpha]
         assert [series(rows[f"/expertise/{demo_id}/{b}"], "revision")[1][0] for b in ("low", "high")] == (

@@ -58,21 +58,8 @@ def weigh_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -
     between it and `rival` by the share of its contested answers each fit got right (`answer_weights`):
     w · own + (1 - w) · rival, so unanimous answers take one fit whole."""
     outcome = own.alignment
-    if outcome.flipped:  # only the paper's fit flips; its contested labels are now the rival's
-        own.model_choice = {
-            **(own.model_choice or {}),
-            "per_operator": {
-                "fits": list(rival.names),
-                "operators": {},
-                "reason": (
-                    f"the expert's verdict flipped the {rival.names[0]} fit, so on the samples it and the "
-                    f"{rival.names[1]} fit labelled differently the two now agree: nothing left to weigh"
-                ),
-            },
-        }
-        own.rival = None
-        return own
-    contests = outcome.contests()
+    # only the paper's fit flips, and then its contested labels are the rival's: nothing to weigh
+    contests = {} if outcome.flipped else outcome.contests()
     weights = answer_weights(contests)
     names = rival.names
     row = {demo_id: i for i, demo_id in enumerate(own.ids)}
@@ -93,7 +80,7 @@ def weigh_per_operator(own: Stage1Result, rival: Rival, dataset: FleetDataset) -
             "alpha": float(alpha[i]),
             "kept": _taken_from(names, right, rival_right),
         }
-    reason = _reason(names, record)
+    reason = _reason(names, record, outcome.flipped)
     per_operator = {"fits": list(names), "operators": record, "reason": reason}
     choice = {**(own.model_choice or {}), "per_operator": per_operator}
     if not taken:
@@ -135,8 +122,13 @@ def _taken_from(names: tuple[str, str], right: int, rival_right: int) -> str:
     return f"{right}/{n} {names[0]}, {rival_right}/{n} {names[1]}"
 
 
-def _reason(names: tuple[str, str], record: dict[str, dict]) -> str:
+def _reason(names: tuple[str, str], record: dict[str, dict], flipped: bool = False) -> str:
     """What the answers did, in words: what each contested operator's α̂ was taken from."""
+    if flipped:
+        return (
+            f"the expert's verdict flipped the {names[0]} fit, so on the samples it and the {names[1]} fit "
+            "labelled differently the two now agree: nothing left to weigh"
+        )
     if not record:
         return (
             f"no sample was contested: the {names[0]} and {names[1]} fits put no operator's α̂ more than "
