@@ -16,7 +16,8 @@ SB3's own SAC). The deterministic actor is evaluated on the
 true reward after every iteration (the same start states for every method and iteration).
 
 Writes <out>/stage2.json (every iteration's record), and per task a learning-curve PNG and
-<env>_<test>_curves.json (for `hetero-il report --learning-curves`); prints a markdown table.
+<env>_<test>_curves.json (for `hetero-il report --learning-curves`); prints a markdown table, and
+one of each method's difference from `bc_d_opt` on the same fleets (paired over seeds).
 With --checkpoints every run checkpoints each iteration and a rerun of the same command resumes
 where it stopped. --relabel-cost measures full-buffer against sample-time relabelling of the
 replay buffer and exits.
@@ -157,7 +158,7 @@ def report(out: Path, meta: dict, rows: list[dict]) -> None:
         selected = [r for r in rows if r["test"] in (test, None)]
         plot(out / f"{env_id}_{test}.png", selected, f"{env_id} {test}", meta)
         atomic_write_text(out / f"{env_id}_{test}_curves.json", json.dumps(curves(selected), indent=1))
-    print(summarise(rows, meta))
+    print(summarise(rows, meta), paired(rows, meta), sep="\n\n")
 
 
 def measure_references(optimal, sub) -> dict:
@@ -189,6 +190,8 @@ def merge(paths: list[Path], out: Path, policies: Path) -> None:
     `policies`, which must be the task's."""
     loaded = [json.loads(p.read_text()) for p in paths]
     metas = [d["meta"] for d in loaded]
+    for m in metas:  # results written before a SAC setting existed ran at its default
+        m["budget"]["sac"] = {**dataclasses.asdict(SACConfig()), **m["budget"]["sac"]}
     for p, m in zip(paths[1:], metas[1:], strict=True):
         if (m["env_id"], m["budget"]) != (metas[0]["env_id"], metas[0]["budget"]):
             raise SystemExit(f"{p}: task or budget differs from {paths[0]}; only results of one budget can be merged")
@@ -200,7 +203,7 @@ def merge(paths: list[Path], out: Path, policies: Path) -> None:
         if optimal.metadata["env_id"] != meta["env_id"]:
             raise SystemExit(f"--policies {policies} is {optimal.metadata['env_id']}'s, the results {meta['env_id']}'s")
         meta.update(measure_references(optimal, sub))
-    rows = [r for d in loaded for r in d["rows"]]
+    rows = [{**r, "run": str(p)} for p, d in zip(paths, loaded, strict=True) for r in d["rows"]]
     out.mkdir(parents=True, exist_ok=True)
     write(out, meta, rows)
     report(out, meta, rows)
@@ -413,6 +416,43 @@ def summarise(rows: list[dict], meta: dict) -> str:
             f"{last.mean() / ref['stored']:.2f} | {live} | {best:.0f} | {quality} | {counts} | "
             f"{_fmt(speed, '.0f')} | {_fmt(phase, '.0f')} |"
         )
+    return "\n".join(lines)
+
+
+def paired(rows: list[dict], meta: dict, baseline: str = "bc_d_opt") -> str:
+    """Each method against `baseline` on the same fleets: ÷ π* of the last LAST iterations, per
+    (run, test, seed), their difference, and its mean, spread and paired t over the pairs.
+
+    Why paired: the fleet and its Stage 1 fit differ from seed to seed, and both methods train from
+    the same one, so the difference of a pair is free of that spread; a merged report pairs only
+    rows of the same result file (`run`), never a method's run with another run's baseline.
+    """
+    optimal = meta["reference_returns"]["*"]
+
+    def last(r: dict) -> float:
+        return float(np.mean([it["eval_return"] for it in r["log"][-LAST:]])) / optimal
+
+    def key(r: dict) -> tuple:
+        return r.get("run"), r["test"], r["seed"]
+
+    base = {key(r): last(r) for r in rows if r["method"] == baseline}
+    lines = [
+        f"| test | method − {baseline} (÷ π*, same fleets) | pairs | per seed | mean ± std (n − 1) | paired t |",
+        "|---|---|---|---|---|---|",
+    ]
+    for test, method in dict.fromkeys((r["test"], r["method"]) for r in rows if r["method"] != baseline):
+        pairs = [
+            (r["seed"], last(r) - base[key(r)])
+            for r in rows
+            if (r["test"], r["method"]) == (test, method) and key(r) in base
+        ]
+        if not pairs:
+            continue
+        d = np.array([x for _, x in pairs])
+        spread = d.std(ddof=1) if len(d) > 1 else float("nan")
+        t = d.mean() / (spread / np.sqrt(len(d))) if len(d) > 1 and spread > 0 else float("nan")
+        per_seed = ", ".join(f"{seed}: {x:+.3f}" for seed, x in pairs)
+        lines.append(f"| {test} | {method} | {len(d)} | {per_seed} | {d.mean():+.3f} ± {spread:.3f} | {t:.1f} |")
     return "\n".join(lines)
 
 
