@@ -382,6 +382,11 @@ def labelling(row: dict, samples: int) -> dict[str, float] | None:
     return {"TP": tp, "TN": tn, "FP": fp, "FN": fn, "accuracy": (tp + tn) / total, "precision": tp / positives}
 
 
+def last_return(row: dict) -> float:
+    """A run's figure: its mean true return over the last LAST evaluations."""
+    return float(np.mean([it["eval_return"] for it in row["log"][-LAST:]]))
+
+
 def summarise(rows: list[dict], meta: dict) -> str:
     """Per test and method; π* is the shipped optimal policy's mean return (`measure_references`), and
     the ratio to the return stored at its selection is beside it."""
@@ -398,7 +403,7 @@ def summarise(rows: list[dict], meta: dict) -> str:
     ]
     for test, method in dict.fromkeys((r["test"] or "any", r["method"]) for r in rows):
         sel = [r for r in rows if (r["test"] or "any", r["method"]) == (test, method)]
-        last = np.array([np.mean([it["eval_return"] for it in r["log"][-LAST:]]) for r in sel])
+        last = np.array([last_return(r) for r in sel])
         best = np.mean([max(it["eval_return"] for it in r["log"]) for r in sel])
         live_last = live_returns([r["log"] for r in sel], slice(-LAST, None))
         live = "-" if live_last is None else f"{live_last.mean() / optimal:.2f}"
@@ -430,7 +435,7 @@ def paired(rows: list[dict], meta: dict, baseline: str = "bc_d_opt") -> str:
     optimal = meta["reference_returns"]["*"]
 
     def last(r: dict) -> float:
-        return float(np.mean([it["eval_return"] for it in r["log"][-LAST:]])) / optimal
+        return last_return(r) / optimal
 
     def key(r: dict) -> tuple:
         return r.get("run"), r["test"], r["seed"]
