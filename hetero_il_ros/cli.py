@@ -28,9 +28,7 @@ from hetero_il_ros.bag_io.fleet_options import add_fleet_arguments
 
 def _progress_bar(config):
     """(update for each Stage1Progress, close once the fit has ended)."""
-    import numpy as np
-
-    from hetero_il_ros.progress import progress_bar
+    from hetero_il_ros.progress import progress_bar, stage1_unit
 
     bar = progress_bar(total=config.total_epochs(), desc="Stage 1", unit="epoch")
     planned = {config.model} if config.model != "auto" else {"paper", "consensus"}
@@ -41,11 +39,7 @@ def _progress_bar(config):
             bar.total += ev.restarts * ev.epochs
             bar.refresh()
         bar.update(1)
-        # auto trains the paper's restarts and the consensus model's folds side by side: name the unit
-        unit = "fold" if ev.model == "consensus" else "restart"
-        shown = {"model": ev.model, unit: f"{ev.restart + 1}/{ev.restarts}", "loss": f"{ev.loss:.4f}"}
-        if np.isfinite(ev.dispersion):  # folds have no α̂ of their own until the shares are fitted
-            shown["var"] = f"{ev.dispersion:.2e}"
+        shown = {**stage1_unit(ev.model, ev.restart, ev.restarts, ev.dispersion), "loss": f"{ev.loss:.4f}"}
         bar.set_postfix(shown, refresh=False)
 
     return update, bar.close

@@ -55,6 +55,7 @@ from hetero_il_ros.app.settings import (
     options_given,
 )
 from hetero_il_ros.bag_io.fleet_options import given_in_args
+from hetero_il_ros.progress import stage1_unit
 from hetero_il_ros.supervision import PARENT_ENV
 
 LEARNING_CURVES = "learning_curves.json"  # in OUT/trainer
@@ -214,10 +215,11 @@ class Pipeline:
             self._last_status = time.monotonic()
             detail = msg.message
             if msg.phase == ScorerPhase.TRAINING and msg.epoch:
-                detail = (
-                    f"restart {msg.restart + 1}/{msg.restarts_total}, epoch {msg.epoch}/{msg.epochs_total}, "
-                    f"Var(alpha) {msg.dispersion:.2e}, ETA {msg.eta_s:.0f} s"
-                )
+                shown = stage1_unit(msg.model, msg.restart, msg.restarts_total, msg.dispersion)
+                shown["epoch"] = f"{msg.epoch}/{msg.epochs_total}"
+                if math.isfinite(msg.eta_s):
+                    shown["ETA"] = f"{msg.eta_s:.0f} s"
+                detail = ", ".join(f"{k} {v}" for k, v in shown.items())
             self.say(f"scorer: {msg.phase}" + (f" - {detail}" if detail else ""))
 
     def _on_expertise(self, msg) -> None:

@@ -8,6 +8,7 @@ postfix change waits for the next redraw instead of forcing one.
 
 from __future__ import annotations
 
+import math
 import sys
 from typing import Any
 
@@ -21,3 +22,13 @@ def progress_bar(**kwargs: Any):
 
     interval = TERMINAL_INTERVAL_S if sys.stderr.isatty() else LOG_INTERVAL_S
     return tqdm(file=sys.stderr, mininterval=interval, **kwargs)
+
+
+def stage1_unit(model: str, unit: int, units: int, dispersion: float) -> dict[str, str]:
+    """What a Stage 1 progress line shows of the unit being trained, by name: the model, its unit
+    ("k/R" of a consensus model's folds or of an EM's restarts: `auto` trains both side by side), and
+    Var(α̂) where the unit has α̂ (folds have none until the shares are fitted, and report NaN)."""
+    shown = {"model": model, "fold" if model == "consensus" else "restart": f"{unit + 1}/{units}"}
+    if math.isfinite(dispersion):
+        shown["var"] = f"{dispersion:.2e}"
+    return shown
