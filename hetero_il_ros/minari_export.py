@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hetero_il_ros.app.settings import SettingError, registered_task
 from hetero_il_ros.curation import ScoredDemonstrator, Selection, kept_runs, sample_weights
 
 MINARI_DIR = "minari"
@@ -101,9 +102,9 @@ def export_minari(
     import minari
 
     try:
-        spec = gym.spec(env_id)
-    except gym.error.Error as err:
-        raise MinariExportError(f"--env {env_id!r} is not a registered gymnasium task: {err}") from err
+        spec = registered_task(env_id, "--env")
+    except SettingError as err:
+        raise MinariExportError(str(err)) from err
     buffers = episode_buffers(demos, selection, weights)
     if not buffers:
         raise MinariExportError("no kept run of steps has a next observation: keep more samples (a larger --top-k)")

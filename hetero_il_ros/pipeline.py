@@ -53,6 +53,7 @@ from hetero_il_ros.app.settings import (
     as_parameters,
     from_args,
     options_given,
+    registered_task,
 )
 from hetero_il_ros.bag_io.fleet_options import given_in_args
 from hetero_il_ros.progress import stage1_unit
@@ -133,6 +134,17 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 return self.proc.wait()
+
+
+def exit_status(code: int) -> str:
+    """How a node's process ended, in words: a negative code is the signal that killed it (the OOM
+    killer's SIGKILL, say), which no log of the node's own can record."""
+    if code >= 0:
+        return f"exited with code {code}"
+    try:
+        return f"was killed by {signal.Signals(-code).name}"
+    except ValueError:
+        return f"was killed by signal {-code}"
 
 
 def new_log(log_dir: Path, name: str) -> Path:
@@ -237,7 +249,7 @@ class Pipeline:
         while not condition():
             for n in self.nodes:
                 if n.proc.poll() is not None:
-                    raise PipelineError(f"{n.name} exited with code {n.proc.returncode}; its log ends:\n{n.tail()}")
+                    raise PipelineError(f"{n.name} {exit_status(n.proc.returncode)}; its log ends:\n{n.tail()}")
             if self.status is not None and self.status.phase == ScorerPhase.FAILED:
                 raise PipelineError(f"the scorer failed: {self.status.message}")
             if self.progress and self.progress[-1].phase == TrainerPhase.FAILED:
@@ -261,7 +273,7 @@ class Pipeline:
             if code == -signal.SIGTERM:
                 self.say(f"{n.name} was stopped while still starting up")
             elif code != 0:
-                bad.append(f"{n.name} exited with code {code} (log {n.log}); its last lines:\n{n.tail(40)}")
+                bad.append(f"{n.name} {exit_status(code)} (log {n.log}); its last lines:\n{n.tail(40)}")
         self.executor.shutdown()
         self.node.destroy_node()
         self.context.try_shutdown()
@@ -359,12 +371,16 @@ def _truth(args: argparse.Namespace) -> tuple[dict[str, float] | None, dict]:
 
 
 def node_parameters(args: argparse.Namespace) -> dict[str, dict]:
-    """The scorer's Stage 1 parameters the options give, checked here as `hetero-il score` checks them, and
-    the trainer's as given: the trainer node checks them against the same declarations."""
+    """The scorer's Stage 1 parameters and the trainer's the options give, checked here as the nodes
+    check them, so a bad one is refused before any node starts rather than when the trainer, waiting
+    for Stage 1, meets it. The trainer gets only the options given: its node keeps its own defaults."""
     from hetero_il_ros.app.training import TrainerSettings
 
     stage1 = from_args(Stage1Settings, args)
     stage1.config()  # the checks between settings (core/stage1_config.py)
+    trainer = from_args(TrainerSettings, args)
+    trainer.config()
+    registered_task(trainer.env_id, "--env")
     return {"scorer": as_parameters(stage1), "trainer": options_given(TrainerSettings, args)}
 
 

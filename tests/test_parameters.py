@@ -103,3 +103,11 @@ def test_a_value_out_of_range_stops_the_node_with_the_parameter_and_its_range(tm
     assert scorer.wait(60) == 1  # EXIT_FAILED, as for any node failure
     assert "error: node /scorer restarts:" in scorer.output() and "must be >= 1" in scorer.output()
     assert "Traceback" not in scorer.output()
+
+
+def test_a_task_gymnasium_does_not_have_stops_the_trainer_before_it_waits_for_stage1(tmp_path):
+    trainer = NodeProcess("trainer", {"env_id": "Hopper-v9", "checkpoint_dir": tmp_path / "out"}, tmp_path)
+    assert trainer.wait(60) == 1
+    assert "error: node /trainer: env_id 'Hopper-v9' is not a registered gymnasium task" in trainer.output()
+    assert "It provides versioned environments" in trainer.output()  # gymnasium's own hint, passed on
+    assert "Traceback" not in trainer.output() and not (tmp_path / "out").exists()

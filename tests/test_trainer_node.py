@@ -232,13 +232,41 @@ def test_pipeline_runs_every_node_and_reports_expertise_and_training(recorded_fl
     assert "not a clean stop" not in run.stderr  # every node exited 0 on SIGTERM
 
 
-def test_pipeline_stops_everything_and_says_why_when_a_node_fails(recorded_fleet, tmp_path):
-    run = pipeline("--fleet", str(recorded_fleet), "--out", str(tmp_path / "run"), "--method", "gail_os_oracle")
-    assert run.returncode == 1
-    assert "hetero-il pipeline: trainer exited with code 1" in run.stderr
-    assert "method must be one of" in run.stderr  # the tail of the node's log
-    pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)", run.stderr)]
-    assert len(pids) >= 3  # ingest, trainer, oracle (and the scorer if ingest finished before the trainer failed)
-    for pid in pids:  # each one stopped and reaped (nodes stopped mid-start-up may exit non-zero: reported)
+@pytest.mark.parametrize(
+    ("option", "said"),
+    [
+        (("--method", "gail_os_oracle"), "--method: method must be one of"),  # oracle methods need ground truth
+        (("--env", "Hoper-v5"), "--env: env_id 'Hoper-v5' is not a registered gymnasium task"),
+        (("--env-steps", "0"), "--env-steps: env_steps must be >= 1, got 0"),
+    ],
+)
+def test_pipeline_refuses_a_bad_trainer_setting_before_any_node_starts(recorded_fleet, tmp_path, option, said):
+    before = {p: p.read_bytes() for p in recorded_fleet.rglob("*") if p.is_file()}
+    run = pipeline("--fleet", str(recorded_fleet), "--out", str(tmp_path / "run"), *option)
+    assert run.returncode == 2, run.stderr  # EXIT_USAGE: at once, not when the trainer meets it after Stage 1
+    assert said in run.stderr
+    assert "started" not in run.stderr and not (tmp_path / "run").exists()
+    assert {p: p.read_bytes() for p in recorded_fleet.rglob("*") if p.is_file()} == before
+
+
+def test_pipeline_stops_everything_and_says_why_when_a_node_dies(recorded_fleet, tmp_path):
+    """A node killed from outside (as the OOM killer would) leaves no log line of its own: the pipeline
+    must notice the exit, say which node and how it ended, and stop and reap every other node."""
+    command = [sys.executable, "-m", "hetero_il_ros.cli", "pipeline", "--fleet", str(recorded_fleet)]
+    command += ["--out", str(tmp_path / "run"), *STAGE1, *STAGE2, "--timeout", "240"]
+    with open(tmp_path / "stdout", "w") as out:
+        proc = subprocess.Popen(command, stdout=out, stderr=subprocess.PIPE, text=True)
+        said, pids = [], []
+        for line in proc.stderr:
+            said.append(line)
+            if started := re.search(r"started (\w+) \(pid (\d+)", line):
+                pids.append(int(started[2]))
+                if started[1] == "trainer":
+                    os.kill(pids[-1], signal.SIGKILL)
+        assert proc.wait(60) == 1
+    stderr = "".join(said)
+    assert "hetero-il pipeline: trainer was killed by SIGKILL" in stderr
+    assert len(pids) >= 3  # ingest, trainer, oracle (and the scorer if ingest finished before the kill was seen)
+    for pid in pids:  # each one stopped and reaped
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)

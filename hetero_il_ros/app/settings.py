@@ -84,6 +84,17 @@ class Declared:
         return value
 
 
+def registered_task(env_id: str, where: str):
+    """gymnasium's spec of `env_id`, else SettingError naming `where`: the trainer first makes its env
+    after Stage 1, minutes into a run, so a misspelt task is refused before anything starts."""
+    import gymnasium as gym
+
+    try:
+        return gym.spec(env_id)
+    except gym.error.Error as err:
+        raise SettingError(f"{where}: env_id {env_id!r} is not a registered gymnasium task: {err}") from err
+
+
 def declared(cls: type) -> list[Declared]:
     """The declarations of a settings dataclass, in field order."""
     return [
