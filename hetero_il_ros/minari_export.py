@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hetero_il_ros.app.settings import SettingError, registered_task
+from hetero_il_ros.app.settings import unregistered_task
 from hetero_il_ros.curation import ScoredDemonstrator, Selection, kept_runs, sample_weights
 
 MINARI_DIR = "minari"
@@ -101,13 +101,12 @@ def export_minari(
     import gymnasium as gym
     import minari
 
-    try:
-        spec = registered_task(env_id, "--env")
-    except SettingError as err:
-        raise MinariExportError(str(err)) from err
+    if why := unregistered_task(env_id):
+        raise MinariExportError(f"--env {env_id!r} {why}")
     buffers = episode_buffers(demos, selection, weights)
     if not buffers:
         raise MinariExportError("no kept run of steps has a next observation: keep more samples (a larger --top-k)")
+    spec = gym.spec(env_id)
     env = gym.make(spec)
     try:
         dims = (env.observation_space.shape, env.action_space.shape)

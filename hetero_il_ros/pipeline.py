@@ -53,7 +53,6 @@ from hetero_il_ros.app.settings import (
     as_parameters,
     from_args,
     options_given,
-    registered_task,
 )
 from hetero_il_ros.bag_io.fleet_options import given_in_args
 from hetero_il_ros.progress import stage1_unit
@@ -378,9 +377,7 @@ def node_parameters(args: argparse.Namespace) -> dict[str, dict]:
 
     stage1 = from_args(Stage1Settings, args)
     stage1.config()  # the checks between settings (core/stage1_config.py)
-    trainer = from_args(TrainerSettings, args)
-    trainer.config()
-    registered_task(trainer.env_id, "--env")
+    from_args(TrainerSettings, args).config()
     return {"scorer": as_parameters(stage1), "trainer": options_given(TrainerSettings, args)}
 
 

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,10 +40,12 @@ def setting(
     choices: tuple[str, ...] | None = None,
     read_once: bool = True,
     flag: str | None = None,
+    valid: Callable[[Any], str] | None = None,
 ) -> Any:
-    """A dataclass field carrying its declaration; `flag` when the option is not `--<name with dashes>`."""
+    """A dataclass field carrying its declaration; `flag` when the option is not `--<name with dashes>`;
+    `valid` for a constraint no range or choice list states: '' for a good value, else why it is not."""
     meta = {"help": help, "low": low, "high": high, "choices": choices, "read_once": read_once, "flag": flag}
-    return field(default=default, metadata=meta)
+    return field(default=default, metadata={**meta, "valid": valid})
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,7 @@ class Declared:
     choices: tuple[str, ...] | None
     read_once: bool
     flag: str
+    valid: Callable[[Any], str] | None = None
 
     def constraint(self) -> str:
         """The constraint in words ('' for none), for help texts and parameter descriptions."""
@@ -81,18 +85,21 @@ class Declared:
         )
         if bad:
             raise SettingError(f"{where}: {self.name} must be {self.constraint()}, got {value!r}")
+        if self.valid is not None and (why := self.valid(value)):
+            raise SettingError(f"{where}: {self.name} {value!r} {why}")
         return value
 
 
-def registered_task(env_id: str, where: str):
-    """gymnasium's spec of `env_id`, else SettingError naming `where`: the trainer first makes its env
-    after Stage 1, minutes into a run, so a misspelt task is refused before anything starts."""
+def unregistered_task(env_id: str) -> str:
+    """'' when gymnasium has the task `env_id`, else why not (its own hint included): the trainer first
+    makes its env after Stage 1, minutes into a run, so a misspelt task is refused where it is set."""
     import gymnasium as gym
 
     try:
-        return gym.spec(env_id)
+        gym.spec(env_id)
     except gym.error.Error as err:
-        raise SettingError(f"{where}: env_id {env_id!r} is not a registered gymnasium task: {err}") from err
+        return f"is not a registered gymnasium task: {err}"
+    return ""
 
 
 def declared(cls: type) -> list[Declared]:
@@ -107,6 +114,7 @@ def declared(cls: type) -> list[Declared]:
             f.metadata["choices"],
             f.metadata["read_once"],
             f.metadata["flag"] or "--" + f.name.replace("_", "-"),
+            f.metadata["valid"],
         )
         for f in dataclasses.fields(cls)
     ]

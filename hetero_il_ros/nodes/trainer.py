@@ -18,7 +18,6 @@ from rclpy.node import Node
 
 from hetero_il_ros.app.contracts import SCORER_EXPERTISE, TRAINER_PROGRESS, TrainerPhase
 from hetero_il_ros.app.output_folder import take_output_folder
-from hetero_il_ros.app.settings import registered_task
 from hetero_il_ros.app.training import Expertise, Report, TrainerSettings, TrainingSession
 from hetero_il_ros.nodes.common import FAILED_EXIT_S, LATCHED, REPLAYED_STREAM, run_then_leave_if_busy
 from hetero_il_ros.nodes.fleet_input import FleetInput
@@ -29,7 +28,6 @@ class TrainerNode(Node):
     def __init__(self) -> None:
         super().__init__("trainer")
         settings = declare_settings(self, TrainerSettings)
-        registered_task(settings.env_id, f"node {self.get_fully_qualified_name()}")
         torch.set_num_threads(settings.torch_threads)
         self.session = TrainingSession(settings, self.get_logger(), self._publish)
         self._folder = take_output_folder(settings.checkpoint_dir, "trainer node", "checkpoint_dir")
