@@ -2,7 +2,7 @@
 # Use: ros2 run hetero_il_ros trainer --ros-args --params-file trainer.yaml
 /**:
   ros__parameters:
-    # gymnasium MuJoCo task the policy is trained in
+    # gymnasium MuJoCo task the policy is trained in (a task gymnasium has registered, such as Hopper-v5)
     env_id: "Hopper-v5"
     # Stage 2 method (one of scoring | scoring_no_relabel | scoring_no_early_stop | scoring_per_sample | gail | wgail | bc | bc_d_opt | scoring_bc_init | scoring_bc | scoring_rlpd | scoring_rlpd_bc_init | scoring_rlpd_bc | scoring_rlpd_bc_utd1)
     method: "scoring_rlpd_bc"

@@ -20,11 +20,14 @@ from hetero_il_ros.app.settings import (  # noqa: E402
     SettingError,
     Stage1Settings,
     add_arguments,
+    declared,
     from_args,
     node_settings,
     parameters_yaml,
 )
+from hetero_il_ros.app.training import TrainerSettings  # noqa: E402
 from hetero_il_ros.cli import build_parser  # noqa: E402
+from hetero_il_ros.nodes.parameters import descriptor  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
@@ -68,6 +71,16 @@ def test_a_choice_outside_the_declared_ones_is_a_usage_error():
         from_args(Stage1Settings, parser.parse_args(["--model", "best"]))
 
 
+def test_a_rule_no_range_states_is_stated_in_the_help_and_the_parameter_description():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, TrainerSettings, ("env_id",))
+    assert "(a task gymnasium has registered, such as Hopper-v5)" in " ".join(parser.format_help().split())
+    env_id = next(d for d in declared(TrainerSettings) if d.name == "env_id")
+    assert descriptor(env_id).additional_constraints == "a task gymnasium has registered, such as Hopper-v5"
+    with pytest.raises(SettingError, match="env_id 'Hoper-v5' is not a registered gymnasium task"):
+        from_args(TrainerSettings, parser.parse_args(["--env", "Hoper-v5"]))
+
+
 def parameter(name: str, value: int) -> Parameter:
     return Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value))
 
@@ -88,6 +101,8 @@ def test_a_node_takes_its_params_file_and_declares_ranges_choices_and_read_only(
         restarts, model = described
         assert restarts.read_only and restarts.integer_range[0].from_value == 1
         assert "one of paper | components | consensus | mixture | auto" in model.description and model.read_only
+        assert model.additional_constraints == "one of paper | components | consensus | mixture | auto"
+        assert restarts.additional_constraints == ""  # its range says it
         refused = client.call(
             SetParameters, "/scorer/set_parameters", SetParameters.Request(parameters=[parameter("restarts", 0)])
         ).results[0]

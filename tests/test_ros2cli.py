@@ -183,6 +183,7 @@ def test_ros2_run_scores_a_fleet_and_answers_through_the_command_line(tmp_path, 
     for name, kind in (("restarts", "integer"), ("pool", "string")):
         block = described.split(f"Parameter name: {name}\n")[1].split("Parameter name:")[0]
         assert f"Type: {kind}" in block and re.search(r"Description: \S", block), described
+    assert "Additional constraints: one of sample | episode | markov" in described.split("Parameter name: pool")[1]
     # each --no-daemon call discovers the node afresh: "Node not found" until discovery completes
     get = "ros2 param get --no-daemon /scorer restarts"
     restarts = until(get, lambda: (out := shell(get)).returncode == 0 and out.stdout, timeout=60)

@@ -31,6 +31,16 @@ class SettingError(ValueError):
     """A value breaks its setting's constraint; the message names the setting, where it came from, what is allowed."""
 
 
+@dataclass(frozen=True)
+class Rule:
+    """A constraint no range or choice list states: its words, which help texts and parameter
+    descriptions show beside the setting as they show a range, and its test of a value ('' for a good
+    one, else why not), so what a face says is allowed and what it refuses come from one place."""
+
+    words: str
+    test: Callable[[Any], str]
+
+
 def setting(
     default: Any,
     help: str,
@@ -40,10 +50,10 @@ def setting(
     choices: tuple[str, ...] | None = None,
     read_once: bool = True,
     flag: str | None = None,
-    valid: Callable[[Any], str] | None = None,
+    valid: Rule | None = None,
 ) -> Any:
     """A dataclass field carrying its declaration; `flag` when the option is not `--<name with dashes>`;
-    `valid` for a constraint no range or choice list states: '' for a good value, else why it is not."""
+    `valid` for a constraint no range or choice list states."""
     meta = {"help": help, "low": low, "high": high, "choices": choices, "read_once": read_once, "flag": flag}
     return field(default=default, metadata={**meta, "valid": valid})
 
@@ -60,17 +70,24 @@ class Declared:
     choices: tuple[str, ...] | None
     read_once: bool
     flag: str
-    valid: Callable[[Any], str] | None = None
+    valid: Rule | None = None
 
     def constraint(self) -> str:
         """The constraint in words ('' for none), for help texts and parameter descriptions."""
-        if self.choices:
-            return "one of " + " | ".join(self.choices)
+        return "; ".join(words for words in (self.range(), self.listed()) if words)
+
+    def range(self) -> str:
+        """The bounds in words ('' for none): what a ROS parameter range states by itself."""
         if self.low is not None and self.high is not None:
             return f"{self.low:g} to {self.high:g}"
         if self.low is not None:
             return f">= {self.low:g}"
         return f"<= {self.high:g}" if self.high is not None else ""
+
+    def listed(self) -> str:
+        """The choices and the rule in words ('' for neither): what a range cannot state."""
+        choices = "one of " + " | ".join(self.choices) if self.choices else ""
+        return "; ".join(words for words in (choices, self.valid.words if self.valid else "") if words)
 
     def describe(self) -> str:
         constraint = self.constraint()
@@ -85,7 +102,7 @@ class Declared:
         )
         if bad:
             raise SettingError(f"{where}: {self.name} must be {self.constraint()}, got {value!r}")
-        if self.valid is not None and (why := self.valid(value)):
+        if self.valid is not None and (why := self.valid.test(value)):
             raise SettingError(f"{where}: {self.name} {value!r} {why}")
         return value
 
@@ -100,6 +117,9 @@ def unregistered_task(env_id: str) -> str:
     except gym.error.Error as err:
         return f"is not a registered gymnasium task: {err}"
     return ""
+
+
+REGISTERED_TASK = Rule("a task gymnasium has registered, such as Hopper-v5", unregistered_task)
 
 
 def declared(cls: type) -> list[Declared]:

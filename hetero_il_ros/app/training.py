@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from hetero_il_ros.app.contracts import DONE_PREFIX, FAILED_PREFIX, Log, TrainerPhase
-from hetero_il_ros.app.settings import setting, torch_threads, training_precision_setting, unregistered_task
+from hetero_il_ros.app.settings import REGISTERED_TASK, setting, torch_threads, training_precision_setting
 from hetero_il_ros.core.atomic import atomic_write_text
 from hetero_il_ros.core.dataset import FleetDataset
 from hetero_il_ros.core.scoring_model import ScoringModel
@@ -42,7 +42,7 @@ _S2 = Stage2Config()
 @dataclass(frozen=True)
 class TrainerSettings:
     env_id: str = setting(
-        "Hopper-v5", "gymnasium MuJoCo task the policy is trained in", flag="--env", valid=unregistered_task
+        "Hopper-v5", "gymnasium MuJoCo task the policy is trained in", flag="--env", valid=REGISTERED_TASK
     )
     method: str = setting("scoring_rlpd_bc", "Stage 2 method", choices=DEPLOYABLE)
     checkpoint_dir: str = setting("trainer_output", "checkpoints and final policy; resumed when it has one")

@@ -1,7 +1,8 @@
 """The settings' declarations (app/settings.py) bound to ROS parameters: ranges, choices and read-only.
 
 A range becomes an IntegerRange/FloatingPointRange (ROS refuses a value outside it, at start-up
-and on `ros2 param set`), choices are listed in the description and checked here, and a setting
+and on `ros2 param set`); choices and rules (a task gymnasium has) are stated in the description and
+as the descriptor's additional constraints (`ros2 param describe` prints them) and checked here; a setting
 that is read once is read-only, so `ros2 param set` says it failed instead of seeming to work.
 """
 
@@ -19,7 +20,7 @@ INT_MAX = 2**63 - 1  # ROS integer parameters are int64
 
 
 def descriptor(d: Declared) -> ParameterDescriptor:
-    desc = ParameterDescriptor(description=d.describe(), read_only=d.read_once)
+    desc = ParameterDescriptor(description=d.describe(), read_only=d.read_once, additional_constraints=d.listed())
     if d.low is not None or d.high is not None:
         if isinstance(d.default, int) and not isinstance(d.default, bool):
             low, high = (
