@@ -14,6 +14,9 @@ For every seed a per-operator lapsing fleet (Table 6 general levels, 6 x 5000, m
    MLP, Adam learning rate, batch and input normalisation), trained by least squares on the truly
    optimal steps only (90 % of them; the rest held out) for each of --epochs. Its residual is the
    best the shared component can do with perfect labels; failures closer to π* than that blur into π*.
+   `--shared-variants` fits it again with a smaller batch, a larger learning rate, a tanh output
+   onto the actions' range (π*'s actor squashes its mean so) or wider layers, beside it: whether a
+   cheap change narrows that residual. `--precision-only` stops after 1. and 2.
 3. Does the objective prefer the truth? `fit_mixture` from its flat start and from the true labels
    (the same EM, only the start changes): α error and held-out log-likelihood of each. When the
    true-labels start drifts away and ends with the higher likelihood, the model's objective itself
@@ -71,8 +74,22 @@ def separability(pi_star: list[np.ndarray], dataset, labels, kinds: list[str], h
     return rows
 
 
-def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int], seed: int, half) -> list[dict]:
-    """The shared network fitted to the truly optimal steps: residual ||a - μ*(s)|| / half-range."""
+def shared_precision(
+    dataset,
+    labels,
+    hidden: tuple[int, ...],
+    epochs: list[int],
+    seed: int,
+    half,
+    batch: int = BATCH,
+    lr: float = LR,
+    squash: bool = False,
+) -> list[dict]:
+    """The shared network fitted to the truly optimal steps: residual ||a - μ*(s)|| / half-range.
+
+    `batch`, `lr` and `squash` (the output through tanh onto the recorded actions' range, as π*'s own
+    actor squashes its mean) are what `--shared-variants` changes: whether a cheap change to the
+    training or the output lets the shared component see failures that lie close to π*."""
     states = torch.as_tensor(np.concatenate([d.states for d in dataset]), dtype=torch.float32)
     actions = torch.as_tensor(np.concatenate([d.actions for d in dataset]), dtype=torch.float32)
     good = np.flatnonzero(np.concatenate(labels))
@@ -82,16 +99,20 @@ def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int]
     torch.manual_seed(seed)
     policy = MixturePolicy(states.shape[1], actions.shape[1], 1, hidden)
     policy.set_normalisation(states[train].numpy(), actions[train].numpy())
-    opt = torch.optim.Adam(policy.shared.parameters(), lr=LR)
+    opt = torch.optim.Adam(policy.shared.parameters(), lr=lr)
+    low, high = actions.min(0).values, actions.max(0).values
 
     def predict(rows: np.ndarray) -> torch.Tensor:
+        if squash:
+            z = ((states[rows] - policy.s_center) / policy.s_scale).clamp(-10, 10)
+            return (high + low) / 2 + (high - low) / 2 * torch.tanh(policy.shared(z))
         return policy.shared_mean(states[rows], torch.zeros(len(rows), dtype=torch.long))
 
     half_t = torch.as_tensor(half, dtype=torch.float32)
     out, done = [], 0
     for target in sorted(epochs):
         for _ in range(target - done):
-            for idx in torch.as_tensor(train)[torch.randperm(len(train))].split(BATCH):
+            for idx in torch.as_tensor(train)[torch.randperm(len(train))].split(batch):
                 loss = (((predict(idx.numpy()) - actions[idx]) / policy.a_scale) ** 2).sum(-1).mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -104,6 +125,15 @@ def shared_precision(dataset, labels, hidden: tuple[int, ...], epochs: list[int]
             }
         out.append({"epochs": target, **{f"{k}_median": float(np.median(v)) for k, v in res.items()}})
     return out
+
+
+SHARED_VARIANTS = {  # --shared-variants: shared_precision's keyword arguments beside the mixture's own
+    "batch_128": {"batch": 128},
+    "lr_3e-3": {"lr": 3e-3},
+    "tanh": {"squash": True},
+    "tanh_lr_3e-3": {"squash": True, "lr": 3e-3},
+    "wide_512": {"hidden": (512, 512)},
+}
 
 
 def per_operator(fit, pi_star: list[np.ndarray], dataset, labels, kinds: list[str], half: np.ndarray) -> list[dict]:
@@ -187,6 +217,10 @@ def main() -> None:
     parser.add_argument(
         "--epochs", type=int, nargs="+", default=[50, 200], help="least-squares epochs of the shared network"
     )
+    parser.add_argument(
+        "--shared-variants", nargs="+", default=[], choices=list(SHARED_VARIANTS), help="also fit these (2.)"
+    )
+    parser.add_argument("--precision-only", action="store_true", help="measure 1. and 2., not the EM fits of 3.")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -224,21 +258,28 @@ def main() -> None:
                 f"(10 %: {op['bad_distance_q10']:.3f}) from π*"
             )
         precision = shared_precision(dataset, labels, config.hidden, args.epochs, seed, half)
-        for p in precision:
-            print(
-                f"  shared network on the optimal steps, {p['epochs']} epochs: "
-                f"residual {p['train_median']:.3f} (held out {p['heldout_median']:.3f})"
-            )
-        rows.append(
-            {
-                "env": env_id,
-                "seed": seed,
-                "alpha_true": true_alpha.tolist(),
-                "operators": operators,
-                "shared_precision": precision,
-                "objective": objective_check(dataset, labels, true_alpha, config, pi_star, kinds, half),
-            }
-        )
+        variants = {}
+        for name in args.shared_variants:
+            kwargs = {"hidden": config.hidden, **SHARED_VARIANTS[name]}
+            variants[name] = shared_precision(dataset, labels, epochs=args.epochs, seed=seed, half=half, **kwargs)
+        for name, entries in [("the mixture's", precision), *variants.items()]:
+            for p in entries:
+                print(
+                    f"  shared network ({name}) on the optimal steps, {p['epochs']} epochs: "
+                    f"residual {p['train_median']:.3f} (held out {p['heldout_median']:.3f})",
+                    flush=True,
+                )
+        row = {
+            "env": env_id,
+            "seed": seed,
+            "alpha_true": true_alpha.tolist(),
+            "operators": operators,
+            "shared_precision": precision,
+            "shared_variants": variants,
+        }
+        if not args.precision_only:
+            row["objective"] = objective_check(dataset, labels, true_alpha, config, pi_star, kinds, half)
+        rows.append(row)
     atomic_write_text(args.out, json.dumps({"meta": run_meta(), "rows": rows}, indent=1))
 
 
