@@ -212,9 +212,9 @@ def _rival(
     The paper's fit too: on small fleets of whole episodes (Walker2d, 6 x 1500, identifiable-separate)
     auto kept it on 3 of 10, where the consensus model refused the fleet or its classifier gained next
     to nothing on held-out episodes, with α̂ 1.00 on operators of 0.10-0.90 (error 0.27-0.36), while the
-    mixture model's fit of the same fleets was off by 0.03-0.10 (BENCHMARKS.md, "Small fleets of whole
-    episodes"). A trusted fit is left alone: on the paper's own construction, where its fits are right,
-    the trust verdict seldom doubts them.
+    mixture model's fit of the same fleets was off by 0.03-0.10 (bench/stage1_trust.py --samples 1500,
+    bench/results/issue12/small_separate/). A trusted fit is left alone: on the paper's own
+    construction, where its fits are right, the trust verdict seldom doubts them.
     """
     verdict = assess(kept, dataset)
     if verdict.trusted:

@@ -26,7 +26,7 @@ derive from π* (noise, bias, lag), the mixture model takes some failures for π
 which from a few samples. Simulated on those fits (bench/rival_answers.py), 5 answers per operator
 apart chose to 0.018 (0.024 with 1 answer in 5 wrong); built, on the same 10 fleets with the ground
 truth answering, 0.021 (0.033 with 1 answer in 5 wrong, one fleet made worse), each fit taking
-about 1.9x as long (BENCHMARKS.md, "Few long episodes: the expert's answers now choose").
+about 1.9x as long (bench/stage1_trust.py --kinds identifiable-separate --expert, bench/results/issue12/rival/).
 
 A result that mixes a consensus fit and its mixture rival takes the mixture fit's settings and
 restarts (the trust verdict judges its α̂ as a mixture fit's, whose intervals widen to hold the

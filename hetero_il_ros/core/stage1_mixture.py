@@ -260,8 +260,7 @@ def _cross_fit_rival(kept_alpha: np.ndarray, cross: dict, config: Stage1Config) 
     random one (truth 0.48) from 0.39 to 0.20.
     Measured (bench/stage1.py, lapses, 20 fleets, the ground truth answering): mean abs α error 0.078
     against 0.081 with the flat-start fit as the rival and 0.085 with none, better than the flat-start
-    rival on 8 fleets and worse on 5; Stage 1 precision 0.886 against 0.869 (BENCHMARKS.md, "Lapses:
-    the mixture fit cross-fitted as the kept fit's rival")."""
+    rival on 8 fleets and worse on 5; Stage 1 precision 0.886 against 0.869 (bench/results/issue12/cross_fit/)."""
     accepted, _ = _checks(cross["alpha"], cross["gain"], cross["t"], config)
     alpha = np.asarray(cross["alpha"], np.float64)
     if not accepted or np.abs(alpha - kept_alpha).max() <= RIVAL_MIN_GAP:

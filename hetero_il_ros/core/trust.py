@@ -66,7 +66,7 @@ MIN_SHARERS = 3
 # recordings. Of 1163 fits stored under bench/results, 19 were so; every one was wrong by 0.26-0.63
 # or a fleet of nobody's π* (flagged by the share check), and one, a lapsing Swimmer fleet whose
 # paper's-model fit had α̂ 0, 0, 1, 1, 1, 1 against 0.10-0.89, was trusted once its expert's random
-# queries happened to agree with it; auto no longer keeps such a fit of the paper's model where the
+# queries happened to agree with it; auto does not keep such a fit of the paper's model where the
 # consensus fit is not so (em._choose)
 ALL_OR_NOTHING = 0.01
 # every α̂ at least this: the fit calls next to nothing in the fleet a failure, which is also what a
