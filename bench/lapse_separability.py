@@ -103,9 +103,8 @@ def shared_precision(
     low, high = actions.min(0).values, actions.max(0).values
 
     def predict(rows: np.ndarray) -> torch.Tensor:
-        if squash:
-            z = ((states[rows] - policy.s_center) / policy.s_scale).clamp(-10, 10)
-            return (high + low) / 2 + (high - low) / 2 * torch.tanh(policy.shared(z))
+        if squash:  # the shared network's raw output squashed, on the inputs the mixture gives it
+            return (high + low) / 2 + (high - low) / 2 * torch.tanh(policy.shared(policy._normalised(states[rows])))
         return policy.shared_mean(states[rows], torch.zeros(len(rows), dtype=torch.long))
 
     half_t = torch.as_tensor(half, dtype=torch.float32)
